@@ -1,0 +1,25 @@
+# The two commands of the README. Each creates .venv on a fresh machine and installs pinned versions.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: test demo test-slow clean
+
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	# torch is pinned on the same pip line as everything else, so no CUDA build is pulled in.
+	$(BIN)/python -m pip install -q -c constraints.txt torch==2.13.0 -e '.[dev]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	MUJOCO_GL=disable $(BIN)/python -m pytest -q
+
+test-slow: $(STAMP)
+	MUJOCO_GL=disable $(BIN)/python -m pytest -q -m slow
+
+demo: $(STAMP)
+	MUJOCO_GL=disable $(BIN)/tdflow demo
+
+clean:
+	rm -rf $(VENV) build src/*.egg-info

@@ -1,0 +1,68 @@
+"""The ``tdflow`` console command.
+
+Each subcommand lives next to the code it drives, in a module that defines
+``add_arguments(parser)`` and ``run(args) -> int``. This file only holds the table below and the
+error handling, so adding a command never touches another area's code, and ``tdflow --help`` stays
+fast because modules are imported only when their command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "tasks": ("tdflow.envs.cli", "list every task; --check compares batched rewards with the simulator"),
+    "collect": ("tdflow.data.cli", "collect an ExORL-format offline dataset (rnd or random explorer)"),
+    "coverage": ("tdflow.data.coverage", "plot and print the state coverage of a maze dataset"),
+    "ground-truth": ("tdflow.eval.cli", "compute and cache Monte-Carlo successor-measure ground truth"),
+    "bench": ("tdflow.bench", "benchmarks: exact (toy worlds), quality, speed, horizon"),
+    "demo": ("tdflow.demo", "the main job: collect maze data and write its coverage figure"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tdflow", description="Temporal Difference Flows.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        p.set_defaults(_module=module)
+        # Arguments are added lazily in main(), once we know which command runs.
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MUJOCO_GL", "disable")  # never open a window; rendering is not used
+    argv = sys.argv[1:] if argv is None else argv
+    from tdflow.errors import TdflowError
+
+    top = build_parser()
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        if argv and argv[0] not in ("-h", "--help"):
+            top.print_usage(sys.stderr)
+            print(f"tdflow: error: unknown command {argv[0]!r}; choose from {', '.join(COMMANDS)}",
+                  file=sys.stderr)
+            return 2
+        top.print_help()
+        return 0
+    name = argv[0]
+    module_name, help_ = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"tdflow {name}", description=help_)
+    module.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except TdflowError as e:
+        print(f"tdflow: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("tdflow: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
