@@ -18,6 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tasks": ("tdflow.envs.cli", "list every task; --check compares batched rewards with the simulator"),
     "collect": ("tdflow.data.cli", "collect an ExORL-format offline dataset (rnd or random explorer)"),
     "coverage": ("tdflow.data.coverage", "plot and print the state coverage of a maze dataset"),
+    "train-policy": ("tdflow.policies.cli", "train an offline TD3(+BC) evaluation policy for a task"),
     "ground-truth": ("tdflow.eval.cli", "compute and cache Monte-Carlo successor-measure ground truth"),
     "bench": ("tdflow.bench", "benchmarks: exact (toy worlds), quality, speed, horizon"),
     "demo": ("tdflow.demo", "the main job: collect maze data and write its coverage figure"),
