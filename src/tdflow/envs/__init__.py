@@ -1,1 +1,35 @@
-"""tdflow.envs."""
+"""tdflow.envs: the point-mass maze and the DMC walker / cheetah / quadruped tasks (docs/worlds.md).
+
+Public API::
+
+    env = make("maze-loop", seed=0)           # Env with .spec (EnvSpec), reset, step, get_state, reset_to
+    task_names(), domains(), domain_of(name)
+    ghm_state(domain, obs, physics)            # (N, state_dim): what GHMs model
+    reward_fn(name, variant=None)(states, actions=None) -> rewards (N,)
+    throughput(domain, steps)                  # simulator steps/s
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "disable")  # before dm_control is imported anywhere below
+
+from tdflow.envs.registry import (  # noqa: E402
+    DOMAINS,
+    Env,
+    EnvSpec,
+    domain_of,
+    domains,
+    ghm_state,
+    make,
+    task_names,
+    throughput,
+)
+from tdflow.envs.rewards import reward_fn  # noqa: E402
+from tdflow.envs.tolerance import tolerance  # noqa: E402
+
+__all__ = [
+    "DOMAINS", "Env", "EnvSpec", "domain_of", "domains", "ghm_state", "make", "reward_fn", "task_names",
+    "throughput", "tolerance",
+]

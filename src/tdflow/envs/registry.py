@@ -1,0 +1,220 @@
+"""Task names, the ``Env`` wrapper, ``make`` and the GHM state representation.
+
+``Env`` drives a dm_control ``Environment``'s physics and task with the same step as
+``dm_control.rl.control.Environment.step`` (``before_step`` -> ``physics.step(n_sub_steps)`` ->
+``after_step`` -> reward and observation of the post-step physics), so that it can also start an
+episode from any stored physics state (:meth:`Env.reset_to`), which the dm_control loop cannot.
+"""
+
+from __future__ import annotations
+
+import difflib
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+import numpy as np  # noqa: E402
+from dm_control.rl import control  # noqa: E402
+
+from tdflow.envs import dmc, maze  # noqa: E402
+from tdflow.envs.rewards import MAZE_TASKS  # noqa: E402
+from tdflow.errors import TdflowError  # noqa: E402
+
+DOMAINS = ("maze", "walker", "cheetah", "quadruped")
+_NAMES: tuple[str, ...] = tuple(f"maze-{t}" for t in MAZE_TASKS) + tuple(dmc.DMC_BUILDERS)
+_STATE_DIMS = {"maze": 4, **dmc.STATE_DIMS}
+
+
+def task_names() -> list[str]:
+    """All 23 task names, ``"<domain>-<task>"``, grouped by domain."""
+    return list(_NAMES)
+
+
+def domains() -> list[str]:
+    """The four domains: maze, walker, cheetah, quadruped."""
+    return list(DOMAINS)
+
+
+def resolve(name: str) -> tuple[str, str]:
+    """``"walker-run"`` -> ``("walker", "run")``; unknown names raise with the closest matches."""
+    if name not in _NAMES:
+        close = difflib.get_close_matches(str(name), _NAMES, n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(close)}?" if close else f"; run `tdflow tasks` to list all {len(_NAMES)}"
+        raise TdflowError(f"unknown task {name!r}{hint}")
+    domain, task = name.split("-", 1)
+    return domain, task
+
+
+def domain_of(name: str) -> str:
+    """The domain of a task name (``"maze-loop"`` -> ``"maze"``)."""
+    return resolve(name)[0]
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """Static facts about one task.
+
+    Attributes:
+        name, domain, task: ``"walker-run"``, ``"walker"``, ``"run"``.
+        obs_dim: flat observation size. action_dim: actuators (agent actions in [-1, 1]).
+        physics_dim: ``nq + nv + na`` (``get_state``). state_dim: GHM state size (``ghm_state``).
+        episode_len: steps per episode (1000 for every task).
+    """
+
+    name: str
+    domain: str
+    task: str
+    obs_dim: int
+    action_dim: int
+    physics_dim: int
+    state_dim: int
+    episode_len: int
+
+
+def _flatten(obs: dict[str, Any], dtype: Any = np.float32) -> np.ndarray:
+    """Concatenate the OrderedDict's entries in insertion order (as ``flat_observation=True``)."""
+    return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in obs.values()]).astype(dtype)
+
+
+class Env:
+    """One task: MuJoCo physics + dm_control task, stepped with agent actions in [-1, 1]."""
+
+    def __init__(self, name: str, dm_env: control.Environment) -> None:
+        self.physics = dm_env.physics
+        self.task = dm_env.task
+        self.physics.legacy_step = True  # post-step position/velocity fields up to date, as dm_control
+        self._n_sub_steps = int(round(dm_env.control_timestep() / self.physics.timestep()))
+        lo, hi = self.physics.model.actuator_ctrlrange.T.copy()
+        self._ctrl_lo, self._ctrl_half = lo, (hi - lo) / 2.0
+        self._t: int | None = None  # steps taken this episode; None before the first reset
+        domain, task = resolve(name)
+        m = self.physics.model
+        self.spec = EnvSpec(
+            name=name, domain=domain, task=task,
+            obs_dim=int(_flatten(self.task.get_observation(self.physics)).shape[0]),
+            action_dim=int(m.nu), physics_dim=int(m.nq + m.nv + m.na),
+            state_dim=_STATE_DIMS[domain], episode_len=int(round(dm_env._step_limit)),
+        )
+
+    def observation(self) -> np.ndarray:
+        """The flat float32 observation ``(obs_dim,)`` of the current physics."""
+        return _flatten(self.task.get_observation(self.physics))
+
+    def observation64(self) -> np.ndarray:
+        """The same observation in float64, without storage rounding (used by ``tasks --check``)."""
+        return _flatten(self.task.get_observation(self.physics), np.float64)
+
+    def reset(self) -> np.ndarray:
+        """Start an episode from the task's seeded initial-state distribution; returns ``(obs_dim,)``."""
+        self._t = 0
+        with self.physics.reset_context():
+            self.task.initialize_episode(self.physics)
+        return self.observation()
+
+    def reset_to(self, physics_state: np.ndarray) -> np.ndarray:
+        """Start an episode from a stored ``(physics_dim,)`` state (qpos, qvel, act); returns obs.
+
+        Like ExORL relabelling: ``mj_resetData`` (ctrl = 0, solver warm-start cleared), the state, then
+        ``mj_forward``.
+        """
+        state = np.asarray(physics_state, dtype=np.float64)
+        if state.shape != (self.spec.physics_dim,):
+            raise TdflowError(
+                f"{self.spec.name}.reset_to: physics state must have shape ({self.spec.physics_dim},), "
+                f"got {state.shape}"
+            )
+        self._t = 0
+        with self.physics.reset_context():
+            self.physics.set_state(state)
+        return self.observation()
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool]:
+        """Apply ``action`` (``(action_dim,)`` in [-1, 1]; clipped) for one control step.
+
+        Returns:
+            ``(obs (obs_dim,) float32, reward r(s_{t+1}, a_t), last)``; ``last`` is True at the
+            time limit (a time-out; no task terminates early).
+        """
+        if self._t is None or self._t >= self.spec.episode_len:
+            raise TdflowError(f"{self.spec.name}.step: the episode is over or not started; call reset()")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (self.spec.action_dim,):
+            raise TdflowError(f"{self.spec.name}.step: action must have shape ({self.spec.action_dim},), "
+                              f"got {np.shape(action)}")
+        a = np.clip(a, -1.0, 1.0)
+        # action_scale.Wrapper: [-1, 1] -> ctrlrange affinely (the identity except for the quadruped).
+        ctrl = self._ctrl_lo + (a + 1.0) * self._ctrl_half
+        self.task.before_step(ctrl, self.physics)
+        self.physics.step(self._n_sub_steps)
+        self.task.after_step(self.physics)
+        reward = float(self.task.get_reward(self.physics))
+        self._t += 1
+        return self.observation(), reward, self._t >= self.spec.episode_len
+
+    def get_state(self) -> np.ndarray:
+        """The physics state ``(physics_dim,)`` float64 = concat(qpos, qvel, act) (ExORL ``physics``)."""
+        return np.array(self.physics.get_state(), dtype=np.float64)
+
+    def ghm_state(self) -> np.ndarray:
+        """The GHM state ``(state_dim,)`` of the current physics (float32 observation part)."""
+        return ghm_state(self.spec.domain, self.observation()[None], self.get_state()[None])[0]
+
+
+def make(name: str, seed: int = 0, reward_variant: str | None = None) -> Env:
+    """Build task ``name`` (see :func:`task_names`) with its initial-state RNG seeded by ``seed``.
+
+    ``reward_variant`` is for the maze reach tasks: ``"meta"`` (default, margin 0.09) or ``"exorl"``.
+    """
+    domain, task = resolve(name)
+    if domain == "maze":
+        return Env(name, maze.make_maze(task, seed, reward_variant))
+    if reward_variant not in (None, "default"):
+        raise TdflowError(f"reward_variant {reward_variant!r} is only defined for the maze reach tasks")
+    return Env(name, dmc.DMC_BUILDERS[name](seed))
+
+
+def ghm_state(domain: str, obs: Any, physics: Any = None) -> np.ndarray:
+    """The states a GHM models and ``reward_fn`` consumes, ``(N, state_dim)`` float64.
+
+    Args:
+        domain: maze, walker, cheetah or quadruped.
+        obs: flat observations ``(N, obs_dim)`` (or one ``(obs_dim,)``).
+        physics: physics states ``(N, physics_dim)`` (ExORL ``physics``); needed for the quadruped only.
+
+    maze / walker / cheetah: the observation itself (every reward is a function of it). quadruped: the
+    78-D observation followed by the root height ``qpos[2]`` and root quaternion ``qpos[3:7]``
+    (83-D), which make the jump reward's COM height computable by forward kinematics.
+    """
+    if domain not in DOMAINS:
+        raise TdflowError(f"unknown domain {domain!r}; choose from {', '.join(DOMAINS)}")
+    o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
+    want = _STATE_DIMS[domain] - (5 if domain == "quadruped" else 0)
+    if o.ndim != 2 or o.shape[1] != want:
+        raise TdflowError(f"ghm_state({domain}): obs must have shape (N, {want}), got {np.shape(obs)}")
+    if domain != "quadruped":
+        return o
+    if physics is None:
+        raise TdflowError("ghm_state(quadruped): needs the physics states (root height and quaternion)")
+    p = np.atleast_2d(np.asarray(physics, dtype=np.float64))
+    if p.ndim != 2 or p.shape[0] != o.shape[0] or p.shape[1] < 7:
+        raise TdflowError(f"ghm_state(quadruped): physics must have shape ({o.shape[0]}, 57), got {p.shape}")
+    return np.concatenate([o, p[:, 2:7]], axis=1)
+
+
+def throughput(domain: str, steps: int = 2000, seed: int = 0) -> float:
+    """Simulator steps per second of ``domain`` (its first task) under uniform random actions,
+    resets included; the wrapper's overhead is part of the measurement."""
+    if domain not in DOMAINS:
+        raise TdflowError(f"unknown domain {domain!r}; choose from {', '.join(DOMAINS)}")
+    name = next(n for n in _NAMES if n.startswith(domain + "-"))
+    env, rng = make(name, seed), np.random.default_rng(seed)
+    actions = rng.uniform(-1.0, 1.0, size=(steps, env.spec.action_dim))
+    env.reset()
+    start = time.perf_counter()
+    for a in actions:
+        if env.step(a)[2]:
+            env.reset()
+    return steps / (time.perf_counter() - start)
