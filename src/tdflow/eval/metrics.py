@@ -1,0 +1,131 @@
+"""The paper's three metrics for a GHM against a Monte-Carlo ground truth (paper §5.3, Table 1).
+
+* ``emd_sqeuclidean`` / ``emd_euclidean``: per start, exact EMD between the ``N`` ground-truth and
+  ``N`` model samples, averaged over starts.
+* ``nll``: dimension-normalised NLL of the ground-truth samples under the model (models with a
+  density only).
+* ``mse_v``: ``mean_i (Ṽ_GHM(s_0^i) − Ṽ_MC(s_0^i))²``; ``mse_v_gt_samples`` is the same with the
+  estimator applied to the ground-truth samples (a check of the estimator, not of the model).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from tdflow.errors import TdflowError
+from tdflow.eval.emd import COSTS, emd
+from tdflow.eval.ground_truth import GroundTruth
+from tdflow.eval.nll import NoDensityError, model_device, normalized_nll
+from tdflow.eval.value import RewardFn, mse, value_from_samples
+
+METRICS: tuple[str, ...] = ("emd", "nll", "mse_v")
+
+
+def sample_model(ghm: Any, gt: GroundTruth, num_samples: int, generator: torch.Generator | None = None,
+                 start_chunk: int = 8) -> np.ndarray:
+    """Draw ``num_samples`` model samples per start: ``(S, num_samples, ds)`` float32 numpy.
+
+    The GHM is conditioned on the ground truth's GHM start states and actions ``π(s_0)``. With a
+    ``generator`` the source noise ``z ~ N(0, I)`` is drawn here, so the result is reproducible.
+    """
+    if isinstance(num_samples, bool) or not isinstance(num_samples, (int, np.integer)) or num_samples <= 0:
+        raise TdflowError(f"num_samples must be a positive integer, got {num_samples!r}")
+    dev = model_device(ghm)
+    S, ds = gt.num_starts, gt.state_dim
+    out = np.empty((S, num_samples, ds), dtype=np.float32)
+    for i0 in range(0, S, start_chunk):
+        obs = torch.as_tensor(gt.start_states[i0:i0 + start_chunk], dtype=torch.float32, device=dev)
+        act = torch.as_tensor(gt.start_actions[i0:i0 + start_chunk], dtype=torch.float32, device=dev)
+        b = obs.shape[0]
+        kwargs = {}
+        if generator is not None:
+            z = torch.randn(num_samples, b, ds, generator=generator, device=generator.device)
+            kwargs["z"] = z.to(dev)
+        with torch.no_grad():
+            x = ghm.sample(obs, act, num_samples, **kwargs)
+        if tuple(x.shape) != (num_samples, b, ds):
+            raise TdflowError(f"ghm.sample returned shape {tuple(x.shape)}, expected {(num_samples, b, ds)}")
+        out[i0:i0 + b] = x.detach().float().cpu().numpy().transpose(1, 0, 2)
+    if not np.isfinite(out).all():
+        raise TdflowError("ghm.sample returned NaN or inf samples")
+    return out
+
+
+def emd_metrics(model_samples: np.ndarray, gt: GroundTruth, costs: Sequence[str] = COSTS,
+                progress: bool = True) -> dict[str, Any]:
+    """Per-start EMD for each cost; returns ``{"emd_<cost>": mean, "per_start": {...: (S,)}}``."""
+    out: dict[str, Any] = {"per_start": {}}
+    for cost in costs:
+        vals = np.array([emd(gt.samples[i], model_samples[i], cost)  # type: ignore[arg-type]
+                         for i in tqdm(range(gt.num_starts), desc=f"emd ({cost})", disable=not progress)])
+        out[f"emd_{cost}"] = float(vals.mean())
+        out["per_start"][f"emd_{cost}"] = vals
+    return out
+
+
+def value_metrics(model_samples: np.ndarray, gt: GroundTruth, reward_fn: RewardFn) -> dict[str, Any]:
+    """MSE(V) of the model's estimate, and of the same estimator on the ground-truth samples."""
+    v_ghm = value_from_samples(model_samples, reward_fn, gt.gamma)
+    v_gt = value_from_samples(gt.samples, reward_fn, gt.gamma)
+    return {"mse_v": mse(v_ghm, gt.returns), "mse_v_gt_samples": mse(v_gt, gt.returns),
+            "v_ghm_mean": float(v_ghm.mean()), "v_mc_mean": float(gt.returns.mean()),
+            "per_start": {"v_ghm": v_ghm, "v_gt_samples": v_gt, "v_mc": gt.returns}}
+
+
+def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_samples: int = 2048,
+             metrics: Sequence[str] = METRICS, generator: torch.Generator | None = None,
+             emd_costs: Sequence[str] = COSTS, progress: bool = True) -> dict[str, Any]:
+    """All requested metrics of ``ghm`` against ``gt``.
+
+    Args:
+        ghm: GHM-like object (``sample``, ``log_prob``, optional ``gamma``).
+        gt: the ground truth.
+        reward_fn: batched reward on GHM states; default ``tdflow.envs.reward_fn(gt.task)``.
+        num_samples: model samples per start (paper: 2,048).
+        metrics: subset of ``("emd", "nll", "mse_v")``.
+        generator: torch generator for the model's source noise.
+        emd_costs: which EMD ground costs to report.
+
+    Returns:
+        Flat dict of floats (``emd_sqeuclidean``, ``emd_euclidean``, ``nll``, ``mse_v``,
+        ``mse_v_gt_samples``, ``v_ghm_mean``, ``v_mc_mean``), ``notes`` (list of str) and
+        ``per_start`` (dict of ``(S,)`` arrays). A model without a density gets ``nll = None`` and a note.
+    """
+    unknown = [m for m in metrics if m not in METRICS]
+    if unknown:
+        raise TdflowError(f"unknown metric {unknown[0]!r}; choose from {', '.join(METRICS)}")
+    model_gamma = getattr(ghm, "gamma", None)
+    if model_gamma is not None and abs(float(model_gamma) - gt.gamma) > 1e-12:
+        raise TdflowError(f"the GHM has gamma={float(model_gamma)} but the ground truth has gamma={gt.gamma}")
+    result: dict[str, Any] = {"notes": [], "per_start": {}, "num_starts": gt.num_starts,
+                              "num_samples": int(num_samples)}
+    model_samples = None
+    if "emd" in metrics or "mse_v" in metrics:
+        model_samples = sample_model(ghm, gt, num_samples, generator)
+    if "emd" in metrics:
+        assert model_samples is not None
+        part = emd_metrics(model_samples, gt, emd_costs, progress)
+        result["per_start"].update(part.pop("per_start"))
+        result.update(part)
+    if "nll" in metrics:
+        try:
+            nll, per_start = normalized_nll(ghm, gt.samples, gt.start_states, gt.start_actions)
+            result["nll"] = nll
+            result["per_start"]["nll"] = per_start
+        except NoDensityError as e:
+            result["nll"] = None
+            result["notes"].append(f"nll skipped: the model has no density ({e})")
+    if "mse_v" in metrics:
+        assert model_samples is not None
+        if reward_fn is None:
+            from tdflow import envs
+
+            reward_fn = envs.reward_fn(gt.task)
+        part = value_metrics(model_samples, gt, reward_fn)
+        result["per_start"].update(part.pop("per_start"))
+        result.update(part)
+    return result
