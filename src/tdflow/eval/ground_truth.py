@@ -127,7 +127,7 @@ class GroundTruth:
         arrays = {n: getattr(self, n) for n in _ARRAYS}
         if self.trajectory is not None:
             arrays["trajectory"] = self.trajectory
-        npz, meta = stem.with_suffix(".npz"), stem.with_suffix(".json")
+        npz, meta = _with(stem, ".npz"), _with(stem, ".json")
         tmp = stem.with_name(f".{stem.name}.{os.getpid()}.tmp.npz")
         np.savez(tmp, **arrays)
         digest = _sha256(tmp)
@@ -149,7 +149,7 @@ class GroundTruth:
             TdflowError: a file is missing, unreadable, fails its checksum or has inconsistent shapes.
         """
         stem = _stem(path)
-        npz, meta = stem.with_suffix(".npz"), stem.with_suffix(".json")
+        npz, meta = _with(stem, ".npz"), _with(stem, ".json")
         for p in (npz, meta):
             if not p.is_file():
                 raise TdflowError(f"ground truth file {p} does not exist")
@@ -189,8 +189,13 @@ class GroundTruth:
 
 
 def _stem(path: str | Path) -> Path:
+    """``path`` without a trailing ``.npz``/``.json`` (stems contain dots, e.g. ``g0.99``)."""
     p = Path(path).expanduser()
-    return p.with_suffix("") if p.suffix in (".npz", ".json") else p
+    return p.with_name(p.name[: -len(p.suffix)]) if p.suffix in (".npz", ".json") else p
+
+
+def _with(stem: Path, suffix: str) -> Path:
+    return stem.with_name(stem.name + suffix)
 
 
 def _sha256(path: Path) -> str:
@@ -251,7 +256,7 @@ def rollout(task: str, policy: Policy, num_starts: int, horizon: int, seed: int 
     sim_rewards = np.empty((num_starts, horizon))
     start_actions = None
     for k in tqdm(range(horizon), desc=f"ground truth {task}", unit="step", disable=not progress,
-                  file=sys.stderr):
+                  file=sys.stderr, mininterval=1.0):
         a = call_policy(policy, obs, spec.action_dim, policy_id, k)
         if k == 0:
             start_actions = a.astype(np.float32)
@@ -315,7 +320,7 @@ def ground_truth(task: str, policy: Policy, gamma: float, seed: int = 0, policy_
 
     envs.domain_of(key.task)  # validate the name before touching the cache
     path = None if cache_dir is None else Path(cache_dir).expanduser() / key.filename()
-    if path is not None and path.with_suffix(".json").is_file():
+    if path is not None and _with(path, ".json").is_file():
         gt = GroundTruth.load(path)
         if gt.key != key:
             raise TdflowError(f"ground truth cache {path}.json holds key {gt.key}, expected {key}")
