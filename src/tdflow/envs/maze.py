@@ -97,9 +97,10 @@ class MazeTask(base.Task):
         # from qvel and the control from data.ctrl: the simulator's own view of the state.
         x, y = physics.named.data.geom_xpos["pointmass"][:2]
         vx, vy = physics.named.data.qvel[["root_x", "root_y"]]
-        state = np.array([[x, y, vx, vy]], dtype=np.float64)
-        ctrl = np.array(physics.data.ctrl, dtype=np.float64)[None]
-        return float(maze_reward(self._task, state, ctrl, self._variant)[0])
+        # One unbatched row: the reward math then runs on scalars (tolerance's fast path).
+        state = np.array([x, y, vx, vy], dtype=np.float64)
+        ctrl = np.array(physics.data.ctrl, dtype=np.float64)
+        return float(maze_reward(self._task, state, ctrl, self._variant))
 
 
 def make_maze(task: str, seed: int = 0, variant: str | None = None) -> control.Environment:

@@ -51,6 +51,8 @@ def _is_torch(x: Any) -> bool:
 
 
 def _where(cond: Any, a: Any, b: Any) -> Any:
+    if isinstance(cond, (bool, np.bool_)):  # unbatched (simulator) path: no 0-d arrays
+        return a if cond else b
     if _is_torch(cond):
         import torch
 

@@ -38,6 +38,16 @@ class _Ops:
 _NP = _Ops(np)
 
 
+class _MathOps:
+    """Python-float versions, for the scalar fast path (one reward per simulator step)."""
+
+    where = staticmethod(lambda c, a, b: a if c else b)
+    exp, cos, cosh, tanh, abs = math.exp, math.cos, math.cosh, math.tanh, abs
+
+
+_MATH = _MathOps()
+
+
 def _ops_for(x: Any) -> _Ops:
     """numpy ops for numpy / scalars, torch ops for torch tensors (torch is imported only if used)."""
     if type(x).__module__.startswith("torch"):
@@ -113,16 +123,26 @@ def tolerance(
     if sigmoid not in SIGMOIDS:
         raise TdflowError(f"tolerance: unknown sigmoid {sigmoid!r}; choose from {', '.join(SIGMOIDS)}")
     scalar = np.ndim(x) == 0 and not type(x).__module__.startswith("torch")
-    ops = _ops_for(x)
+    if scalar:
+        try:  # pure-Python floats: ~20x faster than 0-d arrays; overflow falls back to numpy's inf
+            return float(_tolerance(_MATH, float(x), lo, hi, margin, sigmoid, value_at_margin))
+        except OverflowError:
+            pass
+    return float(_tolerance(_NP, x, lo, hi, margin, sigmoid, value_at_margin)) if scalar else \
+        _tolerance(_ops_for(x), x, lo, hi, margin, sigmoid, value_at_margin)
+
+
+def _tolerance(ops: Any, x: Any, lo: float, hi: float, margin: float, sigmoid: str, v: float) -> Any:
+    """``tolerance`` on one array library (arguments already validated)."""
     xa = np.asarray(x, dtype=np.float64) if ops is _NP else x
     in_bounds = (xa >= lo) & (xa <= hi)
     if margin == 0:
         value = ops.where(in_bounds, 1.0 + 0.0 * xa, 0.0 * xa)
     else:
-        s = _scale(sigmoid, float(value_at_margin))
+        s = _scale(sigmoid, float(v))
         # Distance to the violated bound, in margins. Inside the bounds it is masked below; the
         # inner where keeps it finite there (x - inf would otherwise give -inf).
         d = ops.where(xa < lo, (lo - xa) / margin, (xa - hi) / margin)
         d = ops.where(in_bounds, 0.0 * xa, d)
         value = ops.where(in_bounds, 1.0 + 0.0 * xa, _sigmoid(ops, sigmoid, d, s))
-    return float(value) if scalar else value
+    return value
