@@ -201,11 +201,11 @@ class LinearGaussianConfig:
     """``ds``; the closed-loop ``M`` is block-diagonal in 2-D rotations (odd ``ds``: last block 1-D)."""
     action_dim: int = 2
     """``da ≥ ds``; ``B = [I_ds, 0]`` so extra action dimensions have no effect."""
-    rho: float = 0.97
+    rho: float = 0.99
     """Spectral radius of ``M = A + B K`` (per-step contraction)."""
-    angle: float = 0.25
+    angle: float = 0.1
     """Rotation per step (radians) of each 2-D block of ``M``."""
-    noise_std: float = 0.25
+    noise_std: float = 0.05
     """``w ~ N(0, noise_std² I)``."""
     reset_std: float = 1.0
     """Start states ``~ N(0, reset_std² I)``: far from the origin compared with the noise, so the

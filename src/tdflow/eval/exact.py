@@ -1,0 +1,189 @@
+"""Metrics against exact successor measures of the worlds in :mod:`tdflow.envs.toy`, and baselines.
+
+* :func:`kl_per_dim`: ``KL(m ‖ m̃) / ds`` estimated with exact samples ``x ~ m`` as the mean of
+  ``log m(x) − log m̃(x)`` (the exact log-density is known, so this has no Monte-Carlo ground-truth
+  error beyond the sample mean).
+* :func:`emd_to_exact`: mean over conditioning points of the EMD between ``n`` model samples and
+  ``n`` exact samples (squared-Euclidean cost by default, as in the paper's formula; see
+  ``tdflow.eval.emd``).
+* Baselines, each reported with the same EMD: the one-step predictor ``P(·|s, a)`` (what a γ = 0 model
+  would predict), the best constant Gaussian ``N(μ, Σ)`` fitted to the pooled exact samples, and the
+  finite-sample floor (EMD between two independent exact sample sets of size ``n``, which is > 0).
+
+Conditioning points come from the policy's occupancy (:func:`evaluation_points`), never from the
+training data. Shapes follow the GHM API: samples are ``(n, batch, ds)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from tdflow.envs.toy import ExactWorld, _positive_int
+from tdflow.errors import TdflowError, check_gamma
+from tdflow.eval.emd import Cost, batched_emd
+
+SampleFn = Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor]
+"""``(s (B, ds), a (B, da), n) -> (n, B, ds)`` samples, e.g. ``ghm.sample``."""
+LogProbFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+"""``(x (n, B, ds), s (B, ds), a (B, da)) -> (n, B)`` log-densities, e.g. ``ghm.log_prob``."""
+
+
+def evaluation_points(world: ExactWorld, n: int, generator: torch.Generator | None = None,
+                      horizon: int = 20) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` conditioning pairs ``(s, π(s))`` from the policy's occupancy.
+
+    ``s_0`` is drawn from ``world.reset_states`` and the policy is rolled for ``t ~ Uniform{0, ...,
+    horizon−1}`` steps, so ``s`` follows the policy's average state distribution over its first
+    ``horizon`` steps.
+
+    Returns:
+        ``s (n, ds)`` and ``a = π(s) (n, da)``, float32.
+    """
+    n, horizon = _positive_int(n, "n"), _positive_int(horizon, "horizon")
+    s = world.reset_states(n, generator)
+    t = torch.randint(horizon, (n,), generator=generator)
+    for k in range(int(t.max())):
+        moving = t > k
+        if moving.any():
+            s_m = s[moving]
+            s[moving] = world.step(s_m, world.policy(s_m), generator)
+    return s, world.policy(s)
+
+
+def _as_log_prob(out: object, n: int, b: int) -> torch.Tensor:
+    lp = out.detach().cpu() if isinstance(out, torch.Tensor) else torch.as_tensor(np.asarray(out))
+    if tuple(lp.shape) != (n, b):
+        raise TdflowError(f"log_prob_fn: expected shape ({n}, {b}), got {tuple(lp.shape)}")
+    return lp.to(torch.float64)
+
+
+def kl_terms(world: ExactWorld, log_prob_fn: LogProbFn, s: torch.Tensor, a: torch.Tensor, gamma: float,
+             n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Per-sample ``log m(x) − log m̃(x)`` for ``x ~ m^π(·|s, a)``, ``(n, B)`` float64."""
+    gamma = check_gamma(gamma)
+    x = world.successor_sample(s, a, gamma, n, generator)
+    log_m = world.successor_log_prob(x, s, a, gamma)
+    log_q = _as_log_prob(log_prob_fn(x, s, a), x.shape[0], x.shape[1])
+    return log_m - log_q
+
+
+def kl_per_dim(world: ExactWorld, log_prob_fn: LogProbFn, s: torch.Tensor, a: torch.Tensor, gamma: float,
+               n: int, generator: torch.Generator | None = None) -> float:
+    """``KL(m^π ‖ m̃) / ds`` averaged over the ``B`` conditioning points, from ``n`` exact samples each.
+
+    Args:
+        world: the exact world.
+        log_prob_fn: the model's ``(x (n, B, ds), s, a) -> (n, B)`` log-density (e.g. ``ghm.log_prob``).
+        s: ``(B, ds)`` conditioning states; a: ``(B, da)`` conditioning actions.
+        gamma: discount of the successor measure.
+        n: exact samples per conditioning point.
+
+    Returns:
+        The estimate in nats per state dimension (``+inf`` if the model gives a sample zero density).
+    """
+    return float(kl_terms(world, log_prob_fn, s, a, gamma, n, generator).mean()) / world.state_dim
+
+
+def _emd(x: torch.Tensor, y: torch.Tensor, cost: Cost) -> np.ndarray:
+    """Per-point EMD between ``x (n, B, ds)`` and ``y (m, B, ds)``: ``(B,)``."""
+    return batched_emd(x.transpose(0, 1).double(), y.transpose(0, 1).double(), cost)
+
+
+def _check_samples(out: object, n: int, b: int, ds: int) -> torch.Tensor:
+    x = out.detach().cpu() if isinstance(out, torch.Tensor) else torch.as_tensor(np.asarray(out))
+    if tuple(x.shape) != (n, b, ds):
+        raise TdflowError(f"sample_fn: expected shape ({n}, {b}, {ds}), got {tuple(x.shape)}")
+    return x
+
+
+def emd_to_exact(world: ExactWorld, sample_fn: SampleFn, s: torch.Tensor, a: torch.Tensor, gamma: float,
+                 n: int, generator: torch.Generator | None = None, cost: Cost = "sqeuclidean") -> float:
+    """Mean over the ``B`` points of the EMD between ``n`` samples of ``sample_fn`` and ``n`` exact ones.
+
+    Args:
+        sample_fn: ``(s (B, ds), a (B, da), n) -> (n, B, ds)`` (e.g. ``ghm.sample``).
+        s, a: ``(B, ds)``, ``(B, da)`` conditioning points.
+        n: samples per point on each side.
+        cost: ``"sqeuclidean"`` (paper formula; the value is W_2²) or ``"euclidean"`` (W_1).
+    """
+    gamma, n = check_gamma(gamma), _positive_int(n, "n")
+    model = _check_samples(sample_fn(s, a, n), n, s.shape[0], world.state_dim)
+    exact = world.successor_sample(s, a, gamma, n, generator)
+    return float(_emd(model, exact, cost).mean())
+
+
+def fit_constant_gaussian(world: ExactWorld, s: torch.Tensor, a: torch.Tensor, gamma: float, n: int,
+                          generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean ``(ds,)`` and covariance ``(ds, ds)`` (float64) of ``n × B`` pooled exact successor samples.
+
+    This is the maximum-likelihood single Gaussian that ignores ``(s, a)``: the best a model that
+    cannot condition on the source state could do within the Gaussian family.
+    """
+    x = world.successor_sample(s, a, check_gamma(gamma), n, generator).reshape(-1, world.state_dim).double()
+    return x.mean(0), torch.cov(x.T, correction=0).reshape(world.state_dim, world.state_dim)
+
+
+def gaussian_sampler(mean: torch.Tensor, cov: torch.Tensor, generator: torch.Generator | None = None
+                     ) -> SampleFn:
+    """A ``sample_fn`` drawing from ``N(mean, cov)`` regardless of ``(s, a)``."""
+    chol = torch.linalg.cholesky(cov.double())
+
+    def sample(s: torch.Tensor, a: torch.Tensor, n: int) -> torch.Tensor:
+        eps = torch.randn((n, s.shape[0], mean.shape[0]), generator=generator, dtype=torch.float64)
+        return (mean.double() + eps @ chol.T).float()
+
+    return sample
+
+
+def gaussian_log_prob(mean: torch.Tensor, cov: torch.Tensor) -> LogProbFn:
+    """A ``log_prob_fn`` of ``N(mean, cov)`` regardless of ``(s, a)``."""
+    dist = torch.distributions.MultivariateNormal(mean.double(), covariance_matrix=cov.double())
+
+    def log_prob(x: torch.Tensor, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return dist.log_prob(x.double())
+
+    return log_prob
+
+
+def baselines(world: ExactWorld, s: torch.Tensor, a: torch.Tensor, gamma: float, n: int,
+              generator: torch.Generator | None = None, cost: Cost = "sqeuclidean") -> dict[str, float]:
+    """Reference numbers a learned GHM should be compared with, at the points ``(s, a)``.
+
+    Returns:
+        ``emd_one_step``: EMD of ``P(·|s, a)`` to ``m^π``; ``emd_constant_gaussian``: EMD of the pooled
+        Gaussian fit; ``emd_floor``: EMD between two independent exact ``n``-sample sets (the best any
+        model can score with ``n`` samples); ``kl_per_dim_constant_gaussian``: ``KL(m ‖ N(μ, Σ)) / ds``.
+    """
+    gamma, n = check_gamma(gamma), _positive_int(n, "n")
+    mean, cov = fit_constant_gaussian(world, s, a, gamma, n, generator)
+
+    def one_step(s_: torch.Tensor, a_: torch.Tensor, n_: int) -> torch.Tensor:
+        return world.one_step_sample(s_, a_, n_, generator)
+
+    def exact(s_: torch.Tensor, a_: torch.Tensor, n_: int) -> torch.Tensor:
+        return world.successor_sample(s_, a_, gamma, n_, generator)
+
+    return {
+        "emd_one_step": emd_to_exact(world, one_step, s, a, gamma, n, generator, cost),
+        "emd_constant_gaussian": emd_to_exact(
+            world, gaussian_sampler(mean, cov, generator), s, a, gamma, n, generator, cost),
+        "emd_floor": emd_to_exact(world, exact, s, a, gamma, n, generator, cost),
+        "kl_per_dim_constant_gaussian": kl_per_dim(world, gaussian_log_prob(mean, cov), s, a, gamma, n,
+                                                   generator),
+    }
+
+
+def baseline_table(world: ExactWorld, gammas: tuple[float, ...] = (0.9, 0.95, 0.99), points: int = 64,
+                   n: int = 2048, seed: int = 0, cost: Cost = "sqeuclidean") -> list[dict[str, float]]:
+    """:func:`baselines` at each γ on ``points`` fresh evaluation points (one row per γ)."""
+    rows = []
+    for gamma in gammas:
+        g = torch.Generator().manual_seed(seed)
+        s, a = evaluation_points(world, points, g)
+        row = {"gamma": gamma, **baselines(world, s, a, gamma, n, g, cost)}
+        rows.append({k: (v if math.isfinite(v) else float("inf")) for k, v in row.items()})
+    return rows
