@@ -74,3 +74,14 @@ def test_closed_forms():
 def test_bad_arguments_raise(kwargs):
     with pytest.raises(TdflowError):
         tolerance(0.3, **kwargs)
+
+
+def test_scalar_fast_path_matches_arrays_including_overflow():
+    rng = np.random.default_rng(1)
+    for sigmoid in SIGMOIDS:
+        v = 0.3
+        for x in [*rng.uniform(-5, 5, 50), 1e6, -1e6, 1e200]:
+            scalar = tolerance(float(x), (-0.5, 0.25), 0.01, sigmoid, v)
+            array = tolerance(np.array([x]), (-0.5, 0.25), 0.01, sigmoid, v)[0]
+            assert isinstance(scalar, float)
+            assert scalar == pytest.approx(float(array), abs=1e-15)

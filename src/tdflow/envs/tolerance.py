@@ -128,8 +128,10 @@ def tolerance(
             return float(_tolerance(_MATH, float(x), lo, hi, margin, sigmoid, value_at_margin))
         except OverflowError:
             pass
-    return float(_tolerance(_NP, x, lo, hi, margin, sigmoid, value_at_margin)) if scalar else \
-        _tolerance(_ops_for(x), x, lo, hi, margin, sigmoid, value_at_margin)
+    ops = _ops_for(x)
+    with np.errstate(over="ignore"):  # far outside the margin the value underflows to 0, as intended
+        value = _tolerance(ops, x, lo, hi, margin, sigmoid, value_at_margin)
+    return float(value) if scalar else value
 
 
 def _tolerance(ops: Any, x: Any, lo: float, hi: float, margin: float, sigmoid: str, v: float) -> Any:
