@@ -1,0 +1,120 @@
+"""``tdflow train-policy TASK``: train an offline TD3(+BC) evaluation policy, save it, report returns.
+
+Example::
+
+    tdflow train-policy maze-loop --data /tmp/maze_rnd --preset cpu --out policies/maze-loop.safetensors
+
+After training it prints the policy's return over ``--episodes`` simulator episodes next to a uniform
+random policy's return on the same start states (mean ± std).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from tdflow.errors import TdflowError
+
+DATA_ENV_VAR = "TDFLOW_DATA"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("task", help="task name, e.g. maze-loop (see `tdflow tasks`)")
+    parser.add_argument("--data", default=None,
+                        help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>, then data/<domain>)")
+    parser.add_argument("--preset", default="cpu", help="TD3 preset: cpu or paper (default cpu)")
+    parser.add_argument("--steps", type=int, default=None, help="gradient steps (overrides the preset)")
+    parser.add_argument("--bc", type=float, default=None, help="alpha_bc, the BC weight (0 = plain TD3)")
+    parser.add_argument("--batch-size", type=int, default=None, help="minibatch size (overrides the preset)")
+    parser.add_argument("--hidden", type=str, default=None, help="MLP widths, e.g. 256,256 (overrides)")
+    parser.add_argument("--out", default=None, help="policy file (default: policies/<task>_s<seed>.safetensors)")
+    parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes (default 10; 0 = skip)")
+    parser.add_argument("--eval-seed", type=int, default=1000, help="env seed of the first evaluation episode")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
+X
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--json", default=None, help="also write the results (returns, timings) to this JSON file")
+
+
+def default_data_dir(domain: str) -> Path:
+    """Where ``--data`` defaults to: ``$TDFLOW_DATA/<domain>`` if set, else ``data/<domain>``."""
+    root = os.environ.get(DATA_ENV_VAR)
+    return Path(root) / domain if root else Path("data") / domain
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from tdflow.policies.td3 import preset
+
+    overrides: dict[str, Any] = {}
+    if args.steps is not None:
+        overrides["steps"] = args.steps
+    if args.bc is not None:
+        overrides["alpha_bc"] = args.bc
+    if args.batch_size is not None:
+        overrides["batch_size"] = args.batch_size
+    if args.hidden is not None:
+        try:
+            overrides["hidden"] = tuple(int(h) for h in args.hidden.split(","))
+        except ValueError:
+            raise TdflowError(f"--hidden: expected comma-separated integers, got {args.hidden!r}") from None
+    return preset(args.preset, **overrides)
+
+
+def _device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
+        raise TdflowError(f"--device: expected cpu, cuda or auto, got {name!r}")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise TdflowError(f"--device {name}: CUDA is not available")
+    return name
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from tdflow.envs import domain_of, make
+    from tdflow.policies.base import RandomPolicy
+    from tdflow.policies.evaluate import evaluate_return, format_returns
+    from tdflow.policies.train import load_offline, train_policy
+
+    domain = domain_of(args.task)  # validates the task name first
+    config = _config(args)
+    device = _device(args.device)
+    torch.set_num_threads(max(1, args.threads))
+    data_dir = Path(args.data) if args.data else default_data_dir(domain)
+    if not data_dir.exists():
+        raise TdflowError(f"{data_dir}: dataset not found; pass --data DIR or set ${DATA_ENV_VAR} "
+                          f"(make one with `tdflow collect {domain} --algo rnd --steps 200000 --out DIR`)")
+    out = Path(args.out) if args.out else Path("policies") / f"{args.task}_s{args.seed}.safetensors"
+    data = load_offline(data_dir, args.task, device=device)
+    print(f"{args.task}: {data.obs.shape[0]} transitions from {data_dir}; preset {args.preset}: "
+          f"{config.steps} steps, batch {config.batch_size}, hidden {config.hidden}, alpha_bc {config.alpha_bc}")
+    policy, summary = train_policy(data, args.task, config, seed=args.seed, progress=not args.no_progress)
+    policy.meta["data"] = str(data_dir)
+    policy.save(out)
+    print(f"saved {out}  ({summary['train_seconds']:.0f} s, {summary['steps_per_second']:.0f} steps/s)")
+    result: dict[str, Any] = {"task": args.task, "policy": str(out), "config": config.to_dict(), **summary}
+    if args.episodes > 0:
+        spec = make(args.task).spec
+        t0 = time.perf_counter()
+        r_td3 = evaluate_return(policy, args.task, args.episodes, seed=args.eval_seed)
+        r_rand = evaluate_return(RandomPolicy(spec.action_dim, seed=args.seed), args.task, args.episodes,
+                                 seed=args.eval_seed)
+        print(f"return over {args.episodes} episodes (env seeds {args.eval_seed}..):  "
+              f"TD3 {format_returns(r_td3)}   random {format_returns(r_rand)}   "
+              f"({time.perf_counter() - t0:.0f} s)")
+        result.update(td3_returns=r_td3.tolist(), random_returns=r_rand.tolist(),
+                      td3_mean=float(np.mean(r_td3)), random_mean=float(np.mean(r_rand)))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0

@@ -1,0 +1,373 @@
+"""Offline TD3(+BC): the frozen deterministic evaluation policies of the paper (§5.2).
+
+The paper pre-trains "one deterministic TD3 policy per task" (following Thakoor et al. 2022) and does
+not say how; we train it offline on the domain's exploration dataset with the task's rewards, in the
+TD3+BC form of Fujimoto & Gu (2021):
+
+* twin critics ``Q_1, Q_2`` with target ``y = r + gamma * d * min_i Q_i'(s', clip(mu'(s') + eps))``,
+  ``eps = clip(N(0, policy_noise^2), -noise_clip, noise_clip)`` (target policy smoothing);
+* the actor and both targets are updated every ``policy_delay`` critic steps, targets by Polyak
+  averaging with rate ``tau``;
+* actor loss ``-Q_1(s, mu(s)) / mean|Q_1| + alpha_bc * mean((mu(s) - a)^2)``. Fujimoto & Gu write
+  ``-lambda Q + (mu - a)^2`` with ``lambda = alpha / mean|Q|``, ``alpha = 2.5``; dividing by alpha
+  gives our form with ``alpha_bc = 1 / alpha = 0.4``. ``alpha_bc = 0`` is plain (offline) TD3 with a
+  scale-free actor loss.
+
+Inputs are environment observations, normalised by the dataset mean/std (stored with the policy);
+actions are in ``[-1, 1]`` (tanh head). See ``docs/policies.md`` for the presets and measured returns.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from tdflow.errors import TdflowError, check_gamma
+from tdflow.policies.base import Policy
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """TD3(+BC) hyper-parameters (defaults: Fujimoto et al. 2018 / Fujimoto & Gu 2021)."""
+
+    steps: int = 1_000_000  # gradient steps of the critic
+    batch_size: int = 256
+    hidden: tuple[int, ...] = (256, 256)  # MLP widths of actor and of each critic
+    lr_actor: float = 3e-4
+    lr_critic: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005  # Polyak rate of the target networks
+    policy_noise: float = 0.2  # std of the target-policy smoothing noise
+    noise_clip: float = 0.5
+    policy_delay: int = 2  # actor/target update every this many critic steps
+    alpha_bc: float = 0.4  # weight of the BC term; 0 = plain TD3 (1/alpha of Fujimoto & Gu)
+    normalize_obs: bool = True
+
+    def __post_init__(self) -> None:
+        check_gamma(self.gamma)
+        for name in ("steps", "batch_size", "policy_delay"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise TdflowError(f"TD3Config.{name} must be a positive integer, got {v!r}")
+        if not self.hidden or any(int(h) < 1 for h in self.hidden):
+            raise TdflowError(f"TD3Config.hidden must be positive widths, got {self.hidden!r}")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        for name in ("lr_actor", "lr_critic", "tau"):
+            v = getattr(self, name)
+            if not 0.0 < float(v) <= 1.0:
+                raise TdflowError(f"TD3Config.{name} must lie in (0, 1], got {v!r}")
+        for name in ("policy_noise", "noise_clip", "alpha_bc"):
+            if float(getattr(self, name)) < 0.0:
+                raise TdflowError(f"TD3Config.{name} must be >= 0, got {getattr(self, name)!r}")
+
+    def replace(self, **overrides: Any) -> TD3Config:
+        """A copy with ``overrides`` (unknown names raise a one-line TdflowError)."""
+        known = {f.name for f in dataclasses.fields(self)}
+        bad = sorted(set(overrides) - known)
+        if bad:
+            raise TdflowError(f"TD3Config: unknown field(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
+        return dataclasses.replace(self, **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TD3Config:
+        d = dict(d)
+        if "hidden" in d:
+            d["hidden"] = tuple(d["hidden"])
+        return cls().replace(**d)
+
+
+# "paper": the TD3 / TD3+BC reference scale (1M steps, batch 256, 256-256 MLPs), since the paper gives
+# no TD3 settings. "cpu": a few minutes per task on one CPU core; alpha_bc and steps tuned on the
+# maze tasks (docs/policies.md).
+PRESETS: dict[str, TD3Config] = {
+    "paper": TD3Config(),
+    "cpu": TD3Config(steps=25_000, batch_size=256, hidden=(256, 256), alpha_bc=0.1),
+}
+
+
+def preset(name: str, **overrides: Any) -> TD3Config:
+    """Named config with overrides, e.g. ``preset("cpu", steps=5000)``."""
+    if name not in PRESETS:
+        raise TdflowError(f"unknown TD3 preset {name!r}; choose from {', '.join(PRESETS)}")
+    return PRESETS[name].replace(**overrides)
+
+
+# ---------------------------------------------------------------------------------------------
+# Networks
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """Deterministic actor ``mu(s) = tanh(MLP((s - mean) / std))``; obs ``(N, ds)`` -> action ``(N, da)``."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.obs_dim, self.action_dim, self.hidden = obs_dim, action_dim, tuple(hidden)
+        self.net = _mlp([obs_dim, *hidden, action_dim])
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+
+    def normalize(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def forward_normalized(self, obs_n: torch.Tensor) -> torch.Tensor:
+        """Action from an already normalised observation ``(N, ds)``."""
+        return torch.tanh(self.net(obs_n))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.forward_normalized(self.normalize(obs))
+
+
+class EnsembleLinear(nn.Module):
+    """``n`` independent linear layers applied in one batched matmul: ``(n, B, i) -> (n, B, o)``."""
+
+    def __init__(self, n: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        # Same init as nn.Linear: U(-1/sqrt(in), 1/sqrt(in)) for weight and bias.
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight = nn.Parameter(torch.empty(n, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(n, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class TwinCritic(nn.Module):
+    """Two critics ``Q_i(s_n, a)`` on normalised obs, computed together (one matmul per layer for both).
+
+    ``forward(obs_n (B, ds), action (B, da)) -> (2, B)``.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        sizes = [obs_dim + action_dim, *hidden, 1]
+        self.layers = nn.ModuleList(EnsembleLinear(2, sizes[i], sizes[i + 1]) for i in range(len(sizes) - 1))
+
+    def forward(self, obs_n: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([obs_n, action], dim=-1).unsqueeze(0).expand(2, -1, -1)
+        n = len(self.layers)
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < n - 1:
+                x = torch.relu(x)
+        return x.squeeze(-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Losses (pure functions, so the tests can check them by hand)
+
+
+def critic_target(
+    reward: torch.Tensor, discount: torch.Tensor, next_q: torch.Tensor, gamma: float
+) -> torch.Tensor:
+    """Clipped double-Q target ``y = r + gamma * d * min(Q_1', Q_2')``.
+
+    Args: reward ``(B,)``, discount ``(B,)`` (0 at a true termination, else 1), next_q ``(2, B)``.
+    Returns ``(B,)``.
+    """
+    return reward + gamma * discount * next_q.min(dim=0).values
+
+
+def smoothed_action(
+    actor_target: Actor, next_obs_n: torch.Tensor, noise: float, noise_clip: float, generator: torch.Generator
+) -> torch.Tensor:
+    """Target policy smoothing: ``clip(mu'(s') + clip(noise * N(0, I), -c, c), -1, 1)``, ``(B, da)``."""
+    a = actor_target.forward_normalized(next_obs_n)
+    eps = torch.randn(a.shape, generator=generator, device=a.device, dtype=a.dtype) * noise
+    return (a + eps.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
+
+
+def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Sum over the two critics of the mean squared TD error; q ``(2, B)``, target ``(B,)``."""
+    return ((q - target.unsqueeze(0)) ** 2).mean(dim=1).sum()
+
+
+def actor_loss(
+    q_pi: torch.Tensor, pi: torch.Tensor, action: torch.Tensor, alpha_bc: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """TD3+BC actor loss ``-mean(Q/mean|Q|) + alpha_bc * mean((pi - a)^2)``.
+
+    ``mean|Q|`` is treated as a constant (no gradient), as in Fujimoto & Gu. q_pi ``(B,)``,
+    pi and action ``(B, da)``. Returns (loss, bc term).
+    """
+    scale = q_pi.abs().mean().detach().clamp_min(1e-6)
+    bc = ((pi - action) ** 2).mean()
+    return -(q_pi / scale).mean() + alpha_bc * bc, bc
+
+
+# ---------------------------------------------------------------------------------------------
+# The learner
+
+
+@dataclass(frozen=True)
+class OfflineArrays:
+    """Offline transitions for TD3, as float32 tensors on one device.
+
+    obs, next_obs ``(N, ds)``; action ``(N, da)`` in [-1, 1]; reward ``(N,)`` = r(s', a);
+    discount ``(N,)`` (1 except at true terminations; time-outs keep 1).
+    """
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_obs: torch.Tensor
+    discount: torch.Tensor
+
+    @classmethod
+    def from_arrays(
+        cls, obs: Any, action: Any, reward: Any, next_obs: Any, discount: Any = None, device: str = "cpu"
+    ) -> OfflineArrays:
+        """Validate and convert numpy / memory-mapped / torch arrays (copied into memory once)."""
+
+        def conv(x: Any, name: str, ndim: int) -> torch.Tensor:
+            t = torch.as_tensor(np.ascontiguousarray(np.asarray(x, dtype=np.float32)))
+            if ndim == 1 and t.ndim == 2 and t.shape[1] == 1:
+                t = t[:, 0]
+            if t.ndim != ndim:
+                raise TdflowError(f"TD3 data: {name} must be {ndim}-D, got shape {tuple(t.shape)}")
+            if not torch.isfinite(t).all():
+                raise TdflowError(f"TD3 data: {name} contains NaN or inf")
+            return t.to(device)
+
+        o, a, r = conv(obs, "obs", 2), conv(action, "action", 2), conv(reward, "reward", 1)
+        o2 = conv(next_obs, "next_obs", 2)
+        d = torch.ones_like(r) if discount is None else conv(discount, "discount", 1)
+        n = o.shape[0]
+        for name, t in (("action", a), ("reward", r), ("next_obs", o2), ("discount", d)):
+            if t.shape[0] != n:
+                raise TdflowError(f"TD3 data: {name} has {t.shape[0]} rows but obs has {n}")
+        if o2.shape[1] != o.shape[1]:
+            raise TdflowError(f"TD3 data: next_obs dim {o2.shape[1]} differs from obs dim {o.shape[1]}")
+        if n == 0:
+            raise TdflowError("TD3 data: no transitions")
+        if a.abs().max() > 1.0 + 1e-5:
+            raise TdflowError(f"TD3 data: actions must lie in [-1, 1], max |a| = {float(a.abs().max()):.3g}")
+        return cls(o, a, r, o2, d)
+
+
+class TD3:
+    """Offline TD3(+BC) learner. ``update()`` does one critic step (and an actor step every
+    ``policy_delay``); all randomness (init, minibatches, smoothing noise) comes from ``seed``."""
+
+    def __init__(self, data: OfflineArrays, config: TD3Config, seed: int = 0) -> None:
+        self.data, self.config = data, config
+        dev = data.obs.device
+        ds, da = data.obs.shape[1], data.action.shape[1]
+        # Network init draws from torch's global RNG; fork it so that seeding here leaves the
+        # caller's global stream untouched.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.actor = Actor(ds, da, config.hidden).to(dev)
+            self.critic = TwinCritic(ds, da, config.hidden).to(dev)
+        if config.normalize_obs:
+            mean = data.obs.mean(0)
+            # A floor on std keeps (near-)constant features from being blown up.
+            std = data.obs.std(0).clamp_min(1e-3)
+            self.actor.obs_mean.copy_(mean)
+            self.actor.obs_std.copy_(std)
+        self.actor_target = _frozen_copy(self.actor)
+        self.critic_target = _frozen_copy(self.critic)
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=config.lr_actor)
+        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
+        self.generator = torch.Generator(device=dev).manual_seed(seed)
+        # Normalise the whole dataset once rather than every minibatch.
+        with torch.no_grad():
+            self.obs_n = self.actor.normalize(data.obs)
+            self.next_obs_n = self.actor.normalize(data.next_obs)
+        self.step = 0
+
+    def update(self) -> dict[str, torch.Tensor]:
+        """One gradient step; returns detached scalar metrics (no host sync)."""
+        c, d = self.config, self.data
+        dev = d.obs.device
+        idx = torch.randint(d.obs.shape[0], (c.batch_size,), generator=self.generator, device=dev)
+        s_n, a, r, s2_n, disc = self.obs_n[idx], d.action[idx], d.reward[idx], self.next_obs_n[idx], d.discount[idx]
+        with torch.no_grad():
+            a2 = smoothed_action(self.actor_target, s2_n, c.policy_noise, c.noise_clip, self.generator)
+            y = critic_target(r, disc, self.critic_target(s2_n, a2), c.gamma)
+        q = self.critic(s_n, a)
+        loss_c = critic_loss(q, y)
+        self.opt_critic.zero_grad(set_to_none=True)
+        loss_c.backward()
+        self.opt_critic.step()
+        self.step += 1
+        out = {"critic_loss": loss_c.detach(), "q": q.detach().mean()}
+        if self.step % c.policy_delay == 0:
+            out.update(self._actor_step(s_n, a))
+            _polyak(self.actor_target, self.actor, c.tau)
+            _polyak(self.critic_target, self.critic, c.tau)
+        return out
+
+    def _actor_step(self, s_n: torch.Tensor, a: torch.Tensor) -> dict[str, torch.Tensor]:
+        self.critic.requires_grad_(False)  # the actor loss must not leave gradients on the critic
+        pi = self.actor.forward_normalized(s_n)
+        loss_a, bc = actor_loss(self.critic(s_n, pi)[0], pi, a, self.config.alpha_bc)
+        self.opt_actor.zero_grad(set_to_none=True)
+        loss_a.backward()
+        self.opt_actor.step()
+        self.critic.requires_grad_(True)
+        return {"actor_loss": loss_a.detach(), "bc": bc.detach()}
+
+
+def _frozen_copy(module: nn.Module) -> nn.Module:
+    import copy
+
+    m = copy.deepcopy(module)
+    m.requires_grad_(False)
+    return m
+
+
+@torch.no_grad()
+def _polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """``theta' <- (1 - tau) theta' + tau theta`` for every parameter (buffers are copied)."""
+    torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
+    for bt, b in zip(target.buffers(), online.buffers()):
+        bt.copy_(b)
+
+
+def train_td3(
+    data: OfflineArrays,
+    config: TD3Config,
+    seed: int = 0,
+    progress: bool = True,
+    log_every: int = 200,
+) -> tuple[TD3, dict[str, float]]:
+    """Run ``config.steps`` updates with a tqdm bar (loss, steps/s). Returns (learner, summary)."""
+    from tqdm.auto import tqdm
+
+    agent = TD3(data, config, seed=seed)
+    t0 = time.perf_counter()
+    last: dict[str, float] = {}
+    bar = tqdm(range(config.steps), desc="td3", disable=not progress, file=sys.stderr, mininterval=1.0)
+    for i in bar:
+        m = agent.update()
+        if (i + 1) % log_every == 0 or i + 1 == config.steps:
+            last = {k: float(v) for k, v in m.items()}  # host sync only here
+            if not math.isfinite(last["critic_loss"]):
+                raise TdflowError(f"TD3 diverged at step {i + 1}: critic loss {last['critic_loss']}")
+            bar.set_postfix(critic=f"{last['critic_loss']:.3g}", q=f"{last['q']:.3g}",
+                            sps=f"{(i + 1) / (time.perf_counter() - t0):.0f}", refresh=False)
+    wall = time.perf_counter() - t0
+    summary = {**last, "train_seconds": wall, "steps_per_second": config.steps / max(wall, 1e-9)}
+    return agent, summary

@@ -1,0 +1,160 @@
+"""TD3(+BC): hand-checked losses, targets and determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tdflow.errors import TdflowError
+from tdflow.policies.td3 import (
+    PRESETS,
+    TD3,
+    Actor,
+    OfflineArrays,
+    TD3Config,
+    actor_loss,
+    critic_loss,
+    critic_target,
+    preset,
+    smoothed_action,
+    train_td3,
+)
+
+
+def _random_data(n: int = 512, seed: int = 0) -> OfflineArrays:
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, 3))
+    return OfflineArrays.from_arrays(obs, rng.uniform(-1, 1, (n, 2)), rng.normal(size=n), obs + 0.1)
+
+
+def test_critic_target_by_hand() -> None:
+    reward = torch.tensor([1.0, 0.0, -1.0])
+    discount = torch.tensor([1.0, 0.0, 1.0])
+    next_q = torch.tensor([[2.0, 5.0, -3.0], [3.0, 4.0, -1.0]])
+    # min over critics: [2, 4, -3]; y = r + 0.5 * d * min
+    y = critic_target(reward, discount, next_q, gamma=0.5)
+    assert torch.allclose(y, torch.tensor([2.0, 0.0, -2.5]))
+
+
+def test_critic_loss_by_hand() -> None:
+    q = torch.tensor([[1.0, 2.0], [3.0, 4.0]])
+    target = torch.tensor([1.0, 1.0])
+    # critic 1: (0 + 1) / 2 = 0.5 ; critic 2: (4 + 9) / 2 = 6.5
+    assert critic_loss(q, target).item() == pytest.approx(7.0)
+
+
+def test_actor_loss_by_hand() -> None:
+    q_pi = torch.tensor([2.0, 6.0], requires_grad=True)
+    pi = torch.tensor([[0.5, 0.0], [0.0, 0.0]])
+    a = torch.tensor([[0.0, 0.0], [0.0, 1.0]])
+    loss, bc = actor_loss(q_pi, pi, a, alpha_bc=0.4)
+    # mean|Q| = 4 -> -(2/4 + 6/4)/2 = -1 ; bc = (0.25 + 1) / 4 = 0.3125
+    assert bc.item() == pytest.approx(0.3125)
+    assert loss.item() == pytest.approx(-1.0 + 0.4 * 0.3125)
+    loss.backward()
+    # mean|Q| is a constant: d loss / d q_i = -1 / (B * mean|Q|) = -1/8
+    assert torch.allclose(q_pi.grad, torch.tensor([-0.125, -0.125]))
+
+
+def test_smoothed_action_noise_is_clipped() -> None:
+    actor = Actor(3, 2, (8,))
+    with torch.no_grad():
+        actor.net[-1].weight.zero_()
+        actor.net[-1].bias.zero_()  # mu'(s) = tanh(0) = 0
+    g = torch.Generator().manual_seed(0)
+    a = smoothed_action(actor, torch.randn(4096, 3), noise=10.0, noise_clip=0.5, generator=g)
+    assert a.abs().max().item() == pytest.approx(0.5)
+    a0 = smoothed_action(actor, torch.randn(16, 3), noise=0.0, noise_clip=0.5, generator=g)
+    assert torch.equal(a0, torch.zeros(16, 2))
+
+
+def test_q_converges_to_known_value() -> None:
+    """Constant reward 1, no termination, gamma 0.5: Q(s, a) = 1 / (1 - 0.5) = 2 everywhere."""
+    n = 256
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (n, 2))
+    data = OfflineArrays.from_arrays(obs, rng.uniform(-1, 1, (n, 1)), np.ones(n), obs[::-1])
+    cfg = TD3Config(steps=600, batch_size=128, hidden=(32, 32), gamma=0.5, tau=0.05, lr_critic=3e-3,
+                    lr_actor=1e-3)
+    agent, _ = train_td3(data, cfg, seed=0, progress=False)
+    with torch.no_grad():
+        q = agent.critic(agent.obs_n, data.action)
+    assert q.mean().item() == pytest.approx(2.0, abs=0.05)
+    assert q.std().item() < 0.05
+
+
+def test_terminal_discount_zero_gives_reward() -> None:
+    """With discount 0 everywhere the target is the reward itself: Q -> r."""
+    n = 256
+    rng = np.random.default_rng(1)
+    obs = rng.uniform(-1, 1, (n, 2))
+    reward = np.where(obs[:, 0] > 0, 1.0, -1.0)
+    data = OfflineArrays.from_arrays(obs, np.zeros((n, 1)), reward, obs, discount=np.zeros(n))
+    cfg = TD3Config(steps=800, batch_size=128, hidden=(32, 32), lr_critic=3e-3)
+    agent, _ = train_td3(data, cfg, seed=0, progress=False)
+    with torch.no_grad():
+        q = agent.critic(agent.obs_n, data.action).mean(0)
+    far = np.abs(obs[:, 0]) > 0.2  # away from the step
+    assert np.abs(q.numpy()[far] - reward[far]).max() < 0.2
+
+
+def test_same_seed_same_parameters_and_global_rng_untouched() -> None:
+    data = _random_data()
+    cfg = preset("cpu", steps=30, hidden=(16, 16), batch_size=32)
+    state = torch.get_rng_state()
+    a1, _ = train_td3(data, cfg, seed=3, progress=False)
+    assert torch.equal(torch.get_rng_state(), state)
+    a2, _ = train_td3(data, cfg, seed=3, progress=False)
+    a3, _ = train_td3(data, cfg, seed=4, progress=False)
+    for p1, p2 in zip(a1.actor.parameters(), a2.actor.parameters()):
+        assert torch.equal(p1, p2)
+    for p1, p2 in zip(a1.critic.parameters(), a2.critic.parameters()):
+        assert torch.equal(p1, p2)
+    assert not all(torch.equal(p1, p3) for p1, p3 in zip(a1.actor.parameters(), a3.actor.parameters()))
+
+
+def test_delayed_actor_and_target_updates() -> None:
+    agent = TD3(_random_data(), preset("cpu", hidden=(16, 16), batch_size=32), seed=0)
+    actor0 = [p.clone() for p in agent.actor.parameters()]
+    target0 = [p.clone() for p in agent.critic_target.parameters()]
+    m = agent.update()  # step 1: critic only
+    assert "actor_loss" not in m
+    assert all(torch.equal(a, b) for a, b in zip(actor0, agent.actor.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(target0, agent.critic_target.parameters()))
+    m = agent.update()  # step 2: actor + Polyak targets
+    assert "actor_loss" in m
+    assert not all(torch.equal(a, b) for a, b in zip(actor0, agent.actor.parameters()))
+    # theta' = (1 - tau) theta'_0 + tau theta: check one tensor exactly
+    t, p = next(agent.critic_target.parameters()), next(agent.critic.parameters())
+    assert torch.allclose(t, 0.995 * target0[0] + 0.005 * p, atol=1e-7)
+
+
+def test_normalisation_from_dataset() -> None:
+    data = _random_data()
+    agent = TD3(data, preset("cpu", hidden=(8,)), seed=0)
+    assert torch.allclose(agent.actor.obs_mean, data.obs.mean(0))
+    assert torch.allclose(agent.obs_n.std(0), torch.ones(3), atol=1e-4)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(TdflowError, match="gamma"):
+        TD3Config(gamma=1.0)
+    with pytest.raises(TdflowError, match="unknown field"):
+        preset("cpu", stepz=3)
+    with pytest.raises(TdflowError, match="unknown TD3 preset"):
+        preset("gpu")
+    with pytest.raises(TdflowError, match="steps"):
+        preset("cpu", steps=0)
+    assert set(PRESETS) == {"paper", "cpu"}
+    assert PRESETS["paper"].tau == 0.005 and PRESETS["paper"].policy_delay == 2
+    assert TD3Config.from_dict(PRESETS["cpu"].to_dict()) == PRESETS["cpu"]
+
+
+def test_data_validation() -> None:
+    with pytest.raises(TdflowError, match=r"actions must lie in \[-1, 1\]"):
+        OfflineArrays.from_arrays(np.zeros((4, 2)), np.full((4, 1), 2.0), np.zeros(4), np.zeros((4, 2)))
+    with pytest.raises(TdflowError, match="reward has 3 rows"):
+        OfflineArrays.from_arrays(np.zeros((4, 2)), np.zeros((4, 1)), np.zeros(3), np.zeros((4, 2)))
+    with pytest.raises(TdflowError, match="NaN"):
+        OfflineArrays.from_arrays(np.full((4, 2), np.nan), np.zeros((4, 1)), np.zeros(4), np.zeros((4, 2)))
