@@ -1,0 +1,52 @@
+"""``tdflow collect DOMAIN --algo rnd|random --steps N --out DIR [--seed S] [--preset cpu|urlb]``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from tdflow.data import envs_adapter as ea
+from tdflow.data.collect import ALGOS, CollectConfig, collect
+from tdflow.data.rnd import PRESETS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("domain", choices=ea.DOMAINS, help="environment domain")
+    parser.add_argument("--algo", choices=ALGOS, default="rnd", help="explorer (default rnd)")
+    parser.add_argument("--steps", type=int, default=200_000, help="environment steps (default 200000)")
+    parser.add_argument("--out", default=None, help="output folder (default datasets/DOMAIN/ALGO)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--preset", choices=tuple(PRESETS), default="cpu",
+                        help="rnd settings: cpu (scaled for 2 CPU cores) or urlb (URLB's, for a GPU)")
+    parser.add_argument("--device", default="auto", help="torch device for rnd (default: cuda if available)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (default 1: the simulator runs in between, on the same core)")
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(max(1, args.threads))
+    torch.set_flush_denormal(True)  # denormals in tiny gradients can slow CPU matmuls many-fold
+    out = Path(args.out) if args.out else Path("datasets") / args.domain / args.algo
+    result = collect(CollectConfig(args.domain, args.algo, args.steps, out, args.seed, args.preset, args.device))
+    print(f"wrote {result.num_episodes} episodes ({result.steps} transitions) to {result.buffer}")
+    print(f"collector throughput: {result.steps_per_s:.0f} env steps/s overall ({result.wall_s:.1f} s); "
+          f"simulator only ({args.domain}): {result.sim_steps_per_s:.0f} steps/s")
+    if args.domain == "maze":
+        from tdflow.data.coverage import dataset_coverage, format_fractions
+
+        fractions, fig = dataset_coverage(out, out / "coverage.png")
+        print(f"coverage (visited fraction of 0.02 m cells per room): {format_fractions(fractions)}")
+        print(f"figure: {fig}")
+        _add_coverage(out, fractions)
+    return 0
+
+
+def _add_coverage(out: Path, fractions: dict[str, float]) -> None:
+    import json
+
+    meta_path = out / "metadata.json"
+    meta = json.loads(meta_path.read_text())
+    meta["coverage"] = {"cell": 0.02, "rooms": fractions}
+    meta_path.write_text(json.dumps(meta, indent=2))
