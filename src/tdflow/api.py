@@ -1,0 +1,265 @@
+"""The public Python API: ``tdflow.train``, ``tdflow.load`` and the :class:`GHM` they return.
+
+States are standardised per dimension (mean/std of the training data) before they reach a method,
+and samples are mapped back, so every method works on O(1)-scaled inputs whatever the domain's units;
+``log_prob`` adds the Jacobian ``-sum(log std)`` so densities are in the caller's units (§9 item 17).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from tdflow.config import TrainConfig, apply_overrides, auto_ema, get_preset
+from tdflow.errors import TdflowError, check_gamma
+from tdflow.methods import get_method
+from tdflow.methods.base import Method, make_cond
+from tdflow.models.vector_field import NetConfig
+from tdflow.seeding import seed_everything
+from tdflow.training.checkpoint import load_checkpoint, save_checkpoint
+from tdflow.training.trainer import DeviceData, Trainer
+from tdflow.types import Transitions
+
+Policy = Callable[[Any], Any]
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        raise TdflowError(f"device must be 'cpu', 'cuda' or 'auto', got {device!r}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise TdflowError(f"device {device!r} requested but CUDA is not available")
+    return torch.device(device)
+
+
+def _to_tensor(x: Any, name: str, device: torch.device) -> torch.Tensor:
+    t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x, dtype=np.float32))
+    return t.to(device=device, dtype=torch.float32)
+
+
+def call_policy(policy: Policy, obs: torch.Tensor, action_dim: int | None = None) -> torch.Tensor:
+    """Evaluate a batched policy on ``obs`` ``(N, ds)`` and check its output ``(N, da)``.
+
+    The policy is called with a numpy array first (any numpy policy works); if that raises, with a
+    torch tensor (for ``nn.Module`` policies).
+    """
+    try:
+        out = policy(obs.detach().cpu().numpy())
+    except Exception:  # noqa: BLE001 - retry with the other array kind
+        try:
+            out = policy(obs)
+        except Exception as e:  # noqa: BLE001
+            raise TdflowError(f"policy failed on a batch of shape {tuple(obs.shape)}: {type(e).__name__}: {e}") from None
+    out_t = torch.as_tensor(out.detach().cpu().numpy() if isinstance(out, torch.Tensor) else np.asarray(out),
+                            dtype=torch.float32)
+    if out_t.ndim != 2 or out_t.shape[0] != obs.shape[0] or (action_dim is not None and out_t.shape[1] != action_dim):
+        want = f"({obs.shape[0]}, {action_dim})" if action_dim is not None else f"({obs.shape[0]}, action_dim)"
+        raise TdflowError(f"policy returned shape {tuple(out_t.shape)} for {obs.shape[0]} states; expected {want}")
+    if not torch.isfinite(out_t).all():
+        raise TdflowError("policy returned NaN or inf actions")
+    return out_t
+
+
+class GHM:
+    """A trained geometric horizon model ``m(x | s, a[, z])``."""
+
+    def __init__(self, method: Method, nets: nn.ModuleDict, meta: dict[str, Any], mean: torch.Tensor,
+                 std: torch.Tensor, device: torch.device):
+        self.method, self.nets, self.meta, self.device = method, nets.eval(), meta, device
+        self.mean, self.std = mean.to(device), std.to(device)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def gamma(self) -> float:
+        return float(self.meta["gamma"])
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.meta["state_dim"])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.meta["action_dim"])
+
+    @property
+    def has_density(self) -> bool:
+        return self.method.has_density
+
+    def __repr__(self) -> str:
+        return (f"GHM(method={self.method.name!r}, gamma={self.gamma}, state_dim={self.state_dim}, "
+                f"action_dim={self.action_dim}, steps={self.meta.get('step')})")
+
+    # ------------------------------------------------------------------ helpers
+    def _cond(self, obs: Any, action: Any, z: Any | None) -> torch.Tensor:
+        obs_t, act_t = _to_tensor(obs, "obs", self.device), _to_tensor(action, "action", self.device)
+        if obs_t.ndim != 2 or obs_t.shape[1] != self.state_dim:
+            raise TdflowError(f"obs must have shape (batch, {self.state_dim}), got {tuple(obs_t.shape)}")
+        if act_t.shape != (obs_t.shape[0], self.action_dim):
+            raise TdflowError(f"action must have shape ({obs_t.shape[0]}, {self.action_dim}), got {tuple(act_t.shape)}")
+        z_dim = int(self.meta.get("z_dim", 0))
+        z_t = None
+        if z_dim:
+            if z is None:
+                raise TdflowError(f"this GHM is policy-conditioned: pass z of shape (batch, {z_dim})")
+            z_t = _to_tensor(z, "z", self.device).expand(obs_t.shape[0], z_dim)
+        elif z is not None:
+            raise TdflowError("this GHM is not policy-conditioned: z must be None")
+        return make_cond((obs_t - self.mean) / self.std, act_t, z_t)
+
+    def _generator(self, seed: int | None, generator: torch.Generator | None) -> torch.Generator | None:
+        if generator is None and seed is not None:
+            generator = torch.Generator(device=self.device).manual_seed(seed)
+        return generator
+
+    # ------------------------------------------------------------------ API
+    @torch.no_grad()
+    def sample(self, obs: Any, action: Any, num_samples: int, z: Any | None = None, *, seed: int | None = None,
+               generator: torch.Generator | None = None, num_steps: int | None = None,
+               chunk: int = 65_536) -> torch.Tensor:
+        """Samples of ``m(. | s, a[, z])``: ``obs (B, ds), action (B, da) -> (num_samples, B, ds)``."""
+        cond = self._cond(obs, action, z)
+        g = self._generator(seed, generator)
+        rep = cond.repeat(num_samples, 1)  # sample-major: row i*B + b is sample i of condition b
+        out = torch.cat([self.method.sample(self.nets, c, g, num_steps) for c in rep.split(chunk)])
+        return (out * self.std + self.mean).view(num_samples, cond.shape[0], self.state_dim)
+
+    def log_prob(self, x: Any, obs: Any, action: Any, z: Any | None = None, *, divergence: str = "exact",
+                 num_probes: int = 1, num_steps: int | None = None, seed: int | None = None,
+                 chunk: int = 8192) -> torch.Tensor:
+        """``log m(x | s, a[, z])`` for ``x (n, B, ds)`` -> ``(n, B)`` (flows and diffusion only).
+
+        Solves the change-of-variables ODE with an exact divergence by default
+        (``divergence="hutchinson"`` with ``num_probes`` Rademacher probes is the cheap option).
+        """
+        if not self.method.has_density:
+            self.method.log_prob(self.nets, None, None, None, divergence, num_probes, None)  # raises
+        cond = self._cond(obs, action, z)
+        x_t = _to_tensor(x, "x", self.device)
+        if x_t.ndim != 3 or x_t.shape[1:] != (cond.shape[0], self.state_dim):
+            raise TdflowError(f"x must have shape (n, {cond.shape[0]}, {self.state_dim}), got {tuple(x_t.shape)}")
+        n = x_t.shape[0]
+        flat = ((x_t - self.mean) / self.std).reshape(-1, self.state_dim)
+        rep = cond.repeat(n, 1)
+        g = self._generator(seed, None)
+        lp = torch.cat([
+            self.method.log_prob(self.nets, xc, cc, num_steps, divergence, num_probes, g)
+            for xc, cc in zip(flat.split(chunk), rep.split(chunk))
+        ])
+        return (lp - torch.log(self.std).sum()).view(n, cond.shape[0])
+
+    def q_value(self, reward_fn: Callable[[Any], Any], obs: Any, action: Any, num_samples: int,
+                z: Any | None = None, **kw: Any) -> torch.Tensor:
+        """``Q(s, a) = E_{X ~ m(.|s,a)}[r(X)] / (1 - gamma)`` (eq. 2): ``(B,)``."""
+        x = self.sample(obs, action, num_samples, z, **kw)
+        r = reward_fn(x.reshape(-1, self.state_dim))
+        r_t = r if isinstance(r, torch.Tensor) else torch.as_tensor(np.asarray(r), dtype=torch.float32)
+        return r_t.to(x.device).float().view(num_samples, -1).mean(0) / (1.0 - self.gamma)
+
+    def save(self, path: str | Path) -> None:
+        """Write the GHM (online networks, metadata, normalisation) atomically to ``path``."""
+        save_checkpoint(path, {"meta": self.meta, "nets": self.nets.state_dict(), "target": {},
+                               "norm": {"mean": self.mean.cpu(), "std": self.std.cpu()}})
+
+
+def _build(meta: dict[str, Any]) -> tuple[Method, nn.ModuleDict]:
+    cls = get_method(meta["method"])
+    method = cls(cls.config_cls(**meta["method_config"]), NetConfig(**_tuples(meta["train_config"]["net"])))
+    cond_dim = meta["state_dim"] + meta["action_dim"] + meta.get("z_dim", 0)
+    return method, method.build(meta["state_dim"], cond_dim)
+
+
+def _tuples(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def load(path: str | Path, device: str | torch.device = "cpu") -> GHM:
+    """Load a GHM saved by :meth:`GHM.save` or a training checkpoint (``weights_only``, no code runs)."""
+    dev = resolve_device(device)
+    payload = load_checkpoint(path, map_location=dev)
+    meta = payload["meta"]
+    method, nets = _build(meta)
+    nets.load_state_dict(payload["nets"])
+    norm = payload.get("norm") or meta["norm"]
+    return GHM(method, nets.to(dev), meta, torch.as_tensor(norm["mean"]), torch.as_tensor(norm["std"]), dev)
+
+
+def _policy_actions(policy: Policy, next_obs: torch.Tensor, action_dim: int, chunk: int = 65_536) -> torch.Tensor:
+    """``A' = pi(S')`` for every next state, computed once (the evaluated policy is fixed)."""
+    return torch.cat([call_policy(policy, c, action_dim) for c in next_obs.split(chunk)])
+
+
+def _norm_stats(data: Transitions, normalize: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    if not normalize:
+        return torch.zeros(data.state_dim), torch.ones(data.state_dim)
+    both = torch.cat([data.obs, data.next_obs]).double()
+    std = both.std(0)
+    # A constant dimension (std 0) would blow up; leave it unscaled.
+    std = torch.where(std > 1e-8, std, torch.ones_like(std))
+    return both.mean(0).float(), std.float()
+
+
+def train(
+    data: Transitions, policy: Policy, method: str = "td2-cfm", gamma: float = 0.99, steps: int | None = None,
+    seed: int = 0, device: str | torch.device = "auto", *, preset: str = "cpu", log_dir: str | Path | None = None,
+    checkpoint: str | Path | None = None, resume: bool = False, progress: bool = True, **overrides: Any,
+) -> GHM:
+    """Train a GHM of ``policy``'s successor measure from off-policy transitions.
+
+    Args:
+        data: ``Transitions(obs, action, next_obs)``.
+        policy: batched deterministic policy ``obs (N, ds) -> action (N, da)`` (numpy or torch).
+        method: a name in ``tdflow.methods.METHODS``.
+        gamma: discount in (0, 1).
+        steps: gradient steps (default: the preset's).
+        seed: seeds the network initialisation and every random draw of training.
+        device: ``"cpu"``, ``"cuda"`` or ``"auto"``.
+        preset: a name in ``tdflow.config.PRESETS`` (``"cpu"`` by default; ``"paper"`` for Table 5).
+        log_dir: CSV + TensorBoard logs. checkpoint: checkpoint path; with ``resume=True`` training
+            continues from it.
+        **overrides: any field of TrainConfig, NetConfig or the method's config.
+
+    Returns:
+        The trained :class:`GHM` (online network).
+    """
+    gamma = check_gamma(gamma)
+    if not isinstance(data, Transitions):
+        raise TdflowError(f"data must be a tdflow.Transitions, got {type(data).__name__}")
+    cls = get_method(method)
+    if steps is not None:
+        overrides["steps"] = steps
+    cfg, mcfg = apply_overrides(get_preset(preset), cls.config_cls(), overrides)
+    if cfg.steps < 1 or cfg.batch_size < 1:
+        raise TdflowError(f"steps and batch_size must be >= 1, got {cfg.steps} and {cfg.batch_size}")
+    if cfg.amp not in ("none", "bf16"):
+        raise TdflowError(f"amp must be 'none' or 'bf16', got {cfg.amp!r}")
+    dev = resolve_device(device)
+    generator = seed_everything(seed, dev)
+    next_action = _policy_actions(policy, data.next_obs, data.action_dim)
+    mean, std = _norm_stats(data, cfg.normalize)
+    ema = cfg.ema if cfg.ema is not None else auto_ema(gamma, cfg.steps)
+    method_obj = cls(mcfg, cfg.net)
+    nets = method_obj.build(data.state_dim, data.state_dim + data.action_dim).to(dev)
+    meta = {"method": method, "gamma": gamma, "state_dim": data.state_dim, "action_dim": data.action_dim,
+            "z_dim": 0, "seed": seed, "method_config": dataclasses.asdict(mcfg),
+            "train_config": dataclasses.asdict(cfg), "norm": {"mean": mean, "std": std}}
+    dd = DeviceData(((data.obs - mean) / std).to(dev), data.action.to(dev), ((data.next_obs - mean) / std).to(dev),
+                    next_action.to(dev))
+    trainer = Trainer(method_obj, nets, dd, cfg, gamma, ema, generator, dev, log_dir, checkpoint, meta, progress)
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        payload = load_checkpoint(checkpoint, map_location=dev)
+        for key in ("method", "state_dim", "action_dim", "gamma"):
+            if payload["meta"].get(key) != meta[key]:
+                raise TdflowError(f"checkpoint {checkpoint}: {key} is {payload['meta'].get(key)!r}, "
+                                  f"this run has {meta[key]!r}; cannot resume")
+        trainer.load_state(payload)
+    trainer.fit()
+    return GHM(method_obj, nets, {**meta, "step": trainer.step, "ema": ema}, mean, std, dev)

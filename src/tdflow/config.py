@@ -1,0 +1,97 @@
+"""Typed, frozen training configuration and the named presets.
+
+``tdflow.train(..., preset=NAME, **overrides)`` starts from a preset and replaces fields by name; a
+field can belong to :class:`TrainConfig`, to :class:`~tdflow.models.vector_field.NetConfig`, or to the
+method's own config (e.g. ``path="cosine"`` for the flow methods, ``beta=0.5`` for the VAE).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from tdflow.errors import TdflowError
+from tdflow.models.vector_field import NetConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings shared by every method (Algorithm 1, Table 5)."""
+
+    steps: int = 20_000
+    batch_size: int = 256
+    lr: float = 3e-4
+    weight_decay: float = 1e-3
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    adam_eps: float = 1e-4
+    ema: float | None = None
+    """Target-network rate ``1 - zeta``. ``None`` = :func:`auto_ema` (tied to ``steps`` and ``gamma``)."""
+    amp: str = "none"
+    """``"none"`` or ``"bf16"`` (autocast of the forward passes; master weights stay fp32)."""
+    normalize: bool = True
+    """Standardise states per dimension with the data's mean/std (§9 item 17); undone on output."""
+    log_every: int = 200
+    checkpoint_every: int = 0
+    """Save a checkpoint every N steps (0 = only at the end) when a checkpoint path is given."""
+    net: NetConfig = field(default_factory=NetConfig)
+
+
+def auto_ema(gamma: float, steps: int, turnovers_per_horizon: float = 6.0,
+             lo: float = 1e-3, hi: float = 0.05) -> float:
+    """Target rate such that the target network turns over ``turnovers_per_horizon`` times per unit of
+    effective horizon ``1/(1-gamma)``: ``ema = k / ((1-gamma) steps)``, clipped to ``[lo, hi]``.
+
+    Why: the Bellman iteration contracts by ``gamma`` per target turnover, and one turnover takes about
+    ``1/ema`` steps, so the number of iterations that a run performs is ``steps * ema``; reaching a fixed
+    accuracy needs a number of turnovers proportional to the horizon. The paper's 3M steps x 1e-3 =
+    3,000 turnovers at gamma = 0.99 is 30 per horizon unit; short CPU runs cannot afford that many
+    steps, so they take fewer, faster turnovers (see docs/methods.md for the measurement).
+    """
+    return float(min(hi, max(lo, turnovers_per_horizon / ((1.0 - gamma) * steps))))
+
+
+SMALL_NET = NetConfig(widths=(256, 256, 256), cond_widths=(256, 256), time_freq_dim=128, time_widths=(128, 128))
+TINY_NET = NetConfig(widths=(64, 64), cond_widths=(64,), time_freq_dim=32, time_widths=(32,))
+
+PRESETS: dict[str, TrainConfig] = {
+    # The paper's single-policy settings (Table 5): for a GPU.
+    "paper": TrainConfig(steps=3_000_000, batch_size=1024, lr=1e-4, weight_decay=1e-3, ema=1e-3),
+    # Multi-policy (policy-conditioned) settings of Table 5.
+    "paper-multi": TrainConfig(steps=8_000_000, batch_size=1024, lr=1e-4, weight_decay=1e-2, ema=1e-4,
+                               net=NetConfig(widths=(1024,) * 3, cond_widths=(1024,) * 3)),
+    # Same algorithm scaled for 2 CPU cores: minutes, not days.
+    "cpu": TrainConfig(steps=20_000, batch_size=256, lr=3e-4, net=SMALL_NET),
+    # For unit and smoke tests only.
+    "tiny": TrainConfig(steps=200, batch_size=64, lr=1e-3, net=TINY_NET, log_every=50),
+}
+
+
+def get_preset(name: str) -> TrainConfig:
+    if name not in PRESETS:
+        raise TdflowError(f"unknown preset {name!r}; choose from {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+def field_names(cls: type) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)}
+
+
+def apply_overrides(train: TrainConfig, method_cfg: Any, overrides: dict[str, Any]) -> tuple[TrainConfig, Any]:
+    """Route each override to the train, net or method config that has a field of that name."""
+    t_fields, n_fields = field_names(TrainConfig) - {"net"}, field_names(NetConfig)
+    m_fields = field_names(type(method_cfg)) if dataclasses.is_dataclass(method_cfg) else set()
+    t_kw, n_kw, m_kw = {}, {}, {}
+    for k, v in overrides.items():
+        if k in m_fields:
+            m_kw[k] = v
+        elif k in t_fields:
+            t_kw[k] = v
+        elif k in n_fields:
+            n_kw[k] = tuple(v) if isinstance(v, list) else v
+        else:
+            valid = ", ".join(sorted(t_fields | n_fields | m_fields))
+            raise TdflowError(f"unknown override {k!r}; valid names: {valid}")
+    if n_kw:
+        t_kw["net"] = dataclasses.replace(train.net, **n_kw)
+    return dataclasses.replace(train, **t_kw), dataclasses.replace(method_cfg, **m_kw) if m_kw else method_cfg

@@ -1,0 +1,53 @@
+"""TD²-DD (paper eqs. 14/26): the diffusion analogue of TD²-CFM.
+
+The bootstrap term runs the target model's reverse process (DDIM) from ``X_T`` down to a randomly
+selected noise level and regresses the online noise prediction onto the target's noise prediction
+there. §9 item 3: the level is drawn uniformly from the DDIM sub-grid ``{1, 0.95, ..., 0.05}`` (the
+only levels the 20-step reverse process visits); the one-step term uses all 1,000 DDPM levels.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from tdflow.methods.base import Batch, Context, register, sq_norm, td_mix
+from tdflow.methods.diffusion import DiffusionMethod, eps_fn
+from tdflow.paths.schedules import VPSchedule
+from tdflow.paths.solvers import EpsFn, ddim_sample
+
+
+def td2_dd_loss(
+    eps_online: EpsFn, eps_target: EpsFn, schedule: VPSchedule, next_obs: torch.Tensor,
+    tau_one: torch.Tensor, eps_one: torch.Tensor, x_T: torch.Tensor, stop: torch.Tensor,
+    gamma: float, ddim_steps: int,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """TD²-DD loss with explicit noise.
+
+    Args:
+        tau_one: ``(B,)`` levels of the one-step DDPM term. eps_one: its noise.
+        x_T: ``(B, d)`` start of the target reverse process. stop: ``(B,)`` integer DDIM step at which
+            each bootstrap sample stops, in ``[0, ddim_steps)``; its level is ``grid[stop]``.
+    """
+    grid = schedule.ddim_grid(ddim_steps, next_obs.device)
+    tau_boot = grid[stop]
+    with torch.no_grad():
+        x_hat = ddim_sample(eps_target, x_T, schedule, ddim_steps, stop_step=stop)
+        target_eps = eps_target(x_hat, tau_boot)
+    x_one = schedule.noise(next_obs, eps_one, tau_one)
+    pred = eps_online(torch.cat([x_one, x_hat]), torch.cat([tau_one, tau_boot]))
+    p_one, p_boot = pred.chunk(2)
+    l_one, l_boot = sq_norm(p_one - eps_one), sq_norm(p_boot - target_eps)
+    return td_mix(l_one, l_boot, gamma), {"loss_one": l_one.mean().detach(), "loss_boot": l_boot.mean().detach()}
+
+
+@register
+class TD2DD(DiffusionMethod):
+    name = "td2-dd"
+
+    def loss(self, group: str, nets, target, batch: Batch, ctx: Context):
+        g, dev, s = ctx.generator, batch.obs.device, batch.next_obs
+        tau_one = self.schedule.sample_levels(s.shape[0], g, dev)
+        eps_one, x_T = torch.randn(s.shape, generator=g, device=dev), torch.randn(s.shape, generator=g, device=dev)
+        stop = torch.randint(0, self.cfg.ddim_steps, (s.shape[0],), generator=g, device=dev)
+        return td2_dd_loss(eps_fn(nets["field"], batch.cond, 2), eps_fn(target["field"], batch.next_cond),
+                           self.schedule, s, tau_one, eps_one, x_T, stop, ctx.gamma, self.cfg.ddim_steps)

@@ -1,0 +1,39 @@
+"""TD-DD (paper eqs. 13/25): DDPM epsilon-matching where the data ``X_0`` comes from ``T^pi``
+applied to the target model: ``S'`` (weight 1 - gamma) or a full 20-step DDIM sample of the target
+net at ``(S', pi(S'))`` (weight gamma), re-noised at a random level."""
+
+from __future__ import annotations
+
+import torch
+
+from tdflow.methods.base import Batch, Context, register, sq_norm, td_mix
+from tdflow.methods.diffusion import DiffusionMethod, eps_fn
+from tdflow.paths.schedules import VPSchedule
+from tdflow.paths.solvers import EpsFn, ddim_sample
+
+
+def td_dd_loss(
+    eps_online: EpsFn, eps_target: EpsFn, schedule: VPSchedule, next_obs: torch.Tensor, tau: torch.Tensor,
+    eps_one: torch.Tensor, eps_boot: torch.Tensor, x_T: torch.Tensor, gamma: float, ddim_steps: int,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """TD-DD loss with explicit noise; ``eps_online`` takes ``2B`` rows; ``tau`` ``(B,)`` is shared."""
+    with torch.no_grad():
+        x0_boot = ddim_sample(eps_target, x_T, schedule, ddim_steps)
+    x_one = schedule.noise(next_obs, eps_one, tau)
+    x_boot = schedule.noise(x0_boot, eps_boot, tau)
+    pred = eps_online(torch.cat([x_one, x_boot]), torch.cat([tau, tau]))
+    p_one, p_boot = pred.chunk(2)
+    l_one, l_boot = sq_norm(p_one - eps_one), sq_norm(p_boot - eps_boot)
+    return td_mix(l_one, l_boot, gamma), {"loss_one": l_one.mean().detach(), "loss_boot": l_boot.mean().detach()}
+
+
+@register
+class TDDD(DiffusionMethod):
+    name = "td-dd"
+
+    def loss(self, group: str, nets, target, batch: Batch, ctx: Context):
+        g, dev, s = ctx.generator, batch.obs.device, batch.next_obs
+        tau = self.schedule.sample_levels(s.shape[0], g, dev)
+        eps_one, eps_boot, x_T = (torch.randn(s.shape, generator=g, device=dev) for _ in range(3))
+        return td_dd_loss(eps_fn(nets["field"], batch.cond, 2), eps_fn(target["field"], batch.next_cond),
+                          self.schedule, s, tau, eps_one, eps_boot, x_T, ctx.gamma, self.cfg.ddim_steps)

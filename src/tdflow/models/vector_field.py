@@ -1,0 +1,107 @@
+"""The U-Net-style MLP vector field of paper §7.1.
+
+``v(x_t, t | c)`` where ``c`` is the conditioning vector (normalised ``s``, ``a`` and optionally ``z``).
+- time: sinusoidal(256) -> MLP(256, 256) with mish;
+- condition: MLP(widths) with mish;
+- every block is a FiLM-modulated residual MLP block on a *non-affine* LayerNorm,
+  ``h = LN(h) * (1 + scale) + shift``, with ``(scale, shift)`` a linear map of
+  ``concat(time_emb, cond_emb)``;
+- encoder stages ``widths`` and a mirrored decoder whose blocks take ``concat(h, skip)`` (U-Net skips).
+
+Speed: the FiLM map is linear in ``concat(time_emb, cond_emb)``, so it splits into a time part and a
+condition part. ``encode(cond)`` computes the condition part once; an ODE solve that evaluates the net
+20 times on the same condition then pays for it once (the dominant cost of TD²-CFM's bootstrap).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from tdflow.models.embeddings import TimeEmbedding, mlp
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Network sizes. Defaults are the single-policy paper values (Table 5)."""
+
+    widths: tuple[int, ...] = (512, 512, 512)
+    """Block widths of the encoder stages (mirrored in the decoder)."""
+    cond_widths: tuple[int, ...] = (512, 512, 512)
+    """Widths of the conditioning-encoder MLP."""
+    time_freq_dim: int = 256
+    """Sinusoidal time-embedding dimension."""
+    time_widths: tuple[int, ...] = (256, 256)
+    """Time-embedding MLP widths."""
+
+
+class FiLMBlock(nn.Module):
+    """Residual block ``x -> Linear -> FiLM(LN) -> act -> Linear`` plus a (projected) skip.
+
+    The FiLM parameters come from ``film_cond`` ``(B, 2 * out)``, precomputed by the caller.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, act: type[nn.Module] = nn.Mish):
+        super().__init__()
+        self.lin1 = nn.Linear(in_dim, out_dim)
+        self.lin2 = nn.Linear(out_dim, out_dim)
+        self.act = act()
+        self.skip = nn.Identity() if in_dim == out_dim else nn.Linear(in_dim, out_dim, bias=False)
+        self.out_dim = out_dim
+
+    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        scale, shift = film.chunk(2, dim=-1)
+        h = F.layer_norm(self.lin1(x), (self.out_dim,))
+        h = self.act(h * (1.0 + scale) + shift)
+        return self.lin2(h) + self.skip(x)
+
+
+class VectorField(nn.Module):
+    """U-Net MLP ``v(x, t | c)``: ``(B, d), (B,), (B, cond_dim) -> (B, d)``."""
+
+    def __init__(self, state_dim: int, cond_dim: int, cfg: NetConfig = NetConfig()):
+        super().__init__()
+        self.state_dim, self.cond_dim, self.cfg = state_dim, cond_dim, cfg
+        w = list(cfg.widths)
+        self.time = TimeEmbedding(cfg.time_freq_dim, cfg.time_widths)
+        self.cond = mlp([cond_dim, *cfg.cond_widths])
+        self.inp = nn.Linear(state_dim, w[0])
+        self.down = nn.ModuleList([FiLMBlock(a, b) for a, b in zip([w[0], *w[:-1]], w)])
+        self.up = nn.ModuleList([FiLMBlock(2 * b, a) for a, b in zip([w[0], *w[:-1]][::-1], w[::-1])])
+        blocks = [*self.down, *self.up]
+        self._film_sizes = [2 * b.out_dim for b in blocks]
+        total = sum(self._film_sizes)
+        # One linear map to all blocks' FiLM parameters, split into its time and condition parts.
+        self.film_t = nn.Linear(self.time.out_dim, total)
+        self.film_c = nn.Linear(cfg.cond_widths[-1], total, bias=False)
+        self.out = nn.Linear(w[0], state_dim)
+        for lin in (self.film_t, self.film_c):
+            nn.init.zeros_(lin.weight)  # start every block as an un-modulated LayerNorm
+        nn.init.zeros_(self.film_t.bias)
+
+    def encode(self, cond: torch.Tensor) -> torch.Tensor:
+        """Condition part of the FiLM parameters, ``(B, cond_dim) -> (B, total_film)``; reusable across t."""
+        return self.film_c(self.cond(cond))
+
+    def forward(
+        self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None,
+        encoded: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Velocity (or noise prediction) at ``x`` ``(B, d)``, times ``t`` ``(B,)``.
+
+        Pass either the raw ``cond`` ``(B, cond_dim)`` or ``encoded = self.encode(cond)``.
+        """
+        if encoded is None:
+            encoded = self.encode(cond)
+        film = (encoded + self.film_t(self.time(t))).split(self._film_sizes, dim=-1)
+        h = self.inp(x)
+        skips = []
+        for i, blk in enumerate(self.down):
+            h = blk(h, film[i])
+            skips.append(h)
+        for j, blk in enumerate(self.up):
+            h = blk(torch.cat([h, skips.pop()], dim=-1), film[len(self.down) + j])
+        return self.out(h)

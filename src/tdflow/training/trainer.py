@@ -1,0 +1,165 @@
+"""The one Trainer shared by every method. It never looks at the method's name: it samples batches,
+asks the method for one loss per parameter group (in the method's ``groups`` order), steps that
+group's AdamW, updates the EMA target networks, logs and checkpoints."""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from tdflow.config import TrainConfig
+from tdflow.errors import TdflowError
+from tdflow.methods.base import Batch, Context, Method
+from tdflow.training.checkpoint import save_checkpoint
+from tdflow.training.logging import Logger
+
+
+@dataclass
+class DeviceData:
+    """Normalised transitions kept on the training device; batches are sampled there (no host copies).
+
+    ``next_action`` holds ``pi(S')`` precomputed once for a fixed policy. For policy-conditioned GHMs,
+    ``z_sampler(B, generator) -> (B, dz)`` draws embeddings and ``next_action_fn(next_obs, z)``
+    computes ``pi_z(S')`` per batch instead.
+    """
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    next_obs: torch.Tensor
+    next_action: torch.Tensor | None = None
+    z_sampler: Callable[[int, torch.Generator], torch.Tensor] | None = None
+    next_action_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
+        idx = torch.randint(0, self.obs.shape[0], (batch_size,), generator=generator, device=self.obs.device)
+        z = None if self.z_sampler is None else self.z_sampler(batch_size, generator)
+        next_obs = self.next_obs[idx]
+        if self.next_action_fn is not None:
+            next_action = self.next_action_fn(next_obs, z)
+        else:
+            next_action = self.next_action[idx]
+        return Batch(self.obs[idx], self.action[idx], next_obs, next_action, z)
+
+
+def group_parameters(method: Method, nets: nn.ModuleDict, group: str) -> list[nn.Parameter]:
+    return [p for name in method.group_nets[group] for p in nets[name].parameters()]
+
+
+class Trainer:
+    """Runs ``cfg.steps`` gradient steps of ``method`` on ``data``.
+
+    Args:
+        method: the method object (losses, sampling).
+        nets: online networks; ``target`` is created as an EMA copy.
+        data: the device-resident dataset.
+        cfg: the training configuration. gamma: the discount.
+        generator: the torch generator all randomness in training draws from (on ``device``).
+        checkpoint: where to save checkpoints (``None`` = never). meta: metadata saved with them.
+    """
+
+    def __init__(self, method: Method, nets: nn.ModuleDict, data: DeviceData, cfg: TrainConfig, gamma: float,
+                 ema: float, generator: torch.Generator, device: torch.device, log_dir: str | Path | None = None,
+                 checkpoint: str | Path | None = None, meta: dict[str, Any] | None = None, progress: bool = True):
+        self.method, self.nets, self.data, self.cfg = method, nets, data, cfg
+        self.gamma, self.ema, self.generator, self.device = gamma, ema, generator, device
+        self.target = copy.deepcopy(nets).requires_grad_(False)
+        self.optims = {
+            g: torch.optim.AdamW(group_parameters(method, nets, g), lr=cfg.lr, betas=cfg.adam_betas,
+                                 eps=cfg.adam_eps, weight_decay=cfg.weight_decay)
+            for g in method.groups
+        }
+        self.step = 0
+        self.logger = Logger(log_dir)
+        self.checkpoint, self.meta, self.progress = checkpoint, meta or {}, progress
+        self.last_good_step: int | None = None
+        self.last_saved_step: int | None = None
+        self._online_params = [p for p in nets.parameters()]
+        self._target_params = [p for p in self.target.parameters()]
+
+    # ------------------------------------------------------------------ one step
+    def train_step(self) -> dict[str, torch.Tensor]:
+        """One update of every group, then the EMA target update; returns detached metrics."""
+        batch = self.data.sample(self.cfg.batch_size, self.generator)
+        ctx = Context(self.gamma, self.step, self.step / max(1, self.cfg.steps), self.generator)
+        metrics: dict[str, torch.Tensor] = {}
+        for group in self.method.groups:
+            opt = self.optims[group]
+            for k, v in self.method.optim_hparams(group, ctx.progress).items():
+                for pg in opt.param_groups:
+                    pg[k] = v
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.amp == "bf16"):
+                loss, m = self.method.loss(group, self.nets, self.target, batch, ctx)
+            opt.zero_grad(set_to_none=True)
+            loss.float().backward()
+            opt.step()
+            metrics[f"loss_{group}"] = loss.detach().float()
+            metrics.update(m)
+        with torch.no_grad():
+            # theta_bar <- zeta theta_bar + (1 - zeta) theta, for all parameters at once.
+            torch._foreach_lerp_(self._target_params, self._online_params, self.ema)
+        self.step += 1
+        return metrics
+
+    # ------------------------------------------------------------------ loop
+    def fit(self) -> None:
+        cfg = self.cfg
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"{self.method.name}", disable=not self.progress,
+                   dynamic_ncols=True, mininterval=0.5)
+        t0, s0 = time.perf_counter(), self.step
+        try:
+            while self.step < cfg.steps:
+                metrics = self.train_step()
+                bar.update(1)
+                if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                    values = self._check_finite(metrics)
+                    sps = (self.step - s0) / max(1e-9, time.perf_counter() - t0)
+                    bar.set_postfix(loss=f"{values[f'loss_{self.method.groups[0]}']:.4g}", sps=f"{sps:.1f}")
+                    self.logger.log(self.step, {**values, "steps_per_s": sps})
+                    self.last_good_step = self.step
+                    if cfg.checkpoint_every and self.step % cfg.checkpoint_every == 0:
+                        self.save()
+        finally:
+            bar.close()
+            self.logger.close()
+        if self.checkpoint is not None:
+            self.save()
+
+    def _check_finite(self, metrics: dict[str, torch.Tensor]) -> dict[str, float]:
+        values = {k: float(v) for k, v in metrics.items()}
+        bad = [k for k, v in values.items() if not math.isfinite(v)]
+        if bad:
+            kept = (f"the last good checkpoint (step {self.last_saved_step}) is kept at {self.checkpoint}"
+                    if self.last_saved_step is not None else "no checkpoint had been written yet")
+            raise TdflowError(f"non-finite {bad[0]} at step {self.step}; training stopped, {kept}")
+        return values
+
+    # ------------------------------------------------------------------ state
+    def state(self) -> dict[str, Any]:
+        return {
+            "meta": {**self.meta, "step": self.step, "train_config": asdict(self.cfg), "ema": self.ema},
+            "nets": self.nets.state_dict(),
+            "target": self.target.state_dict(),
+            "optims": {g: o.state_dict() for g, o in self.optims.items()},
+            "generator": self.generator.get_state(),
+        }
+
+    def save(self) -> None:
+        save_checkpoint(self.checkpoint, self.state())
+        self.last_saved_step = self.step
+
+    def load_state(self, payload: dict[str, Any]) -> None:
+        self.nets.load_state_dict(payload["nets"])
+        self.target.load_state_dict(payload["target"])
+        for g, o in self.optims.items():
+            o.load_state_dict(payload["optims"][g])
+        self.generator.set_state(payload["generator"].cpu())
+        self.step = int(payload["meta"]["step"])

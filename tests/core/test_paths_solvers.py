@@ -1,0 +1,128 @@
+"""Closed-form checks of the paths, the midpoint integrator, the ODE likelihood and DDIM."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from tdflow.errors import TdflowError
+from tdflow.paths.affine import CondOTPath, CosinePath, get_path
+from tdflow.paths.schedules import VPSchedule
+from tdflow.paths.solvers import ddim_sample, midpoint, ode_log_prob, velocity_and_divergence
+
+
+@pytest.mark.parametrize("name", ["linear", "cosine"])
+def test_path_interpolant_and_velocity(name, gen):
+    path = get_path(name)
+    x_0, x_1 = torch.randn(16, 3, generator=gen), torch.randn(16, 3, generator=gen)
+    t = torch.rand(16, generator=gen) * 0.98
+    ps = path.sample(x_0, x_1, t)
+    if name == "linear":
+        a, b, da, db = t, 1 - t, torch.ones_like(t), -torch.ones_like(t)
+    else:
+        a, b = torch.sin(math.pi * t / 2), torch.cos(math.pi * t / 2)
+        da, db = math.pi / 2 * torch.cos(math.pi * t / 2), -math.pi / 2 * torch.sin(math.pi * t / 2)
+    torch.testing.assert_close(ps.x_t, a[:, None] * x_1 + b[:, None] * x_0)
+    torch.testing.assert_close(ps.dx_t, da[:, None] * x_1 + db[:, None] * x_0)
+    # dx_t is the time derivative of x_t (central finite difference, float64).
+    h = 1e-6
+    fd = (path.sample(x_0.double(), x_1.double(), t.double() + h).x_t
+          - path.sample(x_0.double(), x_1.double(), t.double() - h).x_t) / (2 * h)
+    torch.testing.assert_close(fd.float(), ps.dx_t, atol=1e-4, rtol=1e-4)
+    # u_{t|1}(x_t | x_1) equals the endpoint-conditioned velocity on these Gaussian paths.
+    torch.testing.assert_close(path.velocity_given_x1(ps.x_t, x_1, t), ps.dx_t, atol=1e-4, rtol=1e-4)
+
+
+def test_linear_path_velocity_is_difference():
+    x_0, x_1 = torch.tensor([[1.0, 2.0]]), torch.tensor([[4.0, -1.0]])
+    ps = CondOTPath().sample(x_0, x_1, torch.tensor([0.25]))
+    torch.testing.assert_close(ps.x_t, torch.tensor([[1.75, 1.25]]))
+    torch.testing.assert_close(ps.dx_t, torch.tensor([[3.0, -3.0]]))
+    torch.testing.assert_close(CosinePath().sample(x_0, x_1, torch.tensor([1.0])).x_t, x_1)
+
+
+def test_unknown_path():
+    with pytest.raises(TdflowError, match="unknown path"):
+        get_path("spline")
+
+
+def test_midpoint_linear_ode_per_sample_end_times():
+    """dx/dt = a x: each midpoint step multiplies by 1 + h a + (h a)^2 / 2, with h = t_i / n per sample."""
+    a = -1.3
+    x_0 = torch.tensor([[1.0], [2.0], [-0.5], [3.0]], dtype=torch.float64)
+    t_1 = torch.tensor([0.0, 0.3, 0.7, 1.0], dtype=torch.float64)
+    n = 10
+    out = midpoint(lambda x, t: a * x, x_0, 0.0, t_1, n)
+    h = t_1 / n
+    expected = x_0[:, 0] * (1 + h * a + (h * a) ** 2 / 2) ** n
+    torch.testing.assert_close(out[:, 0], expected)
+    # ... and it is second-order accurate against the exact solution (relative error ~ n (h a)^3 / 6).
+    assert torch.allclose(out[:, 0], x_0[:, 0] * torch.exp(a * t_1), rtol=5e-3, atol=0)
+    # time-dependent field dx/dt = 3 t^2 (solution t^3): midpoint is exact up to O(h^2) per unit time.
+    out = midpoint(lambda x, t: 3 * t[:, None] ** 2 * torch.ones_like(x), torch.zeros(4, 1, dtype=torch.float64),
+                   0.0, t_1, 20)
+    torch.testing.assert_close(out[:, 0], t_1**3, atol=2e-3, rtol=0)
+
+
+def _gaussian_flow(mu: torch.Tensor, sigma: float):
+    """Marginal velocity of the linear path from N(0, I) to N(mu, sigma^2 I): p_t = N(t mu, s_t^2 I)."""
+
+    def v(x, t):
+        t = t[:, None]
+        s = torch.sqrt((1 - t) ** 2 + (t * sigma) ** 2)
+        ds = (-(1 - t) + t * sigma**2) / s
+        return mu + (x - t * mu) * ds / s
+
+    return v
+
+
+@pytest.mark.parametrize("divergence", ["exact", "hutchinson"])
+def test_ode_log_prob_matches_gaussian(divergence, gen):
+    d, sigma = 3, 0.5
+    mu = torch.tensor([0.5, -1.0, 2.0], dtype=torch.float64)
+    x = mu + sigma * torch.randn(256, d, generator=gen, dtype=torch.float64)
+    exact = torch.distributions.Normal(mu, sigma).log_prob(x).sum(-1)
+    probes = 1 if divergence == "exact" else 64
+    lp = ode_log_prob(_gaussian_flow(mu, sigma), x, num_steps=200, divergence=divergence, num_probes=probes,
+                      generator=torch.Generator().manual_seed(1))
+    err_per_dim = (lp - exact).abs().mean() / d
+    # The issue's bar: error < 1e-3 nats/dim for the exact divergence.
+    assert err_per_dim < (1e-3 if divergence == "exact" else 5e-2), float(err_per_dim)
+
+
+def test_exact_divergence_of_linear_field(gen):
+    A = torch.randn(4, 4, generator=gen, dtype=torch.float64)
+    x = torch.randn(8, 4, generator=gen, dtype=torch.float64)
+    v, div = velocity_and_divergence(lambda y, t: y @ A.T, x, torch.zeros(8, dtype=torch.float64))
+    torch.testing.assert_close(v, x @ A.T)
+    torch.testing.assert_close(div, torch.full((8,), float(torch.trace(A)), dtype=torch.float64))
+
+
+def test_vp_schedule_closed_form():
+    s = VPSchedule()
+    tau = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
+    expected = torch.exp(-(0.1 * tau + 0.5 * 19.9 * tau**2))
+    torch.testing.assert_close(s.alpha_bar(tau), expected)
+    grid = s.ddim_grid(20, torch.device("cpu"))
+    assert grid[0] == 1.0 and grid[-1] == 0.0 and len(grid) == 21
+    assert np.allclose((grid * 1000).numpy(), np.round((grid * 1000).numpy()))  # on the DDPM grid
+
+
+def test_ddim_with_exact_noise_predictor_recovers_gaussian(gen):
+    """For data N(mu, sigma^2), eps*(x, tau) = sqrt(1-ab) (x - sqrt(ab) mu) / (ab sigma^2 + 1 - ab)."""
+    s, mu, sigma = VPSchedule(), 1.5, 0.3
+
+    def eps(x, tau):
+        ab = s.alpha_bar(tau)[:, None]
+        return (1 - ab).sqrt() * (x - ab.sqrt() * mu) / (ab * sigma**2 + 1 - ab)
+
+    x_T = torch.randn(20000, 1, generator=gen, dtype=torch.float64)
+    stds = []
+    for n in (20, 200, 1000):
+        x = ddim_sample(eps, x_T, s, n)
+        assert abs(float(x.mean()) - mu) < 0.02
+        stds.append(float(x.std()))
+    # DDIM is first order: with few steps it under-disperses, and the error shrinks as steps grow.
+    assert abs(stds[-1] - sigma) < 0.01
+    assert abs(stds[0] - sigma) > abs(stds[1] - sigma) > abs(stds[2] - sigma)
