@@ -182,11 +182,12 @@ class ExactWorld(ABC):
         a_t = _as_batch(a, self.action_dim, "a").repeat(n, 1)
         k_max = max(1, math.ceil(math.log(1e-12) / math.log(gamma)))
         t = truncated_geometric(gamma, k_max, (s_t.shape[0],), generator)
-        x = self._step(s_t, a_t, generator)
-        out = x.clone()
-        for k in range(2, int(t.max()) + 1):  # walk only as far as the longest sampled horizon
-            x = self._step(x, self._policy(x), generator)
-            out[t == k] = x[t == k]
+        out = self._step(s_t, a_t, generator)
+        live = torch.nonzero(t > 1)[:, 0]  # rows still walking; only these are stepped (cost ~ n·E[t])
+        for k in range(2, int(t.max()) + 1):
+            x = out[live]
+            out[live] = self._step(x, self._policy(x), generator)
+            live = live[t[live] > k]
         return out.reshape(n, -1, self.state_dim).float()
 
 
