@@ -147,3 +147,23 @@ def test_ghm_state_validates():
         ghm_state("humanoid", np.zeros((2, 17)))
     s = ghm_state("quadruped", np.ones((2, 78)), np.arange(114.0).reshape(2, 57))
     np.testing.assert_array_equal(s[:, 78:], np.arange(114.0).reshape(2, 57)[:, 2:7])
+
+
+@pytest.mark.parametrize("name", ["walker-walk", "cheetah-run", "quadruped-run"])
+def test_suite_tasks_match_dm_control_suite_load(name):
+    """Same seed -> same start, same flat observation (OrderedDict order) and same rewards as
+    ``suite.load(..., flat_observation=True)``."""
+    from dm_control import suite
+
+    domain, task = name.split("-")
+    ref = suite.load(domain, task, task_kwargs={"random": 0}, environment_kwargs={"flat_observation": True})
+    env = make(name, seed=0)
+    np.testing.assert_allclose(env.reset(), ref.reset().observation["observations"].astype(np.float32), atol=0)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = rng.uniform(-1, 1, env.spec.action_dim)
+        obs, r, _ = env.step(a)
+        lo, hi = ref.action_spec().minimum, ref.action_spec().maximum
+        ts = ref.step(lo + (a + 1) * (hi - lo) / 2)
+        np.testing.assert_array_equal(obs, ts.observation["observations"].astype(np.float32))
+        assert r == ts.reward

@@ -55,3 +55,40 @@ def test_variants_rejected_outside_the_maze():
         reward_fn("walker-run", variant="exorl")
     with pytest.raises(TdflowError):
         reward_fn("walker-sprint")
+
+
+# Closed forms of spec §4–6, evaluated on the simulator's own quantities after each step: an independent
+# check of the custom tasks' rewards (the suite tasks are dm_control's own code).
+CLOSED_FORMS = {
+    "walker-spin": lambda p: np.clip(p.named.data.subtree_angmom["torso"][1] / 10, 0, 1),
+    "walker-flip": lambda p: (3 * _standing(p.torso_height()) + (1 + p.torso_upright()) / 2) / 4
+    * (5 * np.clip(p.named.data.subtree_angmom["torso"][1] / 5, 0, 1) + 1) / 6,
+    "cheetah-run_backward": lambda p: np.clip(-p.speed() / 10, 0, 1),
+    "cheetah-walk": lambda p: np.clip(p.speed() / 2, 0, 1),
+    "cheetah-walk_backward": lambda p: np.clip(-p.speed() / 2, 0, 1),
+    "cheetah-flip": lambda p: np.clip(p.named.data.subtree_angmom["torso"][1] / 5, 0, 1),
+    "cheetah-flip_backward": lambda p: np.clip(-p.named.data.subtree_angmom["torso"][1] / 5, 0, 1),
+    "quadruped-stand": lambda p: (1 + p.torso_upright()) / 2,
+    "quadruped-jump": lambda p: (1 + p.torso_upright()) / 2
+    * np.clip(0.5 + 0.5 * p.named.data.subtree_com["torso"][2], 0, 1),
+}
+
+
+def _standing(h):
+    return 1.0 if h >= 1.2 else 0.1 ** (((1.2 - h) / 0.6) ** 2)
+
+
+@pytest.mark.parametrize("name", sorted(CLOSED_FORMS))
+def test_custom_task_rewards_are_the_spec_closed_forms(name):
+    from tdflow.envs import make
+
+    env = make(name, seed=4)
+    rng = np.random.default_rng(4)
+    env.reset()
+    rewards, expected = [], []
+    for _ in range(150):
+        _, r, _ = env.step(rng.uniform(-1, 1, env.spec.action_dim))
+        rewards.append(r)
+        expected.append(float(CLOSED_FORMS[name](env.physics)))
+    np.testing.assert_allclose(rewards, expected, rtol=0, atol=1e-12)
+    assert np.ptp(rewards) > 0.01  # the rollout exercises the reward, not one constant value

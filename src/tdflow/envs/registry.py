@@ -96,6 +96,7 @@ class Env:
             name=name, domain=domain, task=task,
             obs_dim=int(_flatten(self.task.get_observation(self.physics)).shape[0]),
             action_dim=int(m.nu), physics_dim=int(m.nq + m.nv + m.na),
+            # time_limit / (physics dt * n_sub_steps), as dm_control computes it; not exposed publicly.
             state_dim=_STATE_DIMS[domain], episode_len=int(round(dm_env._step_limit)),
         )
 
