@@ -28,7 +28,7 @@ def td2_dd_loss(
         x_T: ``(B, d)`` start of the target reverse process. stop: ``(B,)`` integer DDIM step at which
             each bootstrap sample stops, in ``[0, ddim_steps)``; its level is ``grid[stop]``.
     """
-    grid = schedule.ddim_grid(ddim_steps, next_obs.device)
+    grid = schedule.ddim_grid(ddim_steps, next_obs.device, next_obs.dtype)
     tau_boot = grid[stop]
     with torch.no_grad():
         x_hat = ddim_sample(eps_target, x_T, schedule, ddim_steps, stop_step=stop)

@@ -35,9 +35,9 @@ class VPSchedule:
         i = torch.randint(1, self.num_steps + 1, (batch,), generator=generator, device=device)
         return i.to(torch.float32) / self.num_steps
 
-    def ddim_grid(self, num_steps: int, device: torch.device) -> torch.Tensor:
+    def ddim_grid(self, num_steps: int, device: torch.device, dtype: torch.dtype = torch.float32) -> torch.Tensor:
         """``num_steps + 1`` levels from ``tau = 1`` down to ``0`` on the discrete grid (DDIM sub-grid)."""
-        idx = torch.linspace(self.num_steps, 0, num_steps + 1, device=device).round()
+        idx = torch.linspace(self.num_steps, 0, num_steps + 1, device=device, dtype=torch.float64).round().to(dtype)
         return idx / self.num_steps
 
     def noise(self, x_0: torch.Tensor, eps: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:

@@ -156,7 +156,7 @@ def ddim_sample(
     integers in ``[0, num_steps]``, sample ``i`` stops after ``stop_step[i]`` steps, i.e. at level
     ``grid[stop_step[i]]`` (TD²-DD's randomly selected noise level); otherwise all run to ``tau = 0``.
     """
-    grid = schedule.ddim_grid(num_steps, x_T.device)
+    grid = schedule.ddim_grid(num_steps, x_T.device, x_T.dtype)
     ab = schedule.alpha_bar(grid)
     ab[-1] = 1.0  # tau = 0 is clean data
     x = x_T

@@ -1,0 +1,158 @@
+"""Every registered method trains a few steps; EMA, determinism, save/load, resume and bad input."""
+
+import numpy as np
+import pytest
+import torch
+
+import tdflow
+from tdflow.config import PRESETS, get_preset
+from tdflow.errors import TdflowError
+from tdflow.methods import METHODS, get_method
+from tdflow.seeding import seed_everything
+from tdflow.training.trainer import DeviceData, Trainer
+
+
+def _data(n=512, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    s = torch.randn(n, 2, generator=g)
+    a = torch.rand(n, 1, generator=g) * 2 - 1
+    sp = 0.9 * s + 0.1 * a + 0.1 * torch.randn(n, 2, generator=g)
+    return tdflow.Transitions(s, a, sp)
+
+
+def policy(obs):
+    return np.clip(-0.5 * np.asarray(obs)[:, :1], -1, 1)
+
+
+def _trainer(name, steps=4):
+    data = _data()
+    cls = get_method(name)
+    cfg = get_preset("tiny")
+    method = cls(cls.config_cls(), cfg.net)
+    seed_everything(0)
+    nets = method.build(2, 3)
+    na = torch.as_tensor(policy(data.next_obs.numpy()), dtype=torch.float32)
+    dd = DeviceData(data.obs, data.action, data.next_obs, na)
+    return Trainer(method, nets, dd, cfg, 0.9, 0.25, torch.Generator().manual_seed(0), torch.device("cpu"),
+                   progress=False)
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_every_method_trains_and_target_follows_ema(name):
+    tr = _trainer(name)
+    before = [p.detach().clone() for p in tr.nets.parameters()]
+    target_before = [p.detach().clone() for p in tr.target.parameters()]
+    metrics = tr.train_step()
+    assert all(torch.isfinite(v).all() for v in metrics.values()), metrics
+    after = [p.detach() for p in tr.nets.parameters()]
+    changed = sum(not torch.equal(a, b) for a, b in zip(before, after))
+    assert changed > 0.5 * len(before), f"{changed}/{len(before)} parameter tensors changed"
+    # theta_bar <- (1 - ema) theta_bar + ema theta, with ema = 0.25 here
+    for tb, ta, on in zip(target_before, tr.target.parameters(), after):
+        torch.testing.assert_close(ta, 0.75 * tb + 0.25 * on)
+    for _ in range(3):
+        metrics = tr.train_step()
+    assert all(torch.isfinite(v).all() for v in metrics.values())
+
+
+@pytest.mark.parametrize("name", ["td2-cfm", "td2-dd", "gan", "vae"])
+def test_api_sample_shapes_and_density_capability(name):
+    data = _data()
+    ghm = tdflow.train(data, policy, method=name, gamma=0.9, steps=3, preset="tiny", progress=False, device="cpu")
+    x = ghm.sample(data.obs[:4], data.action[:4], 5, seed=0)
+    assert x.shape == (5, 4, 2) and torch.isfinite(x).all()
+    if ghm.has_density:
+        lp = ghm.log_prob(x, data.obs[:4], data.action[:4])
+        assert lp.shape == (5, 4) and torch.isfinite(lp).all()
+    else:
+        with pytest.raises(TdflowError, match="no tractable density"):
+            ghm.log_prob(x, data.obs[:4], data.action[:4])
+    q = ghm.q_value(lambda s: -(s**2).sum(-1), data.obs[:4], data.action[:4], 8, seed=0)
+    assert q.shape == (4,)
+
+
+def test_same_seed_same_parameters_and_save_load_same_samples(tmp_path):
+    data = _data()
+    kw = dict(method="td2-cfm", gamma=0.9, steps=20, preset="tiny", progress=False, device="cpu")
+    a, b = tdflow.train(data, policy, seed=3, **kw), tdflow.train(data, policy, seed=3, **kw)
+    for pa, pb in zip(a.nets.parameters(), b.nets.parameters()):
+        assert torch.equal(pa, pb)
+    c = tdflow.train(data, policy, seed=4, **kw)
+    assert not all(torch.equal(pa, pc) for pa, pc in zip(a.nets.parameters(), c.nets.parameters()))
+    a.save(tmp_path / "ghm.pt")
+    loaded = tdflow.load(tmp_path / "ghm.pt")
+    s, act = data.obs[:3], data.action[:3]
+    assert torch.equal(a.sample(s, act, 4, seed=7), loaded.sample(s, act, 4, seed=7))
+    assert loaded.gamma == 0.9 and loaded.state_dim == 2
+
+
+def test_resume_continues_from_checkpoint(tmp_path):
+    data = _data()
+    ck = tmp_path / "run.ckpt"
+    kw = dict(method="td-cfm", gamma=0.9, preset="tiny", progress=False, device="cpu", checkpoint=ck, seed=1)
+    straight = tdflow.train(data, policy, steps=20, **{**kw, "checkpoint": tmp_path / "other.ckpt"})
+    tdflow.train(data, policy, steps=10, **kw)
+    resumed = tdflow.train(data, policy, steps=20, resume=True, **kw)
+    assert resumed.meta["step"] == 20
+    for pa, pb in zip(straight.nets.parameters(), resumed.nets.parameters()):
+        torch.testing.assert_close(pa, pb)
+
+
+def test_every_preset_instantiates():
+    for name, cfg in PRESETS.items():
+        for m in METHODS.values():
+            m(m.config_cls(), cfg.net)
+    assert get_preset("paper").ema == 1e-3 and get_preset("paper").batch_size == 1024
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: tdflow.Transitions(np.zeros((3, 2)), np.zeros((4, 1)), np.zeros((3, 2))), "action: has 4 rows"),
+        (lambda: tdflow.Transitions(np.zeros((3, 2)), np.zeros((3, 1)), np.zeros((3, 5))), "dim 5 differs"),
+        (lambda: tdflow.Transitions(np.full((3, 2), np.nan), np.zeros((3, 1)), np.zeros((3, 2))), "NaN or inf"),
+        (lambda: tdflow.Transitions(np.zeros(3), np.zeros((3, 1)), np.zeros((3, 2))), "2-D array"),
+    ],
+)
+def test_bad_transitions(make, match):
+    with pytest.raises(TdflowError, match=match):
+        make()
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(method="td3-cfm"), "unknown method 'td3-cfm'"),
+        (dict(gamma=1.0), "gamma must lie in the open interval"),
+        (dict(gamma=-0.1), "gamma"),
+        (dict(learning_rate=1e-3), "unknown override 'learning_rate'"),
+        (dict(policy=lambda o: np.zeros((len(o), 3))), r"policy returned shape \(\d+, 3\)"),
+        (dict(policy=lambda o: np.full((len(o), 1), np.nan)), "NaN or inf actions"),
+        (dict(preset="huge"), "unknown preset"),
+    ],
+)
+def test_bad_train_arguments(kw, match):
+    args = dict(method="td2-cfm", gamma=0.9, steps=2, preset="tiny", progress=False, device="cpu")
+    pol = kw.pop("policy", policy)
+    args.update(kw)
+    with pytest.raises(TdflowError, match=match) as e:
+        tdflow.train(_data(), pol, **args)
+    assert "\n" not in str(e.value)
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
+    cls = get_method("td2-cfm")
+    original = cls.loss
+
+    def poisoned(self, group, nets, target, batch, ctx):
+        loss, m = original(self, group, nets, target, batch, ctx)
+        return (loss * float("nan") if ctx.step >= 7 else loss), m
+
+    monkeypatch.setattr(cls, "loss", poisoned)
+    ck = tmp_path / "run.ckpt"
+    with pytest.raises(TdflowError, match=r"non-finite .* at step 8.*last good checkpoint \(step 6\)"):
+        tdflow.train(_data(), policy, method="td2-cfm", gamma=0.9, steps=12, preset="tiny", progress=False,
+                     device="cpu", checkpoint=ck, log_every=2, checkpoint_every=2)
+    good = tdflow.load(ck)
+    assert good.meta["step"] == 6
+    assert all(torch.isfinite(p).all() for p in good.nets.parameters())
