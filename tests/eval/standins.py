@@ -19,11 +19,11 @@ class GaussianGHM:
         self.shift = torch.as_tensor(shift, dtype=torch.float32)
         self.density = density
 
-    def sample(self, obs: torch.Tensor, action: torch.Tensor, num_samples: int,
-               z: torch.Tensor | None = None) -> torch.Tensor:
-        if z is None:
-            z = torch.randn(num_samples, *obs.shape)
-        return obs[None] + self.shift + self.sigma * z
+    def sample(self, obs: torch.Tensor, action: torch.Tensor, num_samples: int, z: None = None, *,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        assert z is None  # z is the policy latent of a multi-policy GHM; this one is single-policy
+        eps = torch.randn(num_samples, *obs.shape, generator=generator)
+        return obs[None] + self.shift + self.sigma * eps
 
     def log_prob(self, x: torch.Tensor, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         if not self.density:

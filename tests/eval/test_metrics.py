@@ -84,6 +84,12 @@ def test_model_without_density_skips_nll_with_note() -> None:
     assert res["nll"] is None
     assert any("nll skipped" in n for n in res["notes"])
     assert np.isfinite(res["emd_sqeuclidean"]) and np.isfinite(res["mse_v"])
+    # A model that declares has_density = False is skipped without calling log_prob.
+    model = GaussianGHM(0.9, 0.5)
+    model.has_density = False  # type: ignore[attr-defined]
+    model.log_prob = None  # type: ignore[assignment, method-assign]
+    res = evaluate(model, gt, lambda s: s[:, 0], num_samples=40, metrics=("nll",), progress=False)
+    assert res["nll"] is None and "has_density" in res["notes"][0]
 
 
 def test_evaluate_bad_inputs() -> None:

@@ -26,25 +26,27 @@ METRICS: tuple[str, ...] = ("emd", "nll", "mse_v")
 
 
 def sample_model(ghm: Any, gt: GroundTruth, num_samples: int, generator: torch.Generator | None = None,
-                 start_chunk: int = 8) -> np.ndarray:
+                 z: Any | None = None, start_chunk: int = 8) -> np.ndarray:
     """Draw ``num_samples`` model samples per start: ``(S, num_samples, ds)`` float32 numpy.
 
-    The GHM is conditioned on the ground truth's GHM start states and actions ``π(s_0)``. With a
-    ``generator`` the source noise ``z ~ N(0, I)`` is drawn here, so the result is reproducible.
+    The GHM is conditioned on the ground truth's GHM start states and actions ``π(s_0)`` (and on the
+    policy latent ``z`` of a policy-conditioned GHM, shape ``(da_z,)`` or ``(1, dz)``). A
+    ``generator`` is passed to ``ghm.sample(..., generator=...)`` for reproducible samples.
     """
     if isinstance(num_samples, bool) or not isinstance(num_samples, (int, np.integer)) or num_samples <= 0:
         raise TdflowError(f"num_samples must be a positive integer, got {num_samples!r}")
     dev = model_device(ghm)
     S, ds = gt.num_starts, gt.state_dim
     out = np.empty((S, num_samples, ds), dtype=np.float32)
+    kwargs: dict[str, Any] = {}
+    if z is not None:
+        kwargs["z"] = z
+    if generator is not None:
+        kwargs["generator"] = generator
     for i0 in range(0, S, start_chunk):
         obs = torch.as_tensor(gt.start_states[i0:i0 + start_chunk], dtype=torch.float32, device=dev)
         act = torch.as_tensor(gt.start_actions[i0:i0 + start_chunk], dtype=torch.float32, device=dev)
         b = obs.shape[0]
-        kwargs = {}
-        if generator is not None:
-            z = torch.randn(num_samples, b, ds, generator=generator, device=generator.device)
-            kwargs["z"] = z.to(dev)
         with torch.no_grad():
             x = ghm.sample(obs, act, num_samples, **kwargs)
         if tuple(x.shape) != (num_samples, b, ds):
@@ -78,7 +80,8 @@ def value_metrics(model_samples: np.ndarray, gt: GroundTruth, reward_fn: RewardF
 
 def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_samples: int = 2048,
              metrics: Sequence[str] = METRICS, generator: torch.Generator | None = None,
-             emd_costs: Sequence[str] = COSTS, progress: bool = True) -> dict[str, Any]:
+             emd_costs: Sequence[str] = COSTS, z: Any | None = None,
+             nll_kwargs: dict[str, Any] | None = None, progress: bool = True) -> dict[str, Any]:
     """All requested metrics of ``ghm`` against ``gt``.
 
     Args:
@@ -87,8 +90,10 @@ def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_s
         reward_fn: batched reward on GHM states; default ``tdflow.envs.reward_fn(gt.task)``.
         num_samples: model samples per start (paper: 2,048).
         metrics: subset of ``("emd", "nll", "mse_v")``.
-        generator: torch generator for the model's source noise.
+        generator: torch generator passed to ``ghm.sample`` (reproducible samples).
         emd_costs: which EMD ground costs to report.
+        z: policy latent for a policy-conditioned GHM (passed to ``sample`` and ``log_prob``).
+        nll_kwargs: extra keyword arguments for ``ghm.log_prob`` (e.g. ``num_steps``, ``divergence``).
 
     Returns:
         Flat dict of floats (``emd_sqeuclidean``, ``emd_euclidean``, ``nll``, ``mse_v``,
@@ -105,15 +110,22 @@ def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_s
                               "num_samples": int(num_samples)}
     model_samples = None
     if "emd" in metrics or "mse_v" in metrics:
-        model_samples = sample_model(ghm, gt, num_samples, generator)
+        model_samples = sample_model(ghm, gt, num_samples, generator, z)
     if "emd" in metrics:
         assert model_samples is not None
         part = emd_metrics(model_samples, gt, emd_costs, progress)
         result["per_start"].update(part.pop("per_start"))
         result.update(part)
-    if "nll" in metrics:
+    if "nll" in metrics and getattr(ghm, "has_density", True) is False:
+        result["nll"] = None
+        result["notes"].append("nll skipped: the model has no density (has_density is False)")
+    elif "nll" in metrics:
+        extra = dict(nll_kwargs or {})
+        if z is not None:
+            extra["z"] = z
         try:
-            nll, per_start = normalized_nll(ghm, gt.samples, gt.start_states, gt.start_actions)
+            nll, per_start = normalized_nll(ghm, gt.samples, gt.start_states, gt.start_actions,
+                                            log_prob_kwargs=extra)
             result["nll"] = nll
             result["per_start"]["nll"] = per_start
         except NoDensityError as e:

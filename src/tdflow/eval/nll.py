@@ -32,7 +32,8 @@ def model_device(ghm: Any) -> torch.device:
 
 
 def log_prob_per_start(ghm: Any, samples: np.ndarray, states: np.ndarray, actions: np.ndarray,
-                       start_chunk: int = 8, sample_chunk: int = 512) -> np.ndarray:
+                       start_chunk: int = 8, sample_chunk: int = 512,
+                       log_prob_kwargs: dict[str, Any] | None = None) -> np.ndarray:
     """``log m̃(samples[i, j] | states[i], actions[i])`` for all ``i, j``.
 
     Args:
@@ -41,11 +42,13 @@ def log_prob_per_start(ghm: Any, samples: np.ndarray, states: np.ndarray, action
         states: ``(S, ds)`` conditioning states.
         actions: ``(S, da)`` conditioning actions.
         start_chunk, sample_chunk: at most ``start_chunk × sample_chunk`` points per call.
+        log_prob_kwargs: extra keyword arguments for ``ghm.log_prob`` (``z``, ``num_steps``, ...).
 
     Returns:
         ``(S, N)`` float64 log-densities.
     """
     dev = model_device(ghm)
+    kwargs = log_prob_kwargs or {}
     S, N, _ = samples.shape
     out = np.empty((S, N))
     for i0 in range(0, S, start_chunk):
@@ -55,7 +58,7 @@ def log_prob_per_start(ghm: Any, samples: np.ndarray, states: np.ndarray, action
         for j0 in range(0, N, sample_chunk):
             x = torch.as_tensor(samples[i0:i0 + b, j0:j0 + sample_chunk], dtype=torch.float32, device=dev)
             try:
-                lp = ghm.log_prob(x.transpose(0, 1).contiguous(), obs, act)  # (n, b)
+                lp = ghm.log_prob(x.transpose(0, 1).contiguous(), obs, act, **kwargs)  # (n, b)
             except (NotImplementedError, TdflowError) as e:
                 raise NoDensityError(f"{type(e).__name__}: {e}") from e
             if tuple(lp.shape) != (x.shape[1], b):
@@ -67,9 +70,9 @@ def log_prob_per_start(ghm: Any, samples: np.ndarray, states: np.ndarray, action
 
 
 def normalized_nll(ghm: Any, samples: np.ndarray, states: np.ndarray, actions: np.ndarray,
-                   **chunks: int) -> tuple[float, np.ndarray]:
+                   **kwargs: Any) -> tuple[float, np.ndarray]:
     """Mean NLL per dimension over all samples, and its per-start values ``(S,)``."""
     ds = samples.shape[-1]
-    lp = log_prob_per_start(ghm, samples, states, actions, **chunks)
+    lp = log_prob_per_start(ghm, samples, states, actions, **kwargs)
     per_start = -lp.mean(axis=1) / ds
     return float(per_start.mean()), per_start
