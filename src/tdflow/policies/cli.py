@@ -25,7 +25,10 @@ DATA_ENV_VAR = "TDFLOW_DATA"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("task", help="task name, e.g. maze-loop (see `tdflow tasks`)")
     parser.add_argument("--data", default=None,
-                        help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>, then data/<domain>)")
+                        help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
+                        "datasets/<domain>/rnd, where `tdflow collect` writes by default)")
+    parser.add_argument("--reward", default="online", choices=("online", "exorl"),
+                        help="online: r(s', a) with the recorded action (default); exorl: ctrl = 0 relabelling")
     parser.add_argument("--preset", default="cpu", help="TD3 preset: cpu or paper (default cpu)")
     parser.add_argument("--steps", type=int, default=None, help="gradient steps (overrides the preset)")
     parser.add_argument("--bc", type=float, default=None, help="alpha_bc, the BC weight (0 = plain TD3)")
@@ -36,15 +39,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes (default 10; 0 = skip)")
     parser.add_argument("--eval-seed", type=int, default=1000, help="env seed of the first evaluation episode")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
-X
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (default 1: small MLPs gain little, and shared cores lose a lot)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--json", default=None, help="also write the results (returns, timings) to this JSON file")
 
 
 def default_data_dir(domain: str) -> Path:
-    """Where ``--data`` defaults to: ``$TDFLOW_DATA/<domain>`` if set, else ``data/<domain>``."""
+    """Where ``--data`` defaults to: ``$TDFLOW_DATA/<domain>/rnd`` if set, else ``datasets/<domain>/rnd``."""
     root = os.environ.get(DATA_ENV_VAR)
-    return Path(root) / domain if root else Path("data") / domain
+    return (Path(root) if root else Path("datasets")) / domain / "rnd"
 
 
 def _config(args: argparse.Namespace) -> Any:
@@ -95,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError(f"{data_dir}: dataset not found; pass --data DIR or set ${DATA_ENV_VAR} "
                           f"(make one with `tdflow collect {domain} --algo rnd --steps 200000 --out DIR`)")
     out = Path(args.out) if args.out else Path("policies") / f"{args.task}_s{args.seed}.safetensors"
-    data = load_offline(data_dir, args.task, device=device)
+    data = load_offline(data_dir, args.task, device=device, reward=args.reward)
     print(f"{args.task}: {data.obs.shape[0]} transitions from {data_dir}; preset {args.preset}: "
           f"{config.steps} steps, batch {config.batch_size}, hidden {config.hidden}, alpha_bc {config.alpha_bc}")
     policy, summary = train_policy(data, args.task, config, seed=args.seed, progress=not args.no_progress)

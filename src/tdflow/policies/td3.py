@@ -241,7 +241,9 @@ class OfflineArrays:
         """Validate and convert numpy / memory-mapped / torch arrays (copied into memory once)."""
 
         def conv(x: Any, name: str, ndim: int) -> torch.Tensor:
-            t = torch.as_tensor(np.ascontiguousarray(np.asarray(x, dtype=np.float32)))
+            if isinstance(x, torch.Tensor):
+                x = x.detach().cpu().numpy()
+            t = torch.from_numpy(np.array(x, dtype=np.float32, copy=True))  # memory-mapped -> RAM
             if ndim == 1 and t.ndim == 2 and t.shape[1] == 1:
                 t = t[:, 0]
             if t.ndim != ndim:

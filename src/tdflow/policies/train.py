@@ -12,21 +12,35 @@ from tdflow.policies.io import TD3Policy
 from tdflow.policies.td3 import OfflineArrays, TD3Config, train_td3
 
 
-def load_offline(path: str | Path, task: str, device: str = "cpu") -> OfflineArrays:
-    """Load an ExORL-format dataset with rewards relabelled for ``task`` (``tdflow.data.load``).
+REWARD_MODES = ("online", "exorl")
+_CHUNK = 200_000
 
-    Returns float32 tensors obs/action/next_obs and reward ``(N,)`` = r(s', a) for ``task``.
+
+def load_offline(path: str | Path, task: str, device: str = "cpu", reward: str = "online") -> OfflineArrays:
+    """Load an ExORL-format dataset with rewards for ``task`` (``tdflow.data.load``).
+
+    Args:
+        reward: ``"online"`` (default): ``r(s', a)`` with the recorded action as control, i.e. the reward
+            the simulator pays (metamotivo's relabelling); ``"exorl"``: the dataset's ExORL relabelling,
+            where ctrl = 0 so the maze reach tasks' ``small_control`` term is always 1. The two differ
+            only for tasks whose reward depends on the action (the maze reach tasks).
+
+    Returns float32 tensors obs/action/next_obs ``(N, ·)``, reward and discount ``(N,)``.
     """
-    from tdflow import data as tdata
+    from tdflow.data import load
+    from tdflow.envs import reward_fn
 
-    if not hasattr(tdata, "load"):
-        raise TdflowError("tdflow.data.load is not available in this build")
-    ds = tdata.load(path, task=task)
-    missing = [k for k in ("obs", "action", "next_obs", "reward") if getattr(ds, k, None) is None]
-    if missing:
-        raise TdflowError(f"{path}: dataset lacks {', '.join(missing)} for task {task!r}")
-    discount = getattr(ds, "discount", None)
-    return OfflineArrays.from_arrays(ds.obs, ds.action, ds.reward, ds.next_obs, discount, device=device)
+    if reward not in REWARD_MODES:
+        raise TdflowError(f"reward mode must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
+    ds = load(path, task=task)
+    r = ds.reward
+    if reward == "online" and ds.domain == "maze":  # DMC rewards here ignore the action
+        fn = reward_fn(task)
+        r = np.concatenate([
+            np.asarray(fn(np.asarray(ds.next_state[i:i + _CHUNK], np.float64), np.asarray(ds.action[i:i + _CHUNK])))
+            for i in range(0, len(ds), _CHUNK)
+        ])
+    return OfflineArrays.from_arrays(ds.obs, ds.action, r, ds.next_obs, ds.discount, device=device)
 
 
 def train_policy(

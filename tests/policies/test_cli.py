@@ -1,0 +1,72 @@
+"""`tdflow train-policy` end to end on a tiny ExORL folder written from the real simulator."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tdflow.cli import main
+
+
+def _write_exorl(folder, task: str, episodes: int, seed: int = 0) -> None:
+    from tdflow.data import make_episode, write_episode
+    from tdflow.envs import make
+
+    env = make(task, seed=seed)
+    rng = np.random.default_rng(seed)
+    for i in range(episodes):
+        obs, phys, act, rew = [env.reset()], [env.get_state()], [np.zeros(2)], [0.0]
+        last = False
+        while not last:
+            a = rng.uniform(-1, 1, 2)
+            o, r, last = env.step(a)
+            obs.append(o), phys.append(env.get_state()), act.append(a), rew.append(r)
+        write_episode(folder, i, make_episode(np.array(obs), np.array(act), np.array(rew), np.array(phys)))
+
+
+@pytest.fixture(scope="module")
+def exorl_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("maze_exorl")
+    _write_exorl(d, "maze-reach_top_left", episodes=2)
+    return d
+
+
+def test_online_reward_matches_simulator(exorl_dir) -> None:
+    """'online' rewards r(s', a) equal the env's rewards stored in the episodes; 'exorl' ignores control."""
+    from tdflow.data import read_episode
+    from tdflow.policies import load_offline
+
+    data = load_offline(exorl_dir, "maze-reach_top_left", reward="online")
+    stored = np.concatenate([read_episode(p).reward[1:, 0] for p in sorted(exorl_dir.glob("episode_*.npz"))])
+    assert np.allclose(data.reward.numpy(), stored, atol=1e-5)
+    exorl = load_offline(exorl_dir, "maze-reach_top_left", reward="exorl").reward.numpy()
+    assert np.all(exorl >= data.reward.numpy() - 1e-6)  # small_control <= 1
+
+
+def test_train_policy_cli(exorl_dir, tmp_path, capsys) -> None:
+    out, js = tmp_path / "p.safetensors", tmp_path / "r.json"
+    rc = main(["train-policy", "maze-reach_top_left", "--data", str(exorl_dir), "--steps", "40",
+               "--hidden", "16,16", "--episodes", "2", "--out", str(out), "--json", str(js), "--no-progress"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "TD3" in text and "random" in text and "±" in text
+    res = json.loads(js.read_text())
+    assert len(res["td3_returns"]) == 2 and len(res["random_returns"]) == 2
+    from tdflow.policies import load_policy
+
+    pol = load_policy(out, task="maze-reach_top_left")
+    assert pol.meta["config"]["steps"] == 40 and pol.meta["data"] == str(exorl_dir)
+
+
+def test_train_policy_cli_errors(tmp_path, capsys, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("TDFLOW_DATA", raising=False)
+    assert main(["train-policy", "maze-loop"]) == 2
+    err = capsys.readouterr().err
+    assert "datasets/maze/rnd: dataset not found" in err and err.count("\n") == 1
+    assert main(["train-policy", "maze-lop", "--data", str(tmp_path)]) == 2
+    assert "unknown task" in capsys.readouterr().err
+    assert main(["train-policy", "maze-loop", "--data", str(tmp_path), "--preset", "gpu"]) == 2
+    assert "unknown TD3 preset" in capsys.readouterr().err
