@@ -31,7 +31,7 @@ def test_defaults_are_stable_rotation() -> None:
     assert np.allclose(WORLD.A + WORLD.B @ WORLD.K, WORLD.M)
 
 
-@pytest.mark.parametrize("gamma", [0.9, 0.99])
+@pytest.mark.parametrize("gamma", [0.5, 0.9, 0.99, 0.3])  # 0.3 after 0.99: a cached longer table
 def test_moments_match_lyapunov_closed_form(gamma: float) -> None:
     """The mixture's moments against an independent infinite-sum formula.
 

@@ -89,7 +89,6 @@ class ExactWorld(ABC):
     state_dim: int
     action_dim: int
 
-    # ----------------------------------------------------------------------------------- policy
     @abstractmethod
     def _policy(self, s: torch.Tensor) -> torch.Tensor:
         """Deterministic ``π``: float64 ``(B, ds)`` -> ``(B, da)``."""
@@ -111,7 +110,6 @@ class ExactWorld(ABC):
             return a.to(device=obs.device, dtype=dtype)
         return a.numpy().astype(np.float32)
 
-    # ------------------------------------------------------------------------------ dynamics
     @abstractmethod
     def reset_states(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """``n`` start states ``(n, ds)`` (the distribution the policy's occupancy is measured from)."""
@@ -137,7 +135,6 @@ class ExactWorld(ABC):
         nxt = self.step(s_t.repeat(n, 1), a_t.repeat(n, 1), generator)
         return nxt.reshape(n, s_t.shape[0], self.state_dim)
 
-    # ---------------------------------------------------------------------------------- data
     @abstractmethod
     def behaviour_states(self, n: int, generator: torch.Generator | None) -> torch.Tensor:
         """``(n, ds)`` states of the offline data (cover the policy's occupancy)."""
@@ -154,7 +151,6 @@ class ExactWorld(ABC):
         a = self.behaviour_actions(s, g).to(_F64)
         return Transitions(obs=s.float(), action=a.float(), next_obs=self._step(s, a, g).float())
 
-    # -------------------------------------------------------------------------- successor measure
     @abstractmethod
     def successor_sample(self, s: Array, a: Array, gamma: float, n: int,
                          generator: torch.Generator | None = None) -> torch.Tensor:
@@ -270,15 +266,15 @@ class LinearGaussianWorld(ExactWorld):
         """Per-component ``M^{k−1}`` (P), Cholesky ``L_k``, ``W = L_k⁻¹``, ``V = W P``, ``½ log|Σ_k|``."""
         if self._tables and self._tables["P"].shape[0] >= k:
             return {key: v[:k] for key, v in self._tables.items()}
-        k = max(k, 64)
+        size = max(k, 64)  # build a little more than asked so small γ changes do not rebuild
         d = self.state_dim
-        P, S = np.empty((k, d, d)), np.empty((k, d, d))
+        P, S = np.empty((size, d, d)), np.empty((size, d, d))
         P[0], S[0] = np.eye(d), self.noise_cov
-        for j in range(1, k):  # Σ_{k+1} = M Σ_k Mᵀ + Σ_w
+        for j in range(1, size):  # Σ_{k+1} = M Σ_k Mᵀ + Σ_w
             P[j] = self.M @ P[j - 1]
             S[j] = self.M @ S[j - 1] @ self.M.T + self.noise_cov
         L = torch.linalg.cholesky(torch.as_tensor(S))
-        W = torch.linalg.solve_triangular(L, torch.eye(d, dtype=_F64).expand(k, d, d), upper=False)
+        W = torch.linalg.solve_triangular(L, torch.eye(d, dtype=_F64).expand(size, d, d), upper=False)
         P_t = torch.as_tensor(P)
         self._tables = {"P": P_t, "L": L, "W": W, "V": W @ P_t,
                         "half_logdet": torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)}
