@@ -172,3 +172,12 @@ def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "needs 2 finite action values" in capsys.readouterr().err
     assert tdflow_main(["ground-truth", TASK, "--gamma", "0.9", "--policy", str(tmp_path / "nope.pt")]) == 2
     assert "no such policy file" in capsys.readouterr().err
+
+
+def test_control_cost_convention_on_reach_task() -> None:
+    # reward_fn sees ctrl = 0 (small_control = 1); the simulator saw a = (1, 0), i.e.
+    # small_control = 1 − mean(min(a², 1))/5 = 0.9. So sim_rewards = 0.9 · rewards exactly.
+    gt = ground_truth("maze-reach_top_right", Push(), 0.9, policy_id="push+x", num_starts=2, horizon=400,
+                      num_samples=8, cache_dir=None, progress=False)
+    assert gt.rewards.max() > 0.1  # the ball passes near the top-right goal
+    np.testing.assert_allclose(gt.sim_rewards, 0.9 * gt.rewards, atol=1e-5)
