@@ -1,0 +1,34 @@
+"""``tdflow bench <name>``: each benchmark is a module here with ``add_arguments(parser)`` and
+``run(args)``; this file only dispatches, so benchmarks are added without touching each other."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+BENCHES: dict[str, tuple[str, str]] = {
+    "exact": ("tdflow.bench.exact", "all methods on worlds with exact successor measures: KL/dim, EMD, ratios"),
+    "speed": ("tdflow.bench.speed", "matmul rate, train-step throughput and FLOP utilisation, sampling/NLL"),
+    "gradvar": ("tdflow.bench.gradvar", "per-step gradient variance of the TD losses against gamma"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    for name, (module, help_) in BENCHES.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        p.set_defaults(_bench_module=module)
+        try:
+            importlib.import_module(module).add_arguments(p)
+        except ModuleNotFoundError as e:
+            if e.name != module:
+                raise
+            p.set_defaults(_bench_missing=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    if getattr(args, "_bench_missing", False):
+        from tdflow.errors import TdflowError
+
+        raise TdflowError(f"benchmark {args.bench!r} is not implemented in this version")
+    return int(importlib.import_module(args._bench_module).run(args) or 0)
