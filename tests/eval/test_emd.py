@@ -57,6 +57,9 @@ def test_batched_matches_loop() -> None:
     out = batched_emd(X, Y, "euclidean")
     assert out.shape == (3,)
     np.testing.assert_allclose(out, [emd(X[b], Y[b], "euclidean") for b in range(3)])
+    np.testing.assert_array_equal(batched_emd(X, Y, "euclidean", num_workers=2), out)
+    with pytest.raises(TdflowError, match="num_workers must be a positive integer, got 0"):
+        batched_emd(X, Y, num_workers=0)
 
 
 def test_bad_inputs() -> None:

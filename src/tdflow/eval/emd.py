@@ -12,11 +12,13 @@ Both point sets get uniform weights; the problem is solved exactly by the networ
 
 from __future__ import annotations
 
+from concurrent.futures import ProcessPoolExecutor
 from typing import Literal
 
 import numpy as np
 import ot
 import torch
+from tqdm.auto import tqdm
 
 from tdflow.errors import TdflowError
 
@@ -88,8 +90,13 @@ def emd(x: np.ndarray | torch.Tensor, y: np.ndarray | torch.Tensor, cost: Cost =
     return float(value)
 
 
+def _emd_pair(args: tuple[np.ndarray, np.ndarray, str]) -> float:
+    return emd(args[0], args[1], args[2])  # type: ignore[arg-type]
+
+
 def batched_emd(
-    X: np.ndarray | torch.Tensor, Y: np.ndarray | torch.Tensor, cost: Cost = "sqeuclidean"
+    X: np.ndarray | torch.Tensor, Y: np.ndarray | torch.Tensor, cost: Cost = "sqeuclidean",
+    num_workers: int = 1, progress: bool = False,
 ) -> np.ndarray:
     """:func:`emd` for each pair ``(X[b], Y[b])``.
 
@@ -97,6 +104,9 @@ def batched_emd(
         X: ``(B, n, d)``.
         Y: ``(B, m, d)``.
         cost: ground cost.
+        num_workers: processes to spread the ``B`` independent problems over (the network simplex
+            is single-threaded and holds the GIL; one 2048×2048 problem takes ~1–2 s).
+        progress: show a progress bar over the ``B`` problems.
 
     Returns:
         ``(B,)`` float64 array of transport costs.
@@ -105,4 +115,11 @@ def batched_emd(
     Ya = _as_points(Y, "Y", 3)
     if Xa.shape[0] != Ya.shape[0] or Xa.shape[2] != Ya.shape[2]:
         raise TdflowError(f"batched_emd: X has shape {Xa.shape} but Y has {Ya.shape} (need same B and d)")
-    return np.array([emd(Xa[b], Ya[b], cost) for b in range(Xa.shape[0])], dtype=np.float64)
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
+        raise TdflowError(f"batched_emd: num_workers must be a positive integer, got {num_workers!r}")
+    jobs = [(Xa[b], Ya[b], cost) for b in range(Xa.shape[0])]
+    bar = dict(total=len(jobs), desc=f"emd ({cost})", disable=not progress, mininterval=1.0)
+    if num_workers == 1 or len(jobs) == 1:
+        return np.array([_emd_pair(j) for j in tqdm(jobs, **bar)], dtype=np.float64)
+    with ProcessPoolExecutor(max_workers=min(num_workers, len(jobs))) as pool:
+        return np.array(list(tqdm(pool.map(_emd_pair, jobs), **bar)), dtype=np.float64)

@@ -14,10 +14,9 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from tdflow.errors import TdflowError
-from tdflow.eval.emd import COSTS, emd
+from tdflow.eval.emd import COSTS, batched_emd
 from tdflow.eval.ground_truth import GroundTruth
 from tdflow.eval.nll import NoDensityError, model_device, normalized_nll
 from tdflow.eval.value import RewardFn, mse, value_from_samples
@@ -58,12 +57,12 @@ def sample_model(ghm: Any, gt: GroundTruth, num_samples: int, generator: torch.G
 
 
 def emd_metrics(model_samples: np.ndarray, gt: GroundTruth, costs: Sequence[str] = COSTS,
-                progress: bool = True) -> dict[str, Any]:
+                num_workers: int = 1, progress: bool = True) -> dict[str, Any]:
     """Per-start EMD for each cost; returns ``{"emd_<cost>": mean, "per_start": {...: (S,)}}``."""
     out: dict[str, Any] = {"per_start": {}}
     for cost in costs:
-        vals = np.array([emd(gt.samples[i], model_samples[i], cost)  # type: ignore[arg-type]
-                         for i in tqdm(range(gt.num_starts), desc=f"emd ({cost})", disable=not progress)])
+        vals = batched_emd(gt.samples, model_samples, cost,  # type: ignore[arg-type]
+                           num_workers=num_workers, progress=progress)
         out[f"emd_{cost}"] = float(vals.mean())
         out["per_start"][f"emd_{cost}"] = vals
     return out
@@ -81,7 +80,8 @@ def value_metrics(model_samples: np.ndarray, gt: GroundTruth, reward_fn: RewardF
 def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_samples: int = 2048,
              metrics: Sequence[str] = METRICS, generator: torch.Generator | None = None,
              emd_costs: Sequence[str] = COSTS, z: Any | None = None,
-             nll_kwargs: dict[str, Any] | None = None, progress: bool = True) -> dict[str, Any]:
+             nll_kwargs: dict[str, Any] | None = None, emd_workers: int = 1,
+             progress: bool = True) -> dict[str, Any]:
     """All requested metrics of ``ghm`` against ``gt``.
 
     Args:
@@ -94,6 +94,8 @@ def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_s
         emd_costs: which EMD ground costs to report.
         z: policy latent for a policy-conditioned GHM (passed to ``sample`` and ``log_prob``).
         nll_kwargs: extra keyword arguments for ``ghm.log_prob`` (e.g. ``num_steps``, ``divergence``).
+        emd_workers: processes for the per-start EMDs (64 × 2 costs × ~1.5 s serially).
+        progress: show a progress bar over the start states of each EMD.
 
     Returns:
         Flat dict of floats (``emd_sqeuclidean``, ``emd_euclidean``, ``nll``, ``mse_v``,
@@ -113,7 +115,7 @@ def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_s
         model_samples = sample_model(ghm, gt, num_samples, generator, z)
     if "emd" in metrics:
         assert model_samples is not None
-        part = emd_metrics(model_samples, gt, emd_costs, progress)
+        part = emd_metrics(model_samples, gt, emd_costs, emd_workers, progress)
         result["per_start"].update(part.pop("per_start"))
         result.update(part)
     if "nll" in metrics and getattr(ghm, "has_density", True) is False:
