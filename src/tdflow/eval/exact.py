@@ -16,7 +16,6 @@ training data. Shapes follow the GHM API: samples are ``(n, batch, ds)``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import numpy as np
@@ -184,6 +183,5 @@ def baseline_table(world: ExactWorld, gammas: tuple[float, ...] = (0.9, 0.95, 0.
     for gamma in gammas:
         g = torch.Generator().manual_seed(seed)
         s, a = evaluation_points(world, points, g)
-        row = {"gamma": gamma, **baselines(world, s, a, gamma, n, g, cost)}
-        rows.append({k: (v if math.isfinite(v) else float("inf")) for k, v in row.items()})
+        rows.append({"gamma": gamma, **baselines(world, s, a, gamma, n, g, cost)})
     return rows
