@@ -1,0 +1,172 @@
+"""``tdflow bench gradvar``: measured per-sample gradient variance of TD-CFM, TD-CFM(C) and TD²-CFM
+against gamma on an exact world (paper Theorems 2, 3).
+
+One TD²-CFM GHM is trained on the world's off-policy data; its networks are then *fixed* and every
+method's loss is evaluated on them at each gamma, so the only thing that changes between columns is
+the loss (and between rows the discount in that loss). ``--target ema`` (default) uses the run's EMA
+target network as the target, as in training; ``--target online`` uses the online network for both.
+See ``docs/gradient_variance.md`` for what is measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+import tdflow
+from tdflow.envs.toy import make_world
+from tdflow.errors import TdflowError, check_gamma
+from tdflow.eval.gradvar import BatchSource, compare_methods
+from tdflow.models.vector_field import NetConfig
+from tdflow.training.checkpoint import load_checkpoint
+from tdflow.training.trainer import DeviceData
+
+WORLD_NAMES = {"linear": "linear-gaussian", "ring": "ring"}
+METHODS = ("td-cfm", "td-cfm-c", "td2-cfm")
+LABELS = {"td-cfm": "TD-CFM", "td-cfm-c": "TD-CFM(C)", "td2-cfm": "TD²-CFM", "td-dd": "TD-DD", "td2-dd": "TD²-DD"}
+
+
+@dataclass(frozen=True)
+class Setup:
+    """Fixed networks and a batch source on an exact world (states normalised as the GHM saw them)."""
+
+    nets: nn.ModuleDict
+    target: nn.ModuleDict
+    batch_source: BatchSource
+    meta: dict[str, Any]
+
+
+def trained_setup(world: str = "linear", steps: int = 1000, train_gamma: float = 0.9, seed: int = 0,
+                  target: str = "ema", dataset_size: int = 20_000, net: NetConfig | None = None,
+                  progress: bool = False, **overrides: Any) -> Setup:
+    """Train a TD²-CFM GHM (``preset="tiny"``) on ``world`` and return its fixed networks.
+
+    Args:
+        world: ``"linear"`` (LinearGaussianWorld) or ``"ring"``.
+        steps: training steps. train_gamma: the discount it is trained with.
+        target: ``"ema"`` (the run's EMA target network) or ``"online"`` (online net as target too).
+        net: network sizes (default: the tiny preset's).
+    """
+    _check_world(world)
+    if target not in ("ema", "online"):
+        raise TdflowError(f"target must be 'ema' or 'online', got {target!r}")
+    w = make_world(WORLD_NAMES[world])
+    data = w.dataset(dataset_size, seed=seed)
+    if net is not None:
+        overrides.update(widths=net.widths, cond_widths=net.cond_widths, time_freq_dim=net.time_freq_dim,
+                         time_widths=net.time_widths)
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt = Path(tmp) / "gradvar.pt"
+        ghm = tdflow.train(data, w.policy, method="td2-cfm", gamma=check_gamma(train_gamma), steps=steps, seed=seed,
+                           device="cpu", preset="tiny", checkpoint=ckpt, progress=progress, **overrides)
+        payload = load_checkpoint(ckpt)
+    nets = ghm.nets.train()
+    tgt = nets
+    if target == "ema":
+        tgt = copy.deepcopy(nets)
+        tgt.load_state_dict(payload["target"])
+    tgt.requires_grad_(target == "online")  # the online net must keep requires_grad when it is the target
+    next_action = torch.as_tensor(w.policy(data.next_obs.numpy()), dtype=torch.float32)
+    dd = DeviceData((data.obs - ghm.mean) / ghm.std, data.action.float(), (data.next_obs - ghm.mean) / ghm.std,
+                    next_action)
+    meta = {"world": WORLD_NAMES[world], "steps": steps, "train_gamma": train_gamma, "seed": seed,
+            "target": target, "num_params": sum(p.numel() for p in nets.parameters())}
+    return Setup(nets, tgt, dd.sample, meta)
+
+
+def _check_world(world: str) -> None:
+    if world not in WORLD_NAMES:
+        raise TdflowError(f"world must be one of {', '.join(WORLD_NAMES)}, got {world!r}")
+
+
+def format_table(rows: list[dict[str, Any]], methods: tuple[str, ...] = METHODS, key: str = "sigma2") -> str:
+    """The γ table: σ² ± s.e. per method, TD-CFM/TD²-CFM ratio, paired gap ± s.e. and gap/γ²."""
+    head = ["gamma"] + [f"{key}({LABELS.get(m, m)})" for m in methods]
+    has_pair = "td-cfm" in methods and "td2-cfm" in methods
+    if has_pair:
+        head += ["ratio TD/TD²", "gap TD-TD²", "gap/gamma²"]
+    if "td-cfm-c" in methods and "td2-cfm" in methods:
+        head += ["gap C-TD²"]
+    lines = [" | ".join(head), " | ".join("---" for _ in head)]
+    for row in rows:
+        g = row["gamma"]
+        cells = [f"{g:.2f}"] + [f"{row[m][key]:.4g} ± {row[m][key + '_se']:.2g}" for m in methods]
+        if has_pair:
+            d, se = row["gap"][key]["td-cfm"]
+            cells += [f"{row['td-cfm'][key] / row['td2-cfm'][key]:.3g}", f"{d:.4g} ± {se:.2g}", f"{d / g**2:.4g}"]
+        if "td-cfm-c" in methods and "td2-cfm" in methods:
+            d, se = row["gap"][key]["td-cfm-c"]
+            cells += [f"{d:.4g} ± {se:.2g}"]
+        lines.append(" | ".join(cells))
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict[str, Any]], methods: tuple[str, ...], path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gammas = [r["gamma"] for r in rows]
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for m in methods:
+        ax.errorbar(gammas, [r[m]["sigma2"] for r in rows], yerr=[2 * r[m]["sigma2_se"] for r in rows],
+                    marker="o", capsize=3, label=LABELS.get(m, m))
+    ax.set_xlabel("gamma")
+    ax.set_ylabel("per-sample Tr Cov[grad] (σ²)")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--world", default="linear", choices=sorted(WORLD_NAMES), help="exact world")
+    parser.add_argument("--steps", type=int, default=1000, help="TD²-CFM training steps (tiny preset)")
+    parser.add_argument("--train-gamma", type=float, default=0.9, help="discount the checkpoint is trained with")
+    parser.add_argument("--gammas", type=float, nargs="+", default=[0.5, 0.8, 0.9, 0.95, 0.99])
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), help="registry names (flow/diffusion)")
+    parser.add_argument("--target", default="ema", choices=["ema", "online"], help="target network")
+    parser.add_argument("--num-batches", type=int, default=8, help="groups (standard errors from their spread)")
+    parser.add_argument("--batch-size", type=int, default=256, help="transitions per group")
+    parser.add_argument("--replicas", type=int, default=1,
+                        help="noise draws per transition; > 1 also reports the algorithm-noise variance")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--out", default=None, help="PNG figure of sigma² vs gamma")
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(max(1, args.threads))
+    _check_world(args.world)
+    if args.steps < 1:
+        raise TdflowError(f"--steps must be >= 1, got {args.steps}")
+    gammas = [check_gamma(g) for g in args.gammas]
+    methods = tuple(args.methods)
+    setup = trained_setup(args.world, args.steps, args.train_gamma, args.seed, args.target, progress=True)
+    print(f"# {setup.meta}")
+    rows = compare_methods(methods, setup.nets, setup.target, setup.batch_source, gammas,
+                           reference="td2-cfm" if "td2-cfm" in methods else methods[0],
+                           num_batches=args.num_batches, batch_size=args.batch_size, replicas=args.replicas,
+                           seed=args.seed + 1, progress=True)
+    keys = ["sigma2"] + (["sigma2_algo"] if args.replicas > 1 else [])
+    for key in keys:
+        print(f"\n## {key} (per-sample; ± = standard error over {args.num_batches} groups, gaps paired)")
+        print(format_table(rows, methods, key))
+    print("\n## mean gradient ||E g||² and SNR = ||E g||² / sigma2")
+    for row in rows:
+        cells = [f"{LABELS.get(m, m)} {row[m]['mean_sq_norm']:.3g} (snr {row[m]['snr']:.3g})" for m in methods]
+        print(f"{row['gamma']:.2f}: " + "; ".join(cells))
+    if args.out:
+        plot(rows, methods, args.out)
+        print(f"# figure written to {args.out}")
+    return 0
