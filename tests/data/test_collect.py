@@ -28,10 +28,10 @@ def test_rnd_collector_tiny(tmp_path: Path) -> None:
     assert (meta["algo"], meta["preset"], meta["seed"], meta["steps"], meta["domain"]) == ("rnd", "cpu", 3, 400, "maze")
     cfg = meta["rnd_config"]
     assert cfg["hidden_dim"] == 32 and cfg["update_every_steps"] == PRESETS["cpu"].update_every_steps
-    # Updates start after the seed frames and the first finished episode (step 100), one per
-    # update_every_steps steps.
+    # Updates start once the seed frames are over and the first episode (steps 1..100) is in the
+    # replay, i.e. from step 101 on, one every update_every_steps steps.
     every = PRESETS["cpu"].update_every_steps
-    assert meta["num_updates"] == len(range(100 + every - 100 % every if 100 % every else 100, 401, every))
+    assert meta["num_updates"] == len([s for s in range(101, 401) if s % every == 0])
     assert set(meta["versions"]) >= {"mujoco", "dm_control", "torch", "tdflow"}
     ds = load(out)
     assert len(ds) == 400 and np.all(np.abs(ds.action) <= 1)
