@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tdflow.data import exorl, load
 from tdflow.data.dataset import CACHE_DIR
@@ -57,3 +58,13 @@ def test_copied_dataset_reuses_its_cache(maze_copy: Path, tmp_path: Path) -> Non
     ds = load(dst)
     assert ds.cache.parent == dst / CACHE_DIR and len(list((dst / CACHE_DIR).iterdir())) == 1
     assert len(ds) == 210
+
+
+def test_read_only_dataset_caches_elsewhere(maze_copy: Path, tmp_path: Path,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("TDFLOW_CACHE", str(tmp_path / "cache"))
+    real_access = os.access
+    # Permissions are not enforced for root, so say the dataset folder is read-only.
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == maze_copy else real_access(p, mode))
+    ds = load(maze_copy)
+    assert len(ds) == 210 and ds.cache.parent.parent == tmp_path / "cache" and not (maze_copy / CACHE_DIR).exists()

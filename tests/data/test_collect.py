@@ -85,3 +85,15 @@ def test_collect_dmc_domains(tmp_path: Path) -> None:
         ds = load(tmp_path / domain)
         assert ds.domain == domain and (ds.obs.shape[1], ds.action.shape[1], ds.physics.shape[1]) == dims
     assert load(tmp_path / "quadruped").state.shape == (30, 83)  # GHM state: obs + root height, quaternion
+
+
+def test_set_overrides(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tdflow.data.cli import parse_overrides
+
+    assert parse_overrides(["lr=3e-3", "bf16=true", "batch_size=64"]) == {"lr": 3e-3, "bf16": True, "batch_size": 64}
+    for bad, msg in ((["lr=abc"], "'abc' is not a valid float"), (["width=3"], "expected FIELD=VALUE"),
+                     (["bf16=maybe"], "not a valid bool")):
+        with pytest.raises(TdflowError, match=msg):
+            parse_overrides(bad)
+    assert main(["collect", "maze", "--steps", "10", "--out", str(tmp_path), "--set", "lr=x"]) == 2
+    assert "tdflow: error: --set 'lr=x'" in capsys.readouterr().err

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import fields
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from tdflow.data import envs_adapter as ea
 from tdflow.data.collect import ALGOS, CollectConfig, collect
-from tdflow.data.rnd import PRESETS
+from tdflow.data.rnd import PRESETS, RNDConfig
+from tdflow.errors import TdflowError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=tuple(PRESETS), default="cpu",
                         help="rnd settings: cpu (scaled for 2 CPU cores) or urlb (URLB's, for a GPU)")
     parser.add_argument("--device", default="auto", help="torch device for rnd (default: cuda if available)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override one RNDConfig field of the preset, e.g. --set lr=3e-4 (repeatable)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch CPU threads (default 1: the simulator runs in between, on the same core)")
 
@@ -29,7 +34,9 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     torch.set_flush_denormal(True)  # denormals in tiny gradients can slow CPU matmuls many-fold
     out = Path(args.out) if args.out else Path("datasets") / args.domain / args.algo
-    result = collect(CollectConfig(args.domain, args.algo, args.steps, out, args.seed, args.preset, args.device))
+    cfg = CollectConfig(args.domain, args.algo, args.steps, out, args.seed, args.preset, args.device,
+                        overrides=parse_overrides(args.overrides))
+    result = collect(cfg)
     print(f"wrote {result.num_episodes} episodes ({result.steps} transitions) to {result.buffer}")
     print(f"collector throughput: {result.steps_per_s:.0f} env steps/s overall ({result.wall_s:.1f} s); "
           f"simulator only ({args.domain}): {result.sim_steps_per_s:.0f} steps/s")
@@ -41,6 +48,27 @@ def run(args: argparse.Namespace) -> int:
         print(f"figure: {fig}")
         _add_coverage(out, fractions)
     return 0
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["lr=3e-4", "bf16=true"]`` -> ``{"lr": 0.0003, "bf16": True}``, typed like the RNDConfig field."""
+    types = {f.name: f.type for f in fields(RNDConfig)}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in types:
+            raise TdflowError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(types)}")
+        kind = types[key] if isinstance(types[key], str) else types[key].__name__
+        try:
+            if kind == "bool":
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                out[key] = value.lower() in ("true", "1")
+            else:
+                out[key] = int(value) if kind == "int" else float(value)
+        except ValueError:
+            raise TdflowError(f"--set {item!r}: {value!r} is not a valid {kind}") from None
+    return out
 
 
 def _add_coverage(out: Path, fractions: dict[str, float]) -> None:

@@ -177,9 +177,19 @@ def _cache_key(files: list[Path]) -> str:
     return h.hexdigest()[:20]
 
 
+def cache_root(folder: Path) -> Path:
+    """``<folder>/.tdflow_cache``, or, if the dataset folder is read-only (e.g. a shared ExORL download),
+    ``$TDFLOW_CACHE`` (default ``~/.cache/tdflow``) / a hash of the folder's absolute path."""
+    root = folder / CACHE_DIR
+    if root.is_dir() and os.access(root, os.W_OK) or not root.exists() and os.access(folder, os.W_OK):
+        return root
+    base = Path(os.environ.get("TDFLOW_CACHE", Path.home() / ".cache" / "tdflow"))
+    return base / hashlib.sha1(str(folder.resolve()).encode()).hexdigest()[:16]
+
+
 def _build_cache(folder: Path, files: list[Path], progress: bool) -> Path:
     """Convert ``files`` into contiguous ``.npy`` arrays under the cache folder (once) and return it."""
-    cache = folder / CACHE_DIR / _cache_key(files)
+    cache = cache_root(folder) / _cache_key(files)
     if (cache / "info.json").exists():
         return cache
     lengths = [parse_episode_name(f)[1] for f in files]
