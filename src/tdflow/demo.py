@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 import torch
 
-DEFAULT_STEPS = 50_000
+DEFAULT_STEPS = 30_000  # about a minute on an idle core; coverage is then mostly the start room and one more
 
 
 @dataclass

@@ -55,7 +55,7 @@ class Batch:
     index: np.ndarray  # (B,) transition indices into the dataset
 
 
-@dataclass
+@dataclass(eq=False)  # arrays: no element-wise __eq__
 class OfflineDataset:
     """``N`` transitions ``(s, a, s')`` of one domain, memory-mapped from the cache.
 
