@@ -90,11 +90,12 @@ class TD3Config:
 
 
 # "paper": the TD3 / TD3+BC reference scale (1M steps, batch 256, 256-256 MLPs), since the paper gives
-# no TD3 settings. "cpu": a few minutes per task on one CPU core; alpha_bc and steps tuned on the
-# maze tasks (docs/policies.md).
+# no TD3 settings. "cpu": about 1-2 minutes of one free CPU core per task; 128-wide nets halve the cost
+# of the 256-wide ones, which matters on a shared machine; alpha_bc chosen on maze-loop
+# (docs/policies.md has what was tried and the measured returns).
 PRESETS: dict[str, TD3Config] = {
     "paper": TD3Config(),
-    "cpu": TD3Config(steps=25_000, batch_size=256, hidden=(256, 256), alpha_bc=0.1),
+    "cpu": TD3Config(steps=15_000, batch_size=256, hidden=(128, 128), alpha_bc=0.4),
 }
 
 
