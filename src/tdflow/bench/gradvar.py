@@ -140,6 +140,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=256, help="transitions per group")
     parser.add_argument("--replicas", type=int, default=1,
                         help="noise draws per transition; > 1 also reports the algorithm-noise variance")
+    parser.add_argument("--per-gamma", action="store_true",
+                        help="train one checkpoint per gamma (at that gamma) instead of one at --train-gamma")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--out", default=None, help="PNG figure of sigma² vs gamma")
@@ -152,12 +154,18 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError(f"--steps must be >= 1, got {args.steps}")
     gammas = [check_gamma(g) for g in args.gammas]
     methods = tuple(args.methods)
-    setup = trained_setup(args.world, args.steps, args.train_gamma, args.seed, args.target, progress=True)
-    print(f"# {setup.meta}")
-    rows = compare_methods(methods, setup.nets, setup.target, setup.batch_source, gammas,
-                           reference="td2-cfm" if "td2-cfm" in methods else methods[0],
-                           num_batches=args.num_batches, batch_size=args.batch_size, replicas=args.replicas,
-                           seed=args.seed + 1, progress=True)
+    ref = "td2-cfm" if "td2-cfm" in methods else methods[0]
+    kw = dict(reference=ref, num_batches=args.num_batches, batch_size=args.batch_size, replicas=args.replicas,
+              seed=args.seed + 1, progress=True)
+    # Default: one checkpoint, every gamma evaluated on the same fixed networks. --per-gamma: a checkpoint
+    # trained at each gamma (the situation of a practitioner who trains at that horizon).
+    train_gammas = gammas if args.per_gamma else [args.train_gamma]
+    rows = []
+    for tg in train_gammas:
+        setup = trained_setup(args.world, args.steps, tg, args.seed, args.target, progress=True)
+        print(f"# {setup.meta}")
+        rows += compare_methods(methods, setup.nets, setup.target, setup.batch_source,
+                                [tg] if args.per_gamma else gammas, **kw)
     keys = ["sigma2"] + (["sigma2_algo"] if args.replicas > 1 else [])
     for key in keys:
         print(f"\n## {key} (per-sample; ± = standard error over {args.num_batches} groups, gaps paired)")

@@ -254,9 +254,9 @@ def _minibatch_variance(method: Method, nets: nn.ModuleDict, target: nn.ModuleDi
     mean = gs.mean(0)
     return {
         "method": method.name, "gamma": gamma, "num_samples": num_batches * batch_size, "num_params": gs.shape[1],
-        "sigma2_batch": sigma2_batch, "sigma2_batch_se": float(dev.std(ddof=1) / math.sqrt(num_batches)),
+        "sigma2_batch": sigma2_batch, "sigma2_batch_se": float(dev.std() / math.sqrt(num_batches)),
         "sigma2": batch_size * sigma2_batch,
-        "sigma2_se": batch_size * float(dev.std(ddof=1) / math.sqrt(num_batches)),
+        "sigma2_se": batch_size * float(dev.std() / math.sqrt(num_batches)),
         "mean_sq_norm": float((mean * mean).sum()) - sigma2_batch / num_batches,
         "snr": (float((mean * mean).sum()) - sigma2_batch / num_batches) / (batch_size * sigma2_batch),
     }
