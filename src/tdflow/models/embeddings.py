@@ -7,6 +7,8 @@ import math
 import torch
 from torch import nn
 
+from tdflow.models.activations import Mish
+
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
     """Transformer-style sinusoidal features of ``t`` ``(B,)`` -> ``(B, dim)``.
@@ -23,7 +25,7 @@ def sinusoidal_embedding(t: torch.Tensor, dim: int, max_period: float = 10_000.0
     return emb
 
 
-def mlp(sizes: list[int], act: type[nn.Module] = nn.Mish, final_act: bool = True) -> nn.Sequential:
+def mlp(sizes: list[int], act: type[nn.Module] = Mish, final_act: bool = True) -> nn.Sequential:
     """``Linear -> act`` stack through ``sizes``; ``final_act`` keeps the activation after the last layer."""
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from tdflow.models.activations import Mish
+
 from tdflow.models.embeddings import mlp
 from tdflow.models.vector_field import FiLMBlock, NetConfig
 
@@ -13,7 +15,7 @@ class ResMLP(nn.Module):
     """``f(x | c)``: ``(B, in_dim), (B, cond_dim) -> (B, out_dim)``; FiLM residual blocks, no time input."""
 
     def __init__(self, in_dim: int, out_dim: int, cond_dim: int, cfg: NetConfig = NetConfig(),
-                 act: type[nn.Module] = nn.Mish):
+                 act: type[nn.Module] = Mish):
         super().__init__()
         w = list(cfg.widths)
         self.cond = mlp([cond_dim, *cfg.cond_widths], act=act)

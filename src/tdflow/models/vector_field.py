@@ -21,6 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from tdflow.models.activations import Mish
+
 from tdflow.models.embeddings import TimeEmbedding, mlp
 
 
@@ -44,7 +46,7 @@ class FiLMBlock(nn.Module):
     The FiLM parameters come from ``film_cond`` ``(B, 2 * out)``, precomputed by the caller.
     """
 
-    def __init__(self, in_dim: int, out_dim: int, act: type[nn.Module] = nn.Mish):
+    def __init__(self, in_dim: int, out_dim: int, act: type[nn.Module] = Mish):
         super().__init__()
         self.lin1 = nn.Linear(in_dim, out_dim)
         self.lin2 = nn.Linear(out_dim, out_dim)

@@ -1,0 +1,113 @@
+"""``tdflow bench exact``: every method on worlds whose successor measure is known exactly.
+
+For each method it trains a GHM on the world's off-policy dataset with ``tdflow.train`` and reports,
+on conditioning points drawn from the policy's occupancy (never the training set):
+KL(m ‖ m̃)/dim (flows and diffusion), the EMD to exact samples, and that EMD's ratio to the one-step
+predictor's (the exact P(.|s, a), i.e. a perfect gamma = 0 model), next to the best constant
+Gaussian's EMD and the finite-sample floor (EMD between two exact sample sets).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+import tdflow
+from tdflow.envs.toy import ExactWorld, make_world
+from tdflow.eval import exact as ex
+from tdflow.methods import METHODS
+
+
+@dataclass(frozen=True)
+class ExactBenchConfig:
+    world: str = "linear-gaussian"
+    gamma: float = 0.95
+    steps: int = 15_000
+    dataset_size: int = 100_000
+    eval_points: int = 32
+    eval_samples: int = 512
+    seed: int = 0
+    preset: str = "cpu"
+
+
+def baselines(world: ExactWorld, s: torch.Tensor, a: torch.Tensor, gamma: float, n: int, seed: int) -> dict:
+    """EMDs of the one-step predictor, the best constant Gaussian and the two-sample floor."""
+    g = torch.Generator().manual_seed(seed + 1)
+    one = ex.emd_to_exact(world, lambda s_, a_, n_: world.one_step_sample(s_, a_, n_, g), s, a, gamma, n, g)
+    mean, cov = ex.fit_constant_gaussian(world, s, a, gamma, 4 * n, g)
+    const = ex.emd_to_exact(world, ex.gaussian_sampler(mean, cov, g), s, a, gamma, n, g)
+    floor = ex.emd_to_exact(world, lambda s_, a_, n_: world.successor_sample(s_, a_, gamma, n_, g), s, a, gamma, n, g)
+    return {"one_step": one, "constant_gaussian": const, "floor": floor}
+
+
+def evaluate_ghm(ghm: tdflow.GHM, world: ExactWorld, s: torch.Tensor, a: torch.Tensor, gamma: float, n: int,
+                 seed: int, kl_samples: int | None = None) -> dict:
+    """KL/dim (if the model has a density) and EMD of one GHM against the exact successor measure."""
+    g = torch.Generator().manual_seed(seed + 2)
+    out = {"emd": ex.emd_to_exact(world, lambda s_, a_, n_: ghm.sample(s_, a_, n_, seed=seed), s, a, gamma, n, g)}
+    if ghm.has_density:
+        out["kl_per_dim"] = ex.kl_per_dim(world, ghm.log_prob, s, a, gamma, kl_samples or n, g)
+    return out
+
+
+def run_exact(cfg: ExactBenchConfig, methods: list[str], progress: bool = True, **overrides) -> dict:
+    """Train and evaluate ``methods``; returns ``{"baselines": ..., "rows": [...]}``."""
+    world = make_world(cfg.world)
+    data = world.dataset(cfg.dataset_size, seed=cfg.seed)
+    s, a = ex.evaluation_points(world, cfg.eval_points, torch.Generator().manual_seed(10_000 + cfg.seed))
+    base = baselines(world, s, a, cfg.gamma, cfg.eval_samples, cfg.seed)
+    rows = []
+    for m in methods:
+        t0 = time.perf_counter()
+        ghm = tdflow.train(data, world.policy, method=m, gamma=cfg.gamma, steps=cfg.steps, seed=cfg.seed,
+                           device="cpu", preset=cfg.preset, progress=progress, **overrides)
+        train_s = time.perf_counter() - t0
+        res = evaluate_ghm(ghm, world, s, a, cfg.gamma, cfg.eval_samples, cfg.seed)
+        res.update(method=m, train_seconds=train_s, emd_ratio_one_step=res["emd"] / base["one_step"],
+                   ema=ghm.meta["ema"])
+        rows.append(res)
+    return {"config": asdict(cfg), "baselines": base, "rows": rows}
+
+
+def format_table(result: dict) -> str:
+    b = result["baselines"]
+    c = result["config"]
+    lines = [f"world={c['world']} gamma={c['gamma']} steps={c['steps']} seed={c['seed']} preset={c['preset']}",
+             f"baselines (EMD, sq. Euclidean): one-step {b['one_step']:.4f} | constant Gaussian "
+             f"{b['constant_gaussian']:.4f} | two-sample floor {b['floor']:.4f}",
+             f"{'method':10s} {'KL/dim':>9s} {'EMD':>9s} {'EMD/one-step':>13s} {'train s':>8s}"]
+    for r in result["rows"]:
+        kl = f"{r['kl_per_dim']:.4f}" if "kl_per_dim" in r else "—"
+        lines.append(f"{r['method']:10s} {kl:>9s} {r['emd']:9.4f} {r['emd_ratio_one_step']:13.3f} "
+                     f"{r['train_seconds']:8.1f}")
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    d = ExactBenchConfig()
+    p.add_argument("--world", default=d.world, choices=["linear-gaussian", "ring"])
+    p.add_argument("--gamma", type=float, default=d.gamma)
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--methods", default="all", help="comma-separated names, or 'all' (mc-cfm excluded: needs MC data)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--preset", default=d.preset)
+    p.add_argument("--eval-points", type=int, default=d.eval_points)
+    p.add_argument("--eval-samples", type=int, default=d.eval_samples)
+    p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
+
+
+def run(args: argparse.Namespace) -> int:
+    methods = [m for m in METHODS if m != "mc-cfm"] if args.methods == "all" else args.methods.split(",")
+    cfg = ExactBenchConfig(world=args.world, gamma=args.gamma, steps=args.steps, seed=args.seed,
+                           preset=args.preset, eval_points=args.eval_points, eval_samples=args.eval_samples)
+    result = run_exact(cfg, methods)
+    print(format_table(result))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=2))
+    return 0
