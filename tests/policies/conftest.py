@@ -46,3 +46,9 @@ def _one_thread() -> None:
     import torch
 
     torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def rollouts():
+    """The :func:`maze_rollouts` generator, for tests that need another task or size."""
+    return maze_rollouts
