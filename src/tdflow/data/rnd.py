@@ -51,11 +51,11 @@ class RNDConfig:
 PRESETS: dict[str, RNDConfig] = {
     "urlb": RNDConfig(),
     # Same algorithm, scaled for 2 CPU cores: 8x narrower networks, 8x smaller batches and an update
-    # every 4 steps instead of 2, i.e. 1/4 of the updates; the learning rate is raised 10x so that
-    # the fewer updates still move the actor (measured, docs/data.md: at 1e-4 the explorer had left
-    # the start room for one other room after 68k steps; at 1e-3, for two after 60k).
+    # every 4 steps instead of 2, i.e. 1/4 of the updates; the learning rate is raised 30x so that
+    # the fewer updates still move the actor. Measured (docs/data.md): with lr 1e-3 the explorer had
+    # reached 3 rooms after 78k steps and never the diagonal one; with 3e-3 all 4 rooms by 24k.
     "cpu": RNDConfig(hidden_dim=128, rnd_hidden_dim=128, rnd_rep_dim=64, batch_size=128,
-                     update_every_steps=4, lr=1e-3),
+                     update_every_steps=4, lr=3e-3),
 }
 
 
