@@ -51,7 +51,7 @@ def auto_ema(gamma: float, steps: int, turnovers_per_horizon: float = 6.0,
     return float(min(hi, max(lo, turnovers_per_horizon / ((1.0 - gamma) * steps))))
 
 
-SMALL_NET = NetConfig(widths=(256, 256, 256), cond_widths=(256, 256), time_freq_dim=128, time_widths=(128, 128))
+SMALL_NET = NetConfig(widths=(128, 128, 128), cond_widths=(128, 128), time_freq_dim=64, time_widths=(64, 64))
 TINY_NET = NetConfig(widths=(64, 64), cond_widths=(64,), time_freq_dim=32, time_widths=(32,))
 
 PRESETS: dict[str, TrainConfig] = {
