@@ -253,6 +253,7 @@ class LinearGaussianWorld(ExactWorld):
         self.K = self.B.T @ (M - self.A)  # B Bᵀ = I, so A + B K = M exactly
         self.M = self.A + self.B @ self.K
         self.noise_cov = cfg.noise_std**2 * np.eye(d)
+        # Σ_∞ = M Σ_∞ Mᵀ + Σ_w, the policy's stationary covariance (reference only; std ≈ 0.35 by default).
         self.stationary_cov = scipy.linalg.solve_discrete_lyapunov(self.M, self.noise_cov)
         self._K_t = torch.as_tensor(self.K)
         self._A_t, self._B_t = torch.as_tensor(self.A), torch.as_tensor(self.B)
