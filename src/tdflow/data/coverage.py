@@ -78,7 +78,7 @@ def plot_coverage(counts: np.ndarray, fractions: dict[str, float], path: str | P
     ax.add_patch(Rectangle((-HALF, -HALF), 2 * HALF, 2 * HALF, fill=False, lw=2, color="0.35"))
     for room, (sx, sy) in ROOMS.items():
         ax.text(sx * 0.15, sy * 0.27, f"{fractions[room]:.0%}", ha="center", va="center", fontsize=9,
-                color="crimson")
+                color="crimson", bbox={"facecolor": "white", "alpha": 0.75, "edgecolor": "none", "pad": 1})
     ax.set(xlim=(-HALF, HALF), ylim=(-HALF, HALF), xlabel="x (m)", ylabel="y (m)", title=title)
     ax.set_aspect("equal")
     fig.colorbar(im, ax=ax, label="visits per 0.02 m cell", shrink=0.8)
