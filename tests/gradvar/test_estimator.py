@@ -66,7 +66,8 @@ def test_vmap_matches_brute_force_loop(coupled):
         v_on = field_fn(nd["field"], b.cond, repeat=2)
         v_tg = field_fn(target["field"], b.next_cond)
         if coupled is None:
-            return td2_cfm_loss(v_on, v_tg, path, b.next_obs, t[rows], x0_one[rows], x0_boot[rows], gamma, 4)[0]
+            return td2_cfm_loss(v_on, v_tg, path, b.next_obs, t[rows], x0_one[rows], x0_boot[rows], gamma,
+                                4)[0]
         return td_cfm_loss(v_on, v_tg, path, b.next_obs, t[rows], x0_one[rows], x0_boot[rows], x0_path[rows],
                            gamma, 4)[0]
 
@@ -92,7 +93,8 @@ def test_anova_recovers_known_covariance():
     """g_jr = mu + A d_j + C e_jr: total Tr Cov = |A|_F² + |C|_F², algorithm part = |C|_F²."""
     gen = torch.Generator().manual_seed(0)
     p, j, r, groups = 5, 64, 4, 200
-    mu, a, c = torch.randn(p, generator=gen), torch.randn(p, p, generator=gen), 0.5 * torch.randn(p, p, generator=gen)
+    mu, a = torch.randn(p, generator=gen), torch.randn(p, p, generator=gen)
+    c = 0.5 * torch.randn(p, p, generator=gen)
     stats = []
     for _ in range(groups):
         d = torch.randn(j, 1, p, generator=gen) @ a.T

@@ -23,14 +23,15 @@ from torch import nn
 import tdflow
 from tdflow.envs.toy import make_world
 from tdflow.errors import TdflowError, check_gamma
-from tdflow.eval.gradvar import BatchSource, compare_methods
+from tdflow.eval.gradvar import BatchSource, compare_methods, mean_gradient_difference
 from tdflow.models.vector_field import NetConfig
 from tdflow.training.checkpoint import load_checkpoint
 from tdflow.training.trainer import DeviceData
 
 WORLD_NAMES = {"linear": "linear-gaussian", "ring": "ring"}
 METHODS = ("td-cfm", "td-cfm-c", "td2-cfm")
-LABELS = {"td-cfm": "TD-CFM", "td-cfm-c": "TD-CFM(C)", "td2-cfm": "TD²-CFM", "td-dd": "TD-DD", "td2-dd": "TD²-DD"}
+LABELS = {"td-cfm": "TD-CFM", "td-cfm-c": "TD-CFM(C)", "td2-cfm": "TD²-CFM", "td-dd": "TD-DD",
+          "td2-dd": "TD²-DD"}
 
 
 @dataclass(frozen=True)
@@ -45,8 +46,8 @@ class Setup:
 
 def trained_setup(world: str = "linear", steps: int = 1000, train_gamma: float = 0.9, seed: int = 0,
                   target: str = "ema", dataset_size: int = 20_000, net: NetConfig | None = None,
-                  progress: bool = False, **overrides: Any) -> Setup:
-    """Train a TD²-CFM GHM (``preset="tiny"``) on ``world`` and return its fixed networks.
+                  method: str = "td2-cfm", progress: bool = False, **overrides: Any) -> Setup:
+    """Train a GHM (TD²-CFM by default, ``preset="tiny"``) on ``world`` and return its fixed networks.
 
     Args:
         world: ``"linear"`` (LinearGaussianWorld) or ``"ring"``.
@@ -64,8 +65,9 @@ def trained_setup(world: str = "linear", steps: int = 1000, train_gamma: float =
                          time_widths=net.time_widths)
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = Path(tmp) / "gradvar.pt"
-        ghm = tdflow.train(data, w.policy, method="td2-cfm", gamma=check_gamma(train_gamma), steps=steps, seed=seed,
-                           device="cpu", preset="tiny", checkpoint=ckpt, progress=progress, **overrides)
+        ghm = tdflow.train(data, w.policy, method=method, gamma=check_gamma(train_gamma), steps=steps,
+                           seed=seed, device="cpu", preset="tiny", checkpoint=ckpt, progress=progress,
+                           **overrides)
         payload = load_checkpoint(ckpt)
     nets = ghm.nets.train()
     tgt = nets
@@ -74,9 +76,10 @@ def trained_setup(world: str = "linear", steps: int = 1000, train_gamma: float =
         tgt.load_state_dict(payload["target"])
     tgt.requires_grad_(target == "online")  # the online net must keep requires_grad when it is the target
     next_action = torch.as_tensor(w.policy(data.next_obs.numpy()), dtype=torch.float32)
-    dd = DeviceData((data.obs - ghm.mean) / ghm.std, data.action.float(), (data.next_obs - ghm.mean) / ghm.std,
-                    next_action)
-    meta = {"world": WORLD_NAMES[world], "steps": steps, "train_gamma": train_gamma, "seed": seed,
+    norm = (lambda s: (s - ghm.mean) / ghm.std)  # the GHM works on standardised states
+    dd = DeviceData(norm(data.obs), data.action.float(), norm(data.next_obs), next_action)
+    meta = {"world": WORLD_NAMES[world], "method": method, "steps": steps, "train_gamma": train_gamma,
+            "seed": seed,
             "target": target, "num_params": sum(p.numel() for p in nets.parameters())}
     return Setup(nets, tgt, dd.sample, meta)
 
@@ -86,24 +89,22 @@ def _check_world(world: str) -> None:
         raise TdflowError(f"world must be one of {', '.join(WORLD_NAMES)}, got {world!r}")
 
 
-def format_table(rows: list[dict[str, Any]], methods: tuple[str, ...] = METHODS, key: str = "sigma2") -> str:
-    """The γ table: σ² ± s.e. per method, TD-CFM/TD²-CFM ratio, paired gap ± s.e. and gap/γ²."""
-    head = ["gamma"] + [f"{key}({LABELS.get(m, m)})" for m in methods]
-    has_pair = "td-cfm" in methods and "td2-cfm" in methods
-    if has_pair:
-        head += ["ratio TD/TD²", "gap TD-TD²", "gap/gamma²"]
-    if "td-cfm-c" in methods and "td2-cfm" in methods:
-        head += ["gap C-TD²"]
+def format_table(rows: list[dict[str, Any]], methods: tuple[str, ...], key: str = "sigma2",
+                 ref: str = "td2-cfm") -> str:
+    """The γ table: ``key`` ± s.e. per method, then for each other method its ratio to ``ref``, the
+    paired gap ``key(m) - key(ref)`` ± s.e. and ``gap / gamma²`` (constant if the gap scales as γ²)."""
+    lab = lambda m: LABELS.get(m, m)  # noqa: E731
+    others = [m for m in methods if m != ref]
+    head = ["gamma"] + [f"{key}({lab(m)})" for m in methods]
+    for m in others:
+        head += [f"{lab(m)}/{lab(ref)}", f"gap {lab(m)}-{lab(ref)}", "gap/gamma²"]
     lines = [" | ".join(head), " | ".join("---" for _ in head)]
     for row in rows:
         g = row["gamma"]
         cells = [f"{g:.2f}"] + [f"{row[m][key]:.4g} ± {row[m][key + '_se']:.2g}" for m in methods]
-        if has_pair:
-            d, se = row["gap"][key]["td-cfm"]
-            cells += [f"{row['td-cfm'][key] / row['td2-cfm'][key]:.3g}", f"{d:.4g} ± {se:.2g}", f"{d / g**2:.4g}"]
-        if "td-cfm-c" in methods and "td2-cfm" in methods:
-            d, se = row["gap"][key]["td-cfm-c"]
-            cells += [f"{d:.4g} ± {se:.2g}"]
+        for m in others:
+            d, se = row["gap"][key][m]
+            cells += [f"{row[m][key] / row[ref][key]:.3g}", f"{d:.4g} ± {se:.2g}", f"{d / g**2:.4g}"]
         lines.append(" | ".join(cells))
     return "\n".join(lines)
 
@@ -132,11 +133,15 @@ def plot(rows: list[dict[str, Any]], methods: tuple[str, ...], path: str) -> Non
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world", default="linear", choices=sorted(WORLD_NAMES), help="exact world")
     parser.add_argument("--steps", type=int, default=1000, help="TD²-CFM training steps (tiny preset)")
-    parser.add_argument("--train-gamma", type=float, default=0.9, help="discount the checkpoint is trained with")
+    parser.add_argument("--train-gamma", type=float, default=0.9,
+                        help="discount the checkpoint is trained with")
     parser.add_argument("--gammas", type=float, nargs="+", default=[0.5, 0.8, 0.9, 0.95, 0.99])
     parser.add_argument("--methods", nargs="+", default=list(METHODS), help="registry names (flow/diffusion)")
+    parser.add_argument("--train-method", default="td2-cfm",
+                        help="method that trains the fixed checkpoint (td2-dd for the diffusion losses)")
     parser.add_argument("--target", default="ema", choices=["ema", "online"], help="target network")
-    parser.add_argument("--num-batches", type=int, default=8, help="groups (standard errors from their spread)")
+    parser.add_argument("--num-batches", type=int, default=8,
+                        help="groups (standard errors from their spread)")
     parser.add_argument("--batch-size", type=int, default=256, help="transitions per group")
     parser.add_argument("--replicas", type=int, default=1,
                         help="noise draws per transition; > 1 also reports the algorithm-noise variance")
@@ -154,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError(f"--steps must be >= 1, got {args.steps}")
     gammas = [check_gamma(g) for g in args.gammas]
     methods = tuple(args.methods)
-    ref = "td2-cfm" if "td2-cfm" in methods else methods[0]
+    ref = next((m for m in ("td2-cfm", "td2-dd") if m in methods), methods[0])
     kw = dict(reference=ref, num_batches=args.num_batches, batch_size=args.batch_size, replicas=args.replicas,
               seed=args.seed + 1, progress=True)
     # Default: one checkpoint, every gamma evaluated on the same fixed networks. --per-gamma: a checkpoint
@@ -162,17 +167,27 @@ def run(args: argparse.Namespace) -> int:
     train_gammas = gammas if args.per_gamma else [args.train_gamma]
     rows = []
     for tg in train_gammas:
-        setup = trained_setup(args.world, args.steps, tg, args.seed, args.target, progress=True)
+        setup = trained_setup(args.world, args.steps, tg, args.seed, args.target, method=args.train_method,
+                              progress=True)
         print(f"# {setup.meta}")
         rows += compare_methods(methods, setup.nets, setup.target, setup.batch_source,
                                 [tg] if args.per_gamma else gammas, **kw)
     keys = ["sigma2"] + (["sigma2_algo"] if args.replicas > 1 else [])
     for key in keys:
         print(f"\n## {key} (per-sample; ± = standard error over {args.num_batches} groups, gaps paired)")
-        print(format_table(rows, methods, key))
+        print(format_table(rows, methods, key, ref))
     print("\n## mean gradient ||E g||² and SNR = ||E g||² / sigma2")
     for row in rows:
-        cells = [f"{LABELS.get(m, m)} {row[m]['mean_sq_norm']:.3g} (snr {row[m]['snr']:.3g})" for m in methods]
+        cells = [f"{LABELS.get(m, m)} {row[m]['mean_sq_norm']:.3g} (snr {row[m]['snr']:.3g})"
+                 for m in methods]
+        print(f"{row['gamma']:.2f}: " + "; ".join(cells))
+    print(f"\n## ||mean g(method) - mean g({LABELS.get(ref, ref)})||² (noise-only bound in brackets)")
+    for row in rows:
+        cells = []
+        for m in methods:
+            if m != ref:
+                d, floor = mean_gradient_difference(row[m], row[ref])
+                cells.append(f"{LABELS.get(m, m)} {d:.3g} [<= {floor:.3g}]")
         print(f"{row['gamma']:.2f}: " + "; ".join(cells))
     if args.out:
         plot(rows, methods, args.out)

@@ -104,7 +104,8 @@ def per_sample_grads(loss_fn: LossFn, net: nn.Module, batch_size: int, name: str
             continue
         n = x.shape[0]
         if n % batch_size:
-            raise TdflowError(f"online network called on {n} rows, not a multiple of the batch size {batch_size}")
+            raise TdflowError(f"online network called on {n} rows, not a multiple of the batch size "
+                              f"{batch_size}")
         m = n // batch_size
 
         def rows(a: torch.Tensor) -> torch.Tensor:  # (m*B, ...) -> (B, m, ...): sample-major
@@ -127,7 +128,8 @@ def _method(method_name: str, method_config: dict[str, Any] | None) -> Method:
         raise TdflowError(f"method_config for {method_name!r}: {e}") from None
     method = cls(cfg, None)  # the net config only matters for build(); the networks are given
     if tuple(method.groups) != ("model",) or tuple(method.group_nets["model"]) != ("field",):
-        raise TdflowError(f"gradient_variance supports single-network methods (flow, diffusion), not {method_name!r}")
+        raise TdflowError(f"gradient_variance supports single-network methods (flow, diffusion), "
+                          f"not {method_name!r}")
     return method
 
 
@@ -188,17 +190,20 @@ def gradient_variance(
     Returns:
         dict with ``sigma2`` (and ``sigma2_se``), ``mean_sq_norm`` = unbiased ``||E g||^2``,
         ``snr = mean_sq_norm / sigma2`` (per sample), ``sigma2_algo``/``sigma2_data`` (with replicas),
-        ``groups`` (per-group estimates, for paired comparisons), ``num_samples``, ``num_params``.
+        ``groups`` (per-group estimates, for paired comparisons), ``mean_grad`` (``(P,)`` sample mean
+        of ``g``), ``num_samples``, ``num_params``.
     """
     gamma = check_gamma(gamma)
-    for name, v, lo in (("num_batches", num_batches, 2), ("batch_size", batch_size, 2), ("replicas", replicas, 1)):
+    checks = (("num_batches", num_batches, 2), ("batch_size", batch_size, 2), ("replicas", replicas, 1))
+    for name, v, lo in checks:
         if int(v) != v or v < lo:
             raise TdflowError(f"gradient_variance: {name} must be an integer >= {lo}, got {v!r}")
     method = _method(method_name, method_config)
     if not per_sample:
         if replicas != 1:
             raise TdflowError("gradient_variance: replicas > 1 needs per_sample=True")
-        return _minibatch_variance(method, nets, target, batch_source, gamma, num_batches, batch_size, seed, progress)
+        return _minibatch_variance(method, nets, target, batch_source, gamma, num_batches, batch_size, seed,
+                                   progress)
     net = nets["field"]
     groups: list[dict[str, float]] = []
     total = None
@@ -224,7 +229,8 @@ def _generators(seed: int, group: int) -> tuple[torch.Generator, torch.Generator
 
 def _summarise(groups: list[dict[str, float]], total: torch.Tensor, n: int, method_name: str,
                gamma: float) -> dict[str, Any]:
-    out: dict[str, Any] = {"method": method_name, "gamma": gamma, "num_samples": n, "num_params": total.numel()}
+    out: dict[str, Any] = {"method": method_name, "gamma": gamma, "num_samples": n,
+                           "num_params": total.numel()}
     for key in groups[0]:
         vals = np.array([gr[key] for gr in groups])
         out[key] = float(vals.mean())
@@ -234,6 +240,7 @@ def _summarise(groups: list[dict[str, float]], total: torch.Tensor, n: int, meth
     out["mean_sq_norm"] = float((mean * mean).sum()) - out["sigma2"] / n
     out["snr"] = out["mean_sq_norm"] / out["sigma2"]
     out["groups"] = {key: [gr[key] for gr in groups] for key in groups[0]}
+    out["mean_grad"] = mean.float()
     return out
 
 
@@ -253,12 +260,14 @@ def _minibatch_variance(method: Method, nets: nn.ModuleDict, target: nn.ModuleDi
     sigma2_batch = float(dev.mean())
     mean = gs.mean(0)
     return {
-        "method": method.name, "gamma": gamma, "num_samples": num_batches * batch_size, "num_params": gs.shape[1],
+        "method": method.name, "gamma": gamma, "num_samples": num_batches * batch_size,
+        "num_params": gs.shape[1],
         "sigma2_batch": sigma2_batch, "sigma2_batch_se": float(dev.std() / math.sqrt(num_batches)),
         "sigma2": batch_size * sigma2_batch,
         "sigma2_se": batch_size * float(dev.std() / math.sqrt(num_batches)),
         "mean_sq_norm": float((mean * mean).sum()) - sigma2_batch / num_batches,
         "snr": (float((mean * mean).sum()) - sigma2_batch / num_batches) / (batch_size * sigma2_batch),
+        "mean_grad": mean.float(),
     }
 
 
@@ -273,7 +282,8 @@ def compare_methods(
     *paired* standard error over the groups (the same transitions and seeds for every method).
     """
     if reference not in methods:
-        raise TdflowError(f"compare_methods: reference {reference!r} is not among the methods {list(methods)}")
+        raise TdflowError(f"compare_methods: reference {reference!r} is not among the methods "
+                          f"{list(methods)}")
     rows = []
     for gamma in gammas:
         row: dict[str, Any] = {"gamma": float(gamma)}
@@ -283,6 +293,18 @@ def compare_methods(
                       for key in row[reference]["groups"]}
         rows.append(row)
     return rows
+
+
+def mean_gradient_difference(a: dict[str, Any], b: dict[str, Any]) -> tuple[float, float]:
+    """``||g_bar_a - g_bar_b||^2`` and the level sampling noise alone can reach.
+
+    Equal expected gradients (TD-CFM vs TD²-CFM under a marginal-form target, Theorem 5) give a value
+    of order ``Tr Cov[g_bar_a - g_bar_b] <= (sqrt(sigma2_a) + sqrt(sigma2_b))^2 / n``, the bound returned
+    second; a value far above it means the two losses have different expected gradients.
+    """
+    d = a["mean_grad"].double() - b["mean_grad"].double()
+    floor = (math.sqrt(a["sigma2"]) + math.sqrt(b["sigma2"])) ** 2 / min(a["num_samples"], b["num_samples"])
+    return float((d * d).sum()), floor
 
 
 def paired_difference(a: dict[str, Any], b: dict[str, Any], key: str = "sigma2") -> tuple[float, float]:
