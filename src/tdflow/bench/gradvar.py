@@ -23,7 +23,7 @@ from torch import nn
 import tdflow
 from tdflow.envs.toy import make_world
 from tdflow.errors import TdflowError, check_gamma
-from tdflow.eval.gradvar import BatchSource, compare_methods, mean_gradient_difference
+from tdflow.eval.gradvar import BatchSource, compare_methods, mean_gradient_difference, path_curvature
 from tdflow.models.vector_field import NetConfig
 from tdflow.training.checkpoint import load_checkpoint
 from tdflow.training.trainer import DeviceData
@@ -169,7 +169,10 @@ def run(args: argparse.Namespace) -> int:
     for tg in train_gammas:
         setup = trained_setup(args.world, args.steps, tg, args.seed, args.target, method=args.train_method,
                               progress=True)
-        print(f"# {setup.meta}")
+        probe = setup.batch_source(4096, torch.Generator().manual_seed(args.seed))
+        curv = (path_curvature(setup.target, probe, torch.Generator().manual_seed(args.seed + 1))
+                if args.train_method.endswith("cfm") else float("nan"))
+        print(f"# {setup.meta}; target path curvature {curv:.4f}")
         rows += compare_methods(methods, setup.nets, setup.target, setup.batch_source,
                                 [tg] if args.per_gamma else gammas, **kw)
     keys = ["sigma2"] + (["sigma2_algo"] if args.replicas > 1 else [])

@@ -295,6 +295,28 @@ def compare_methods(
     return rows
 
 
+@torch.no_grad()
+def path_curvature(target: nn.ModuleDict, batch: Batch, generator: torch.Generator,
+                   num_steps: int = 10) -> float:
+    """How far the target flow's ODE paths are from straight lines (0 = straight; Theorem 3's premise).
+
+    ``E ||v_t(psi_t(X_0)) - (psi_1(X_0) - X_0)||^2 / E ||psi_1(X_0) - X_0||^2`` at ``(S', pi(S'))`` with
+    ``t ~ U[0, 1)``: the squared difference between TD²-CFM's and TD-CFM(C)'s bootstrap regression
+    targets at TD²-CFM's point, relative to the squared transport length.
+    """
+    from tdflow.methods.flow import field_fn  # flow-only helper
+    from tdflow.paths.solvers import midpoint
+
+    v = field_fn(target["field"], batch.next_cond)
+    n = batch.next_obs.shape[0]
+    x_0 = torch.randn(batch.next_obs.shape, generator=generator)
+    t = torch.rand(n, generator=generator)
+    x_1 = midpoint(v, x_0, 0.0, 1.0, num_steps)
+    x_t = midpoint(v, x_0, 0.0, t, num_steps)
+    diff = v(x_t, t) - (x_1 - x_0)
+    return float((diff * diff).sum(-1).mean() / ((x_1 - x_0) ** 2).sum(-1).mean())
+
+
 def mean_gradient_difference(a: dict[str, Any], b: dict[str, Any]) -> tuple[float, float]:
     """``||g_bar_a - g_bar_b||^2`` and the level sampling noise alone can reach.
 
