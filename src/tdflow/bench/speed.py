@@ -404,6 +404,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--state-dim", type=int, default=d.state_dim)
     p.add_argument("--action-dim", type=int, default=d.action_dim)
     p.add_argument("--repeats", type=int, default=None, help=f"timed steps per config (default {d.repeats})")
+    p.add_argument("--sample-conditions", type=int, default=None,
+                   help=f"conditions in the sampling/NLL benchmark (default {d.sample_conditions})")
+    p.add_argument("--sample-per-condition", type=int, default=None,
+                   help=f"samples per condition (default {d.sample_per_condition})")
+    p.add_argument("--nll-states", type=int, default=None, help=f"states for the NLL benchmark (default {d.nll_states})")
     p.add_argument("--no-reference", action="store_true", help="skip the reference TD²-CFM step")
     p.add_argument("--scaling", action="store_true", help="also time TD²-CFM against ds, width, batch, gamma")
     p.add_argument("--scaling-preset", default=d.scaling_preset, help="base of the scaling table")
@@ -417,6 +422,11 @@ def config_from_args(args: argparse.Namespace) -> SpeedConfig:
         if args.repeats < 1:
             raise TdflowError(f"--repeats must be >= 1, got {args.repeats}")
         kw["repeats"] = args.repeats
+    for name in ("sample_conditions", "sample_per_condition", "nll_states"):
+        if (v := getattr(args, name)) is not None:
+            if v < 1:
+                raise TdflowError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+            kw[name] = v
     methods = tuple(sorted(METHODS)) if args.methods == "all" else tuple(args.methods.split(","))
     for name, v in (("--state-dim", args.state_dim), ("--action-dim", args.action_dim)):
         if v < 1:
