@@ -98,7 +98,8 @@ def per_sample_grads(loss_fn: LossFn, net: nn.Module, batch_size: int, name: str
         return (functional_call(net, (p, buffers), (x, t), {"cond": c}) * cot).sum()
 
     per_sample = vmap(grad(inner), in_dims=(None, 0, 0, 0, 0))
-    out = torch.zeros(batch_size, sum(p.numel() for p in params.values()), dtype=torch.float32)
+    dev = next(iter(params.values())).device
+    out = torch.zeros(batch_size, sum(p.numel() for p in params.values()), dtype=torch.float32, device=dev)
     for x, t, c, leaf in rec.calls:
         if leaf.grad is None:  # a call that does not reach the loss (e.g. under no_grad) has no gradient
             continue
@@ -191,7 +192,7 @@ def gradient_variance(
         dict with ``sigma2`` (and ``sigma2_se``), ``mean_sq_norm`` = unbiased ``||E g||^2``,
         ``snr = mean_sq_norm / sigma2`` (per sample), ``sigma2_algo``/``sigma2_data`` (with replicas),
         ``groups`` (per-group estimates, for paired comparisons), ``mean_grad`` (``(P,)`` sample mean
-        of ``g``), ``num_samples``, ``num_params``.
+        of ``g``), ``mean_cov`` (estimated ``Tr Cov`` of that mean), ``num_samples``, ``num_params``.
     """
     gamma = check_gamma(gamma)
     checks = (("num_batches", num_batches, 2), ("batch_size", batch_size, 2), ("replicas", replicas, 1))
@@ -205,10 +206,11 @@ def gradient_variance(
         return _minibatch_variance(method, nets, target, batch_source, gamma, num_batches, batch_size, seed,
                                    progress)
     net = nets["field"]
+    dev = next(net.parameters()).device
     groups: list[dict[str, float]] = []
     total = None
     for i in tqdm(range(num_batches), desc=f"gradvar {method_name}", disable=not progress, leave=False):
-        data_gen, noise_gen = _generators(seed, i)
+        data_gen, noise_gen = _generators(seed, i, dev)
         batch = batch_source(batch_size, data_gen)
         if replicas > 1:
             batch = _repeat_batch(batch, replicas)
@@ -218,16 +220,16 @@ def gradient_variance(
         net.zero_grad(set_to_none=True)
         groups.append(_group_stats(g, replicas))
         total = g.double().sum(0) if total is None else total + g.double().sum(0)
-    return _summarise(groups, total, num_batches * batch_size * replicas, method_name, gamma)
+    return _summarise(groups, total.cpu(), num_batches * batch_size * replicas, replicas, method_name, gamma)
 
 
-def _generators(seed: int, group: int) -> tuple[torch.Generator, torch.Generator]:
+def _generators(seed: int, group: int, device: torch.device | str = "cpu") -> tuple[torch.Generator, ...]:
     """Independent data and noise generators of group ``group`` (a fixed function of ``seed``)."""
     ss = np.random.SeedSequence([int(seed), int(group)]).generate_state(2)
-    return torch.Generator().manual_seed(int(ss[0])), torch.Generator().manual_seed(int(ss[1]))
+    return tuple(torch.Generator(device=device).manual_seed(int(x)) for x in ss)
 
 
-def _summarise(groups: list[dict[str, float]], total: torch.Tensor, n: int, method_name: str,
+def _summarise(groups: list[dict[str, float]], total: torch.Tensor, n: int, replicas: int, method_name: str,
                gamma: float) -> dict[str, Any]:
     out: dict[str, Any] = {"method": method_name, "gamma": gamma, "num_samples": n,
                            "num_params": total.numel()}
@@ -236,8 +238,13 @@ def _summarise(groups: list[dict[str, float]], total: torch.Tensor, n: int, meth
         out[key] = float(vals.mean())
         out[f"{key}_se"] = float(vals.std(ddof=1) / math.sqrt(len(vals)))
     mean = total / n
-    # ||g_bar||^2 overestimates ||E g||^2 by Tr Cov[g_bar] ~= sigma2 / n (exact for independent samples).
-    out["mean_sq_norm"] = float((mean * mean).sum()) - out["sigma2"] / n
+    # ||g_bar||^2 overestimates ||E g||^2 by Tr Cov[g_bar]: sigma2 / n for independent samples; with R
+    # replicas per transition the data part only averages over n / R transitions.
+    if replicas == 1:
+        out["mean_cov"] = out["sigma2"] / n
+    else:
+        out["mean_cov"] = out["sigma2_algo"] / n + out["sigma2_data"] * replicas / n
+    out["mean_sq_norm"] = float((mean * mean).sum()) - out["mean_cov"]
     out["snr"] = out["mean_sq_norm"] / out["sigma2"]
     out["groups"] = {key: [gr[key] for gr in groups] for key in groups[0]}
     out["mean_grad"] = mean.float()
@@ -251,10 +258,10 @@ def _minibatch_variance(method: Method, nets: nn.ModuleDict, target: nn.ModuleDi
     params = [p for p in nets["field"].parameters() if p.requires_grad]
     grads = []
     for i in tqdm(range(num_batches), desc=f"gradvar {method.name}", disable=not progress, leave=False):
-        data_gen, noise_gen = _generators(seed, i)
+        data_gen, noise_gen = _generators(seed, i, params[0].device)
         batch = batch_source(batch_size, data_gen)
         loss, _ = method.loss("model", nets, target, batch, Context(gamma, 0, 1.0, noise_gen))
-        grads.append(torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, params)]).double())
+        grads.append(torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, params)]).double().cpu())
     gs = torch.stack(grads)
     dev = ((gs - gs.mean(0)) ** 2).sum(1) * num_batches / (num_batches - 1)  # unbiased per-term deviations
     sigma2_batch = float(dev.mean())
@@ -267,7 +274,7 @@ def _minibatch_variance(method: Method, nets: nn.ModuleDict, target: nn.ModuleDi
         "sigma2_se": batch_size * float(dev.std() / math.sqrt(num_batches)),
         "mean_sq_norm": float((mean * mean).sum()) - sigma2_batch / num_batches,
         "snr": (float((mean * mean).sum()) - sigma2_batch / num_batches) / (batch_size * sigma2_batch),
-        "mean_grad": mean.float(),
+        "mean_grad": mean.float(), "mean_cov": sigma2_batch / num_batches,
     }
 
 
@@ -321,11 +328,11 @@ def mean_gradient_difference(a: dict[str, Any], b: dict[str, Any]) -> tuple[floa
     """``||g_bar_a - g_bar_b||^2`` and the level sampling noise alone can reach.
 
     Equal expected gradients (TD-CFM vs TD²-CFM under a marginal-form target, Theorem 5) give a value
-    of order ``Tr Cov[g_bar_a - g_bar_b] <= (sqrt(sigma2_a) + sqrt(sigma2_b))^2 / n``, the bound returned
-    second; a value far above it means the two losses have different expected gradients.
+    of order ``Tr Cov[g_bar_a - g_bar_b] <= (sqrt(Tr Cov g_bar_a) + sqrt(Tr Cov g_bar_b))^2``, the bound
+    returned second; a value far above it means the two losses have different expected gradients.
     """
     d = a["mean_grad"].double() - b["mean_grad"].double()
-    floor = (math.sqrt(a["sigma2"]) + math.sqrt(b["sigma2"])) ** 2 / min(a["num_samples"], b["num_samples"])
+    floor = (math.sqrt(max(a["mean_cov"], 0.0)) + math.sqrt(max(b["mean_cov"], 0.0))) ** 2
     return float((d * d).sum()), floor
 
 
