@@ -21,7 +21,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-policy": ("tdflow.policies.cli", "train an offline TD3(+BC) evaluation policy for a task"),
     "ground-truth": ("tdflow.eval.cli", "compute and cache Monte-Carlo successor-measure ground truth"),
     "bench": ("tdflow.bench", "benchmarks: exact (toy worlds), quality, speed, horizon"),
-    "demo": ("tdflow.demo", "the main job: collect maze data and write its coverage figure"),
+    "demo": ("tdflow.demo", "the main job: data, TD3, TD²-CFM and TD-CFM on maze loop, report and figure"),
+    "run": ("tdflow.experiments.cli", "run an experiment's rows (table1, horizon, ode-steps, curved) at a preset"),
+    "report": ("tdflow.experiments.report", "Markdown/CSV tables with bootstrap CIs next to the paper's numbers"),
 }
 
 

@@ -1,0 +1,94 @@
+"""``tdflow bench quality --preset cpu``: maze loop, γ = 0.99, the 7 methods of Table 1, 3 seeds.
+
+Runs the ``quality`` experiment through the runner (restartable: finished rows are skipped), then
+prints each method's EMD (both costs), NLL and MSE(V) as mean and 95 % bootstrap CI over seeds, the
+ratio of each method's mean to TD²-CFM's (NLL: the difference, since NLLs can be negative), and the
+issue's goal checks (TD²-CFM's MSE(V) ≥ 10× lower than TD-CFM's, the GAN's and the VAE's; TD²-CFM
+has the lowest EMD).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tdflow.experiments.report import LABELS, METHOD_NAMES, METRICS, _method_key, cells, load_rows
+
+REF = "td2-cfm"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="cpu", help="cpu (default), paper, or tiny (tests)")
+    parser.add_argument("--seeds", type=int, default=None, help="seeds (default: the preset's, 3)")
+    parser.add_argument("--methods", default="all", help="comma list or 'all' (the 7 of Table 1)")
+    parser.add_argument("--out", default=None, help="run folder (default runs/quality-<preset>)")
+    parser.add_argument("--cache", default=None, help="cache folder (default $TDFLOW_CACHE or runs/cache)")
+    parser.add_argument("--jobs", type=int, default=None, help="parallel rows (default: available cores)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--report-only", action="store_true", help="print the table of the rows already there")
+
+
+def quality_table(recs: list[dict[str, Any]]) -> list[str]:
+    """The bench's table: per method, each metric's CI and its ratio to TD²-CFM."""
+    sel = {(r["method"], r["metric"]): r for r in recs if r["task"] == "maze-loop"}
+    methods = sorted({m for m, _ in sel}, key=_method_key)
+    head = ["method", *[LABELS[m] for m in METRICS], *[f"{LABELS[m].split(' ')[0]} / TD²-CFM" for m in METRICS]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in methods:
+        cis = [sel[(m, x)]["ci"].format() for x in METRICS]
+        ratios = [_ratio(sel.get((m, x)), sel.get((REF, x)), x) for x in METRICS]
+        lines.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cis + ratios) + " |")
+    return lines
+
+
+def _ratio(a: dict[str, Any] | None, b: dict[str, Any] | None, metric: str) -> str:
+    if a is None or b is None or not (np.isfinite(a["mean"]) and np.isfinite(b["mean"])):
+        return "—"
+    if metric == "nll":
+        return f"{a['mean'] - b['mean']:+.3f} (diff)"
+    return f"{a['mean'] / b['mean']:.3g}×" if b["mean"] != 0 else "—"
+
+
+def goal_lines(recs: list[dict[str, Any]]) -> list[str]:
+    """The issue's acceptance goals, measured: MSE(V) ratios ≥ 10 and the lowest EMD."""
+    sel = {(r["method"], r["metric"]): r["mean"] for r in recs if r["task"] == "maze-loop" and r["n"] > 0}
+    ref = sel.get((REF, "mse_v"))
+    out = []
+    if ref is None:
+        return ["goal: no TD²-CFM rows yet"]
+    for m in ("td-cfm", "gan", "vae"):
+        if (m, "mse_v") in sel:
+            r = sel[(m, "mse_v")] / ref if ref else float("inf")
+            out.append(f"goal MSE(V) {METHOD_NAMES[m]} / TD²-CFM = {r:.3g} (≥ 10: {'met' if r >= 10 else 'NOT met'})")
+    emds = {m: v for (m, x), v in sel.items() if x == "emd_euclidean" and np.isfinite(v)}
+    if emds:
+        best = min(emds, key=emds.get)  # type: ignore[arg-type]
+        verdict = "met" if best == REF else f"NOT met: TD²-CFM has {emds.get(REF, float('nan')):.4f}"
+        out.append(f"goal lowest EMD (W1): {METHOD_NAMES.get(best, best)} {emds[best]:.4f} ({verdict})")
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from tdflow.experiments.cli import _csv, default_cache
+    from tdflow.experiments.presets import get_preset
+    from tdflow.experiments.runner import run_experiment
+
+    preset = get_preset("quality", args.preset)
+    out = Path(args.out) if args.out else Path("runs") / f"quality-{args.preset}"
+    if not args.report_only:
+        cache = Path(args.cache) if args.cache else default_cache()
+        run_experiment(preset, out, cache, args.jobs, None, _csv(args.methods), args.seeds, None, args.device)
+    rows = load_rows(out)
+    recs = cells(rows)
+    ev = rows[0]["eval"]
+    print(f"\nquality bench ({preset.name}): maze-loop, gamma 0.99, {len({r['seed'] for r in rows})} seeds, "
+          f"{ev['num_starts']} starts x {ev['num_samples']} samples"
+          + ("" if ev["paper_protocol"] else " (fewer than the paper's 64 x 2048)"))
+    print("mean [95% bootstrap CI over seeds]\n")
+    print("\n".join(quality_table(recs)))
+    print()
+    print("\n".join(goal_lines(recs)))
+    return 0

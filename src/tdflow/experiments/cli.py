@@ -1,0 +1,71 @@
+"""``tdflow run EXPERIMENT --preset SCALE ...``: run the rows of one experiment (restartable)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from tdflow.errors import TdflowError
+from tdflow.experiments.presets import EXPERIMENTS, PRESETS, get_preset
+
+
+def _csv(s: str | None) -> list[str] | None:
+    return None if s is None else [x.strip() for x in s.split(",") if x.strip()]
+
+
+def default_cache() -> Path:
+    """``$TDFLOW_CACHE`` if set, else ``runs/cache``: data, policies and ground truths shared by runs."""
+    env = os.environ.get("TDFLOW_CACHE")
+    return Path(env).expanduser() if env else Path("runs/cache")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    scales = sorted({s for _, s in PRESETS})
+    parser.add_argument("experiment", choices=EXPERIMENTS, help="which table/figure to reproduce")
+    parser.add_argument("--preset", default="cpu", help=f"scale: {', '.join(scales)} (default cpu)")
+    parser.add_argument("--domains", default=None, help="comma list, e.g. maze,walker (default: the preset's)")
+    parser.add_argument("--tasks", default=None, help="comma list of tasks (default: the preset's)")
+    parser.add_argument("--methods", default="all", help="comma list of methods, or 'all' (the preset's)")
+    parser.add_argument("--seeds", type=int, default=None, help="number of seeds 0..N-1 (default: the preset's)")
+    parser.add_argument("--out", default=None, help="run folder (default runs/<experiment>-<preset>)")
+    parser.add_argument("--cache", default=None, help="data/policy/ground-truth cache (default $TDFLOW_CACHE or runs/cache)")
+    parser.add_argument("--data", action="append", default=[], metavar="DOMAIN=DIR",
+                        help="use an existing dataset for a domain (e.g. ExORL's), repeatable")
+    parser.add_argument("--jobs", type=int, default=None, help="parallel rows (default: available cores)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per job (default 1)")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (rows spread over the GPUs)")
+    parser.add_argument("--episodes", type=int, default=10, help="episodes for the TD3 policy's return")
+    parser.add_argument("--list", action="store_true", help="print the planned rows and exit")
+
+
+def parse_data(items: list[str]) -> dict[str, Path]:
+    out = {}
+    for it in items:
+        if "=" not in it:
+            raise TdflowError(f"--data expects DOMAIN=DIR, got {it!r}")
+        dom, d = it.split("=", 1)
+        if not Path(d).is_dir():
+            raise TdflowError(f"--data {it}: folder {d} does not exist")
+        out[dom] = Path(d)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from tdflow.experiments.runner import plan_rows, run_experiment
+
+    preset = get_preset(args.experiment, args.preset)
+    if args.jobs is not None and args.jobs < 1:
+        raise TdflowError(f"--jobs must be >= 1, got {args.jobs}")
+    tasks, methods, domains = _csv(args.tasks), _csv(args.methods), _csv(args.domains)
+    if args.list:
+        for key, v in plan_rows(preset, tasks, methods, args.seeds, domains):
+            print(f"{key.row_id}  gamma={v.gamma} {dict(v.overrides)}")
+        return 0
+    out = Path(args.out) if args.out else Path("runs") / f"{args.experiment}-{args.preset}"
+    cache = Path(args.cache) if args.cache else default_cache()
+    summary = run_experiment(preset, out, cache, args.jobs, tasks, methods, args.seeds, domains, args.device,
+                             parse_data(args.data), args.episodes, args.threads)
+    print(f"[run] {len(summary['done'])} rows computed, {summary['skipped']} skipped (already done); "
+          f"`tdflow report {out}` writes the tables")
+    return 0

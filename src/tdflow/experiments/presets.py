@@ -1,0 +1,192 @@
+"""Experiment presets: every run behind every reported number is one of these frozen dataclasses.
+
+An :class:`ExperimentPreset` fixes, for one experiment (``table1``, ``horizon``, ``ode-steps``,
+``curved``, ``quality``, ``demo``) at one scale (``paper``, ``cpu``, ``cpu-long``, ``tiny``), how the
+offline data is made (:class:`DataSpec`), which TD3 policy is evaluated (:class:`PolicySpec`), how each
+GHM is trained (a GHM preset of ``tdflow.config.PRESETS`` plus overrides), the per-row variants
+(:class:`Variant`: gamma and method overrides, e.g. the ODE steps or the probability path) and the
+evaluation protocol (:class:`EvalSpec`). ``paper`` holds the paper's exact settings (Table 5, §5.3);
+``cpu`` is the same algorithm scaled for 2 CPU cores, and says where it deviates (``note``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from tdflow.errors import TdflowError
+
+# The 7 methods of Table 1 (mc-cfm is registered too, but is not in the paper's tables).
+TABLE1_METHODS: tuple[str, ...] = ("td-dd", "td2-dd", "td-cfm", "td-cfm-c", "td2-cfm", "gan", "vae")
+
+# The 19 single-policy tasks of Tables 1 and 11 (spec §5.1).
+SINGLE_POLICY_TASKS: tuple[str, ...] = (
+    "maze-loop", "maze-reach_bottom_left", "maze-reach_bottom_right", "maze-reach_top_left",
+    "maze-reach_top_right",
+    "walker-run", "walker-spin", "walker-stand", "walker-walk",
+    "cheetah-flip", "cheetah-flip_backward", "cheetah-run", "cheetah-run_backward", "cheetah-walk",
+    "cheetah-walk_backward",
+    "quadruped-jump", "quadruped-run", "quadruped-stand", "quadruped-walk",
+)
+
+HORIZON_GAMMAS: tuple[float, ...] = (0.8, 0.9, 0.95, 0.98, 0.99)  # effective horizons 5..100 (Fig. 2)
+ODE_STEPS: tuple[int, ...] = (2, 5, 10, 20)  # Table 10
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """Reward-free offline data of one domain: ``tdflow collect DOMAIN --algo ALGO --steps STEPS``."""
+
+    algo: str = "rnd"
+    steps: int = 10_000_000
+    preset: str = "urlb"  # the RND explorer's preset (tdflow.data)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """The frozen TD3(+BC) evaluation policy of a task (one per task, shared by every GHM seed)."""
+
+    preset: str = "paper"  # tdflow.policies.PRESETS
+    steps: int | None = None  # None: the preset's
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """The metrics protocol (§5.3): starts, ground-truth and model samples per start, rollout length."""
+
+    num_starts: int = 64
+    num_samples: int = 2048
+    horizon: int = 1000
+    metrics: tuple[str, ...] = ("emd", "nll", "mse_v")
+    gt_seed: int = 0
+    keep_samples: int = 4  # model samples of this many starts are stored for the figures (maze only)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One cell of an experiment's sweep: a discount and method overrides (e.g. ``path="cosine"``)."""
+
+    name: str
+    gamma: float = 0.99
+    overrides: tuple[tuple[str, Any], ...] = ()
+    methods: tuple[str, ...] | None = None  # restrict the variant to these methods (None: all)
+
+
+@dataclass(frozen=True)
+class ExperimentPreset:
+    """Everything that determines the rows of one experiment at one scale."""
+
+    experiment: str
+    scale: str
+    tasks: tuple[str, ...]
+    methods: tuple[str, ...]
+    seeds: int
+    variants: tuple[Variant, ...]
+    ghm_preset: str  # tdflow.config.PRESETS name
+    ghm_overrides: tuple[tuple[str, Any], ...] = ()
+    data: DataSpec = field(default_factory=DataSpec)
+    policy: PolicySpec = field(default_factory=PolicySpec)
+    eval: EvalSpec = field(default_factory=EvalSpec)
+    note: str = ""
+
+    @property
+    def name(self) -> str:
+        return f"{self.experiment}/{self.scale}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _default_variant(gamma: float = 0.99) -> tuple[Variant, ...]:
+    return (Variant(f"g{gamma}", gamma),)
+
+
+def _horizon_variants() -> tuple[Variant, ...]:
+    return tuple(Variant(f"g{g}", g) for g in HORIZON_GAMMAS)
+
+
+def _ode_variants() -> tuple[Variant, ...]:
+    # Train- and eval-time steps together: Table 5 uses dt = 0.1 for both, and the paper does not
+    # say which one Table 10 varies (spec §5.6). We vary both, so "k steps" is the whole pipeline.
+    return tuple(Variant(f"ode{k}", 0.99, (("train_ode_steps", k), ("eval_ode_steps", k)), ("td2-cfm",))
+                 for k in ODE_STEPS)
+
+
+def _curved_variants() -> tuple[Variant, ...]:
+    # Both paths in one run folder, so the report takes the difference curved - straight (Table 2).
+    return (Variant("linear", 0.99, (("path", "linear"),)), Variant("cosine", 0.99, (("path", "cosine"),)))
+
+
+CURVED_METHODS: tuple[str, ...] = ("td-cfm", "td-cfm-c", "td2-cfm")
+
+_PAPER = dict(ghm_preset="paper", data=DataSpec(), policy=PolicySpec("paper"), eval=EvalSpec(), seeds=3,
+              note="the paper's settings: Table 5 (3M steps, batch 1024, width 512, EMA 1e-3), "
+                   "64 starts x 2048 samples, horizon 1000, 3 seeds; 10M-step RND data per domain")
+
+# cpu: GHM preset "cpu" (20k steps, batch 256, 256-wide nets, auto-EMA = 6/((1-gamma) steps), i.e.
+# 0.03 at gamma 0.99), the TD3 "cpu" preset, 100k RND steps per domain, and 32 starts x 1024 samples.
+_CPU_EVAL = EvalSpec(num_starts=32, num_samples=1024)
+_CPU = dict(ghm_preset="cpu", data=DataSpec(steps=100_000, preset="cpu"), policy=PolicySpec("cpu"),
+            eval=_CPU_EVAL, seeds=3,
+            note="cpu scale: 20k GHM steps (batch 256, width 256, auto target rate), TD3 cpu preset, "
+                 "100k RND steps, 32 starts x 1024 samples (the paper: 64 x 2048)")
+
+# tiny: for tests only; runs in seconds and means nothing.
+_TINY = dict(ghm_preset="tiny", ghm_overrides=(("steps", 30),), data=DataSpec(steps=400, preset="cpu"),
+             policy=PolicySpec("cpu", steps=20), seeds=2,
+             eval=EvalSpec(num_starts=2, num_samples=32, horizon=20, keep_samples=1),
+             note="tiny test scale: numbers are meaningless")
+
+
+def _build() -> dict[tuple[str, str], ExperimentPreset]:
+    out: dict[tuple[str, str], ExperimentPreset] = {}
+    loop = ("maze-loop",)
+    specs: dict[str, dict[str, Any]] = {
+        "table1": dict(tasks=SINGLE_POLICY_TASKS, methods=TABLE1_METHODS, variants=_default_variant()),
+        "horizon": dict(tasks=loop, methods=TABLE1_METHODS, variants=_horizon_variants()),
+        "ode-steps": dict(tasks=loop, methods=("td2-cfm",), variants=_ode_variants()),
+        "curved": dict(tasks=SINGLE_POLICY_TASKS, methods=CURVED_METHODS, variants=_curved_variants()),
+        "quality": dict(tasks=loop, methods=TABLE1_METHODS, variants=_default_variant()),
+    }
+    for exp, spec in specs.items():
+        out[(exp, "paper")] = ExperimentPreset(exp, "paper", **spec, **_PAPER)  # type: ignore[arg-type]
+        cpu_spec = dict(spec)
+        if exp in ("table1", "curved"):
+            cpu_spec["tasks"] = tuple(t for t in SINGLE_POLICY_TASKS if t.startswith("maze-")) + (
+                "walker-run", "cheetah-run", "quadruped-walk")
+        out[(exp, "cpu")] = ExperimentPreset(exp, "cpu", **cpu_spec, **_CPU)  # type: ignore[arg-type]
+        out[(exp, "tiny")] = ExperimentPreset(exp, "tiny", **spec, **_TINY)  # type: ignore[arg-type]
+    # cpu-long: maze loop only, aimed at the paper's loop row (Table 11). 150k steps keep the
+    # auto target rate at 6/((1-0.99) 150k) = 0.004 (600 turnovers, a fifth of the paper's 3,000).
+    out[("table1", "cpu-long")] = ExperimentPreset(
+        "table1", "cpu-long", tasks=loop, methods=("td2-cfm", "td-cfm"), seeds=3,
+        variants=_default_variant(), ghm_preset="cpu", ghm_overrides=(("steps", 150_000),),
+        data=DataSpec(steps=300_000, preset="cpu"), policy=PolicySpec("cpu"), eval=EvalSpec(),
+        note="cpu-long: maze loop, 150k GHM steps (cpu net), 300k RND steps, the paper's 64 x 2048 protocol")
+    # demo: what `tdflow demo` runs (maze loop, two methods, one seed, a <=15 minute budget).
+    out[("demo", "cpu")] = ExperimentPreset(
+        "demo", "cpu", tasks=loop, methods=("td2-cfm", "td-cfm"), seeds=1, variants=_default_variant(),
+        ghm_preset="cpu", ghm_overrides=(("steps", 4000), ("widths", (128, 128, 128)), ("cond_widths", (128, 128))),
+        data=DataSpec(steps=30_000, preset="cpu"), policy=PolicySpec("cpu", steps=6000),
+        eval=EvalSpec(num_starts=16, num_samples=512),
+        note="demo: 4k GHM steps (128-wide), TD3 6k steps, 30k RND steps, 16 starts x 512 samples")
+    out[("demo", "tiny")] = dataclasses.replace(out[("table1", "tiny")], experiment="demo", tasks=loop,
+                                                methods=("td2-cfm", "td-cfm"), seeds=1)
+    return out
+
+
+PRESETS: dict[tuple[str, str], ExperimentPreset] = _build()
+EXPERIMENTS: tuple[str, ...] = tuple(dict.fromkeys(e for e, _ in PRESETS))
+
+
+def get_preset(experiment: str, scale: str) -> ExperimentPreset:
+    """The preset of ``experiment`` at ``scale``; unknown names raise a one-line TdflowError."""
+    if experiment not in EXPERIMENTS:
+        raise TdflowError(f"unknown experiment {experiment!r}; choose from {', '.join(EXPERIMENTS)}")
+    if (experiment, scale) not in PRESETS:
+        scales = sorted(s for e, s in PRESETS if e == experiment)
+        raise TdflowError(f"experiment {experiment!r} has no preset {scale!r}; choose from {', '.join(scales)}")
+    return PRESETS[(experiment, scale)]

@@ -1,0 +1,187 @@
+"""One row of an experiment, run in a worker process: train (or reload) the GHM, evaluate, write JSON.
+
+Everything a worker needs travels as paths (:class:`RowJob`), so workers reload the cached data,
+policy and ground truth instead of receiving large pickles, and a missing cache file is reported as a
+one-line error naming it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tdflow.errors import TdflowError
+from tdflow.experiments.presets import ExperimentPreset, Variant
+from tdflow.experiments.runner import ROW_FORMAT, ObsPolicy, Prepared, RowKey, atomic_write_json, versions
+
+
+@dataclass(frozen=True)
+class RowJob:
+    """A row to compute and where its inputs are."""
+
+    key: RowKey
+    variant: Variant
+    preset: ExperimentPreset
+    prep: Prepared
+    out: str
+    threads: int = 1
+    device: str = "cpu"
+    progress: bool = False
+    extra: tuple[tuple[str, Any], ...] = ()  # task-level facts copied into the row (policy returns, ...)
+
+
+def row_path(out: Path, key: RowKey) -> Path:
+    return out / "rows" / f"{key.row_id}.json"
+
+
+def model_path(out: Path, key: RowKey) -> Path:
+    return out / "models" / f"{key.row_id}.pt"
+
+
+def read_row(path: Path, key: RowKey) -> dict[str, Any] | None:
+    """A finished row for ``key`` at ``path``, or None if there is none. A row of another key raises."""
+    if not path.is_file():
+        return None
+    try:
+        row = json.loads(path.read_text())
+    except ValueError as e:
+        raise TdflowError(f"{path}: corrupt row file ({e}); delete it to recompute the row") from None
+    if row.get("format") != ROW_FORMAT or row.get("key") != dataclasses.asdict(key):
+        raise TdflowError(f"{path}: holds row {row.get('key')}, expected {dataclasses.asdict(key)}; "
+                          "use another --out for another preset")
+    return row
+
+
+def run_row(job: RowJob) -> dict[str, Any]:
+    """Worker entry point: never raises; returns ``{"row_id", "status": "done"|"error", ...}``."""
+    import torch
+
+    torch.set_num_threads(max(1, job.threads))
+    torch.set_flush_denormal(True)
+    try:
+        row = compute_row(job)
+        return {"row_id": job.key.row_id, "status": "done", "row": row}
+    except TdflowError as e:
+        return {"row_id": job.key.row_id, "status": "error", "error": str(e)}
+    except Exception as e:  # noqa: BLE001 - one failing row must not take the other workers' rows down
+        return {"row_id": job.key.row_id, "status": "error", "error": f"{type(e).__name__}: {e}"}
+
+
+def load_inputs(job: RowJob) -> tuple[Any, Any, Any]:
+    """The env spec, the checked policy and the checked ground truth of a row."""
+    from tdflow import envs
+    from tdflow.eval import GroundTruth
+    from tdflow.policies import load_policy
+
+    spec = envs.make(job.key.task).spec
+    policy = load_policy(job.prep.policy_path, task=job.key.task, obs_dim=spec.obs_dim, action_dim=spec.action_dim)
+    gt = GroundTruth.load(job.prep.gt_path)  # a missing/corrupt cache file -> one-line TdflowError
+    if gt.task != job.key.task or abs(gt.gamma - job.variant.gamma) > 1e-12 or gt.state_dim != spec.state_dim:
+        raise TdflowError(f"ground truth {job.prep.gt_path} is for {gt.task} gamma={gt.gamma} "
+                          f"(state_dim {gt.state_dim}), not {job.key.task} gamma={job.variant.gamma}")
+    return spec, policy, gt
+
+
+def check_model(ghm: Any, path: Path, key: RowKey, spec: Any, gamma: float) -> None:
+    """A reloaded GHM must be this row's: same task, method, dimensions and gamma (else one-line error)."""
+    sidecar = path.with_suffix(".json")
+    meta = json.loads(sidecar.read_text()) if sidecar.is_file() else {}
+    if meta.get("key") not in (None, dataclasses.asdict(key)):
+        raise TdflowError(f"{path}: checkpoint belongs to row {meta['key'].get('task')}/"
+                          f"{meta['key'].get('method')}, not {key.task}/{key.method}; delete it or use another --out")
+    got = (ghm.state_dim, ghm.action_dim)
+    if got != (spec.state_dim, spec.action_dim):
+        raise TdflowError(f"{path}: checkpoint has state_dim {got[0]}, action_dim {got[1]}; task {key.task} "
+                          f"has {spec.state_dim}, {spec.action_dim}")
+    if ghm.meta.get("method") != key.method or abs(ghm.gamma - gamma) > 1e-12:
+        raise TdflowError(f"{path}: checkpoint is {ghm.meta.get('method')} gamma={ghm.gamma}, "
+                          f"expected {key.method} gamma={gamma}")
+
+
+def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool]:
+    """The row's GHM: reloaded from ``models/`` when present (checked), else trained and saved first."""
+    import tdflow
+    from tdflow.data import load
+
+    out, key, v = Path(job.out), job.key, job.variant
+    path = model_path(out, key)
+    if path.is_file():
+        ghm = tdflow.load(path, device=job.device)
+        check_model(ghm, path, key, spec, v.gamma)
+        return ghm, 0.0, True
+    t0 = time.perf_counter()
+    data = load(job.prep.data_path, task=key.task).transitions()
+    overrides = {**dict(job.preset.ghm_overrides), **dict(v.overrides)}
+    ghm = tdflow.train(data, ObsPolicy(policy, spec.obs_dim), method=key.method, gamma=v.gamma, seed=key.seed,
+                       device=job.device, preset=job.preset.ghm_preset, progress=job.progress, **overrides)
+    train_s = time.perf_counter() - t0
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ghm.save(path)
+    atomic_write_json(path.with_suffix(".json"), {"key": dataclasses.asdict(key), "task": key.task,
+                                                  "state_dim": spec.state_dim, "train_s": train_s})
+    return ghm, train_s, False
+
+
+def keep_samples(ghm: Any, gt: Any, job: RowJob, num: int) -> str | None:
+    """Model and ground-truth samples of the first ``num`` starts, for the figures (maze only)."""
+    import torch
+
+    if num <= 0 or not job.key.task.startswith("maze-"):
+        return None
+    k = min(num, gt.num_starts)
+    g = torch.Generator(device=ghm.device).manual_seed(10_000 + job.key.seed)
+    x = ghm.sample(gt.start_states[:k], gt.start_actions[:k], gt.num_samples, generator=g)
+    path = Path(job.out) / "samples" / f"{job.key.row_id}.npz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.npz")
+    np.savez(tmp, model=x.cpu().numpy().transpose(1, 0, 2), truth=gt.samples[:k], start=gt.start_states[:k])
+    tmp.replace(path)
+    return str(path)
+
+
+_SCALARS = ("emd_sqeuclidean", "emd_euclidean", "nll", "mse_v", "mse_v_gt_samples", "v_ghm_mean", "v_mc_mean")
+
+
+def compute_row(job: RowJob) -> dict[str, Any]:
+    """Train/reload, evaluate and write the row JSON atomically; returns the row."""
+    import torch
+
+    from tdflow.eval import evaluate
+
+    started = time.strftime("%Y-%m-%dT%H:%M:%S")
+    spec, policy, gt = load_inputs(job)
+    ghm, train_s, reused = train_or_load(job, spec, policy)
+    ev = job.preset.eval
+    t0 = time.perf_counter()
+    gen = torch.Generator(device=ghm.device).manual_seed(job.key.seed)
+    res = evaluate(ghm, gt, num_samples=ev.num_samples, metrics=ev.metrics, generator=gen, progress=job.progress)
+    eval_s = time.perf_counter() - t0
+    samples = keep_samples(ghm, gt, job, ev.keep_samples)
+    row = {
+        "format": ROW_FORMAT, "key": dataclasses.asdict(job.key), **dataclasses.asdict(job.key),
+        "domain": job.key.task.split("-", 1)[0], "gamma": job.variant.gamma,
+        "variant_overrides": dict(job.variant.overrides), "preset": job.preset.name, "preset_note": job.preset.note,
+        "ghm_preset": job.preset.ghm_preset, "ghm_overrides": dict(job.preset.ghm_overrides),
+        "ghm_meta": {k: ghm.meta.get(k) for k in ("step", "ema", "train_config", "method_config") if k in ghm.meta},
+        "eval": {"num_starts": gt.num_starts, "num_samples": ev.num_samples, "horizon": gt.key.horizon,
+                 "paper_protocol": gt.num_starts == 64 and ev.num_samples == 2048 and gt.key.horizon == 1000},
+        "metrics": {k: res.get(k) for k in _SCALARS if k in res},
+        "per_start": {k: np.asarray(v).tolist() for k, v in res.get("per_start", {}).items()},
+        "notes": res.get("notes", []), "samples_file": samples,
+        "timings": {"train_s": train_s, "eval_s": eval_s, "model_reused": reused},
+        "inputs": {"data": job.prep.data_path, "policy": job.prep.policy_path, "policy_id": job.prep.policy_id,
+                   "ground_truth": job.prep.gt_path, **dict(job.extra)},
+        "versions": versions(), "device": str(ghm.device), "threads": job.threads,
+        "started": started, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    atomic_write_json(row_path(Path(job.out), job.key), row)
+    if job.progress:
+        print(f"[row] {job.key.row_id} done", file=sys.stderr)
+    return row

@@ -1,0 +1,156 @@
+"""The report's per-experiment sections: Table 1 layout, horizon sweep, ODE steps, curved path."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+
+from tdflow.experiments.paper_numbers import lookup
+from tdflow.experiments.report import (LABELS, METHOD_NAMES, METRICS, _method_key, _value, domain_coverage,
+                                       results_table)
+from tdflow.experiments.stats import bootstrap_ci, stratified_bootstrap_ci
+
+
+def experiment_sections(rows: list[dict[str, Any]], recs: list[dict[str, Any]], figures: dict[str, str]) -> list[str]:
+    lines: list[str] = []
+    for exp in sorted({r["experiment"] for r in rows}):
+        sub = [r for r in rows if r["experiment"] == exp]
+        if exp == "horizon":
+            lines += horizon_section(sub, recs, figures)
+        elif exp == "ode-steps":
+            lines += ode_section(sub, recs)
+        elif exp == "curved":
+            lines += curved_section(sub)
+        else:
+            lines += table1_section(exp, sub, recs, figures)
+    return lines
+
+
+def table1_section(exp: str, rows: list[dict[str, Any]], recs: list[dict[str, Any]],
+                   figures: dict[str, str]) -> list[str]:
+    var = sorted({r["variant"] for r in rows})[0]
+    lines = [f"## {exp}: single-policy results (γ = 0.99), layout of the paper's Table 1", "",
+             "Per domain (mean over the run's tasks; compare with Table 1 only where all the paper's tasks are in):",
+             "", *domain_coverage(rows), "", *results_table(recs, exp, var, per_task=False), "",
+             "Per task (paper: Table 11):", "", *results_table(recs, exp, var, per_task=True), ""]
+    lines += ratio_lines(recs, exp, var)
+    if "samples" in figures:
+        lines += ["", "Model samples (x, y) against ground-truth samples for one start state, per method:", "",
+                  f"![samples]({figures['samples']})", ""]
+    return lines
+
+
+def ratio_lines(recs: list[dict[str, Any]], exp: str, var: str, ref: str = "td2-cfm") -> list[str]:
+    """Each method's mean divided by TD²-CFM's, per task, for every metric (>1: worse than TD²-CFM)."""
+    sel = [r for r in recs if r["experiment"] == exp and r["variant"] == var and r["task"]]
+    idx = {(r["task"], r["method"], r["metric"]): r["mean"] for r in sel}
+    tasks = sorted({r["task"] for r in sel})
+    if not any((t, ref, "mse_v") in idx for t in tasks):
+        return []
+    lines = ["", f"Ratio of each method's mean to {METHOD_NAMES[ref]}'s (NLL: difference instead, it can be negative):",
+             "", "| Task | Method | " + " | ".join(LABELS[m] for m in METRICS) + " |", "|" + "---|" * (2 + len(METRICS))]
+    for t in tasks:
+        for m in sorted({r["method"] for r in sel if r["task"] == t}, key=_method_key):
+            cells = []
+            for metric in METRICS:
+                a, b = idx.get((t, m, metric)), idx.get((t, ref, metric))
+                if a is None or b is None or not (np.isfinite(a) and np.isfinite(b)):
+                    cells.append("—")
+                elif metric == "nll":
+                    cells.append(f"{a - b:+.3f}")
+                else:
+                    cells.append(f"{a / b:.3g}×" if b != 0 else "—")
+            lines.append(f"| {t} | {METHOD_NAMES.get(m, m)} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def horizon_section(rows: list[dict[str, Any]], recs: list[dict[str, Any]], figures: dict[str, str]) -> list[str]:
+    """MSE(V) and EMD against the effective horizon 1/(1-γ) (Fig. 2)."""
+    lines = ["## Horizon sweep (Fig. 2): metrics against the effective horizon 1/(1−γ)", ""]
+    by = {(r["task"], r["variant"], r["method"], r["metric"]): r["ci"] for r in recs
+          if r["experiment"] == "horizon" and r["task"]}
+    gammas = sorted({(r["variant"], r["gamma"]) for r in rows}, key=lambda x: x[1])
+    for task in sorted({r["task"] for r in rows}):
+        for metric in ("mse_v", "emd_euclidean", "nll"):
+            head = ["Method", *[f"H={1 / (1 - g):.0f}" for _, g in gammas]]
+            lines += [f"{task}, {LABELS[metric]}:", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+            for m in sorted({r["method"] for r in rows}, key=_method_key):
+                cells = [by[(task, v, m, metric)].format() if (task, v, m, metric) in by else "—" for v, _ in gammas]
+                lines.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cells) + " |")
+            lines.append("")
+        growth = _growth(by, task, gammas)
+        if growth:
+            lines += [growth, ""]
+    if "horizon" in figures:
+        lines += [f"![horizon sweep]({figures['horizon']})", ""]
+    return lines
+
+
+def _growth(by: dict[Any, Any], task: str, gammas: list[tuple[str, float]]) -> str:
+    lo, hi = gammas[0][0], gammas[-1][0]
+    a, b = by.get((task, lo, "td2-cfm", "mse_v")), by.get((task, hi, "td2-cfm", "mse_v"))
+    if a is None or b is None or a.n == 0 or b.n == 0 or a.point == 0:
+        return ""
+    return (f"TD²-CFM MSE(V) grows {b.point / a.point:.3g}× from H={1 / (1 - gammas[0][1]):.0f} to "
+            f"H={1 / (1 - gammas[-1][1]):.0f} (issue goal: ≤ 3×).")
+
+
+def ode_section(rows: list[dict[str, Any]], recs: list[dict[str, Any]]) -> list[str]:
+    """Table 10: train = eval ODE steps k, TD²-CFM on maze loop, next to the paper's numbers."""
+    by = {(r["task"], r["variant"], r["method"], r["metric"]): r["ci"] for r in recs
+          if r["experiment"] == "ode-steps" and r["task"]}
+    lines = ["## ODE-steps ablation (Table 10; train and eval midpoint steps = k)", "",
+             "| Task | Method | k | Norm NLL ↓ | EMD (W1) ↓ | EMD (sq.) ↓ | MSE(V) ↓ | paper NLL | paper EMD | paper MSE(V) |",
+             "|" + "---|" * 10]
+    variants = sorted({r["variant"] for r in rows}, key=lambda v: int(v.replace("ode", "")))
+    for task in sorted({r["task"] for r in rows}):
+        for m in sorted({r["method"] for r in rows}, key=_method_key):
+            for v in variants:
+                k = v.replace("ode", "")
+                ours = [by[(task, v, m, x)].format() if (task, v, m, x) in by else "—"
+                        for x in ("nll", "emd_euclidean", "emd_sqeuclidean", "mse_v")]
+                paper = []
+                for x in ("nll", "emd", "mse_v"):
+                    p = lookup("table10", "maze", "loop", "td2-cfm", f"{x}@ode{k}") if task == "maze-loop" else None
+                    paper.append("—" if p is None else f"{p[0]:g} ({p[1]:g})")
+                lines.append(f"| {task} | {METHOD_NAMES.get(m, m)} | {k} | " + " | ".join(ours + paper) + " |")
+    return lines + [""]
+
+
+def curved_section(rows: list[dict[str, Any]]) -> list[str]:
+    """Table 2/12/13: straight vs curved path and the difference curved − straight (paired by seed)."""
+    lines = ["## Curved-path ablation (Tables 2, 12, 13): Δ = curved − straight, paired by seed", "",
+             "| Task | Method | metric | straight | curved | Δ | paper Δ (Table 13 − Table 11) |", "|" + "---|" * 7]
+    vals: dict[tuple[str, str, str, str], dict[int, float]] = defaultdict(dict)
+    for r in rows:
+        for metric in METRICS:
+            vals[(r["task"], r["method"], r["variant"], metric)][r["seed"]] = _value(r, metric)
+    deltas: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
+    for task in sorted({r["task"] for r in rows}):
+        for m in sorted({r["method"] for r in rows}, key=_method_key):
+            for metric in METRICS:
+                s, c = vals.get((task, m, "linear", metric), {}), vals.get((task, m, "cosine", metric), {})
+                d = [c[k] - s[k] for k in sorted(set(s) & set(c))]
+                deltas[(m, metric)].append(d)
+                lines.append(f"| {task} | {METHOD_NAMES.get(m, m)} | {LABELS[metric]} | "
+                             f"{bootstrap_ci(list(s.values())).format()} | {bootstrap_ci(list(c.values())).format()} | "
+                             f"{bootstrap_ci(d).format()} | {_paper_delta(task, m, metric)} |")
+    lines += ["", "Overall Δ (stratified over tasks; paper: Table 2, averaged over domains):", "",
+              "| Method | metric | Δ | paper Δ |", "|---|---|---|---|"]
+    for (m, metric), ds in sorted(deltas.items(), key=lambda x: (_method_key(x[0][0]), METRICS.index(x[0][1]))):
+        pm = {"emd_euclidean": "emd", "nll": "nll", "mse_v": "mse_v"}.get(metric)
+        p = lookup("table2", "all", "", m, f"delta_{pm}") if pm else None
+        lines.append(f"| {METHOD_NAMES.get(m, m)} | {LABELS[metric]} | {stratified_bootstrap_ci(ds).format()} | "
+                     f"{'—' if p is None else f'{p[0]:g} ({p[1]:g})'} |")
+    return lines + [""]
+
+
+def _paper_delta(task: str, method: str, metric: str) -> str:
+    pm = {"emd_euclidean": "emd", "nll": "nll", "mse_v": "mse_v"}.get(metric)
+    dom, name = task.split("-", 1)
+    if pm is None:
+        return "—"
+    c, s = lookup("table13", dom, name, method, pm), lookup("table11", dom, name, method, pm)
+    return "—" if c is None or s is None else f"{c[0] - s[0]:+.3g}"
