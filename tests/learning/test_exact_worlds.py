@@ -11,16 +11,14 @@ import torch
 
 from tdflow.bench.exact import ExactBenchConfig, run_exact
 
-NET = dict(widths=(128, 128), cond_widths=(128,), time_freq_dim=64, time_widths=(64, 64))
+NET = dict(widths=(64, 64), cond_widths=(64,), time_freq_dim=32, time_widths=(32, 32))
 
 
 @pytest.fixture(scope="module")
 def result():
-    torch.set_num_threads(2)
     cfg = ExactBenchConfig(world="linear-gaussian", gamma=0.95, steps=1500, dataset_size=50_000, eval_points=16,
                            eval_samples=256, seed=0, preset="cpu")
     out = run_exact(cfg, ["td2-cfm", "td-cfm"], progress=False, **NET)
-    torch.set_num_threads(1)
     return out
 
 

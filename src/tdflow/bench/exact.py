@@ -27,12 +27,16 @@ from tdflow.methods import METHODS
 class ExactBenchConfig:
     world: str = "linear-gaussian"
     gamma: float = 0.95
-    steps: int = 15_000
+    steps: int = 2_500
     dataset_size: int = 100_000
     eval_points: int = 32
     eval_samples: int = 512
     seed: int = 0
     preset: str = "cpu"
+
+
+# Sized so that all seven methods train in about 30 minutes on 2 CPU cores (measured: docs/methods.md).
+BENCH_NET = {"widths": (128, 128), "cond_widths": (128,), "time_freq_dim": 64, "time_widths": (64, 64)}
 
 
 def baselines(world: ExactWorld, s: torch.Tensor, a: torch.Tensor, gamma: float, n: int, seed: int) -> dict:
@@ -98,6 +102,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=d.preset)
     p.add_argument("--eval-points", type=int, default=d.eval_points)
     p.add_argument("--eval-samples", type=int, default=d.eval_samples)
+    p.add_argument("--amp", default="none", choices=["none", "bf16"])
+    p.add_argument("--paper-net", action="store_true", help="use the preset's network instead of the bench's")
     p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
 
 
@@ -105,7 +111,10 @@ def run(args: argparse.Namespace) -> int:
     methods = [m for m in METHODS if m != "mc-cfm"] if args.methods == "all" else args.methods.split(",")
     cfg = ExactBenchConfig(world=args.world, gamma=args.gamma, steps=args.steps, seed=args.seed,
                            preset=args.preset, eval_points=args.eval_points, eval_samples=args.eval_samples)
-    result = run_exact(cfg, methods)
+    overrides = {} if args.paper_net else dict(BENCH_NET)
+    if args.amp != "none":
+        overrides["amp"] = args.amp
+    result = run_exact(cfg, methods, **overrides)
     print(format_table(result))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
