@@ -16,13 +16,17 @@ CENTRES = np.linspace(-0.29, 0.29, 30)
 def test_free_cells() -> None:
     free = free_mask(CENTRES, CENTRES)
     assert free.shape == (30, 30)
-    # Cross dilated by the ball radius: |x| <= 0.03 and |y| <= 0.19 (and the transpose) is blocked.
-    i0 = np.argmin(np.abs(CENTRES - 0.01))
-    assert not free[i0, i0] and not free[i0, np.argmin(np.abs(CENTRES - 0.17))]
-    assert free[i0, np.argmin(np.abs(CENTRES - 0.21))]  # the passage between the top rooms
-    assert free[np.argmin(np.abs(CENTRES + 0.15)), np.argmin(np.abs(CENTRES - 0.15))]
-    # 900 cells minus the cross: 2 arms of 3 x 20 cells minus their 3 x 3 overlap.
-    assert free.sum() == 900 - (2 * 3 * 20 - 9)
+    # Cross dilated by the ball radius: |x| < 0.03 and |y| < 0.19 (and the transpose) is blocked;
+    # centres on that boundary (the ball touching the wall) are free.
+    i = {round(float(c), 2): k for k, c in enumerate(CENTRES)}
+    assert not free[i[0.01], i[0.01]] and not free[i[-0.01], i[0.17]] and not free[i[0.17], i[-0.01]]
+    assert free[i[0.03], i[0.11]] and free[i[0.01], i[0.19]]  # touching the wall
+    assert free[i[0.01], i[0.21]]  # the passage between the top rooms
+    assert free[i[-0.15], i[0.15]]
+    # 900 cells minus the cross: 2 arms of 2 x 18 cells minus their 2 x 2 overlap.
+    assert free.sum() == 900 - (2 * 2 * 18 - 4)
+    # The four rooms are mirror images: the same number of free cells each.
+    assert np.array_equal(free, free[::-1]) and np.array_equal(free, free[:, ::-1]) and np.array_equal(free, free.T)
 
 
 def test_room_fractions() -> None:

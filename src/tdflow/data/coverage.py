@@ -27,11 +27,15 @@ ROOMS: dict[str, tuple[int, int]] = {  # name -> (sign of x, sign of y)
 
 
 def free_mask(centres_x: np.ndarray, centres_y: np.ndarray) -> np.ndarray:
-    """Boolean ``(nx, ny)``: cell centre reachable by the ball centre."""
-    x, y = np.meshgrid(centres_x, centres_y, indexing="ij")
-    inside = (np.abs(x) <= LIMIT + 1e-9) & (np.abs(y) <= LIMIT + 1e-9)
-    d = THICK + RADIUS
-    wall = ((np.abs(x) <= d) & (np.abs(y) <= ARM + RADIUS)) | ((np.abs(y) <= d) & (np.abs(x) <= ARM + RADIUS))
+    """Boolean ``(nx, ny)``: cell centre reachable by the ball centre.
+
+    A centre exactly on the dilated wall's boundary (ball touching the wall) counts as free. Centres
+    are rounded to 1e-9 m first, so that ``linspace`` round-off cannot make the mask asymmetric.
+    """
+    x, y = np.meshgrid(np.round(centres_x, 9), np.round(centres_y, 9), indexing="ij")
+    inside = (np.abs(x) <= LIMIT) & (np.abs(y) <= LIMIT)
+    d, arm = THICK + RADIUS, ARM + RADIUS
+    wall = ((np.abs(x) < d) & (np.abs(y) < arm)) | ((np.abs(y) < d) & (np.abs(x) < arm))
     return inside & ~wall
 
 
@@ -69,7 +73,7 @@ def plot_coverage(counts: np.ndarray, fractions: dict[str, float], path: str | P
     from matplotlib.colors import LogNorm
     from matplotlib.patches import Rectangle
 
-    fig, ax = plt.subplots(figsize=(5.2, 5))
+    fig, ax = plt.subplots(figsize=(5.6, 5))
     masked = np.ma.masked_where(counts.T == 0, counts.T)
     im = ax.imshow(masked, origin="lower", extent=(-HALF, HALF, -HALF, HALF), cmap="viridis",
                    norm=LogNorm(vmin=1, vmax=max(2.0, float(counts.max()))), interpolation="nearest")
@@ -79,7 +83,8 @@ def plot_coverage(counts: np.ndarray, fractions: dict[str, float], path: str | P
     for room, (sx, sy) in ROOMS.items():
         ax.text(sx * 0.15, sy * 0.27, f"{fractions[room]:.0%}", ha="center", va="center", fontsize=9,
                 color="crimson", bbox={"facecolor": "white", "alpha": 0.75, "edgecolor": "none", "pad": 1})
-    ax.set(xlim=(-HALF, HALF), ylim=(-HALF, HALF), xlabel="x (m)", ylabel="y (m)", title=title)
+    ax.set(xlim=(-HALF, HALF), ylim=(-HALF, HALF), xlabel="x (m)", ylabel="y (m)")
+    ax.set_title(title, fontsize=9)
     ax.set_aspect("equal")
     fig.colorbar(im, ax=ax, label="visits per 0.02 m cell", shrink=0.8)
     fig.tight_layout()
