@@ -169,10 +169,12 @@ def _build() -> dict[tuple[str, str], ExperimentPreset]:
     # demo: what `tdflow demo` runs (maze loop, two methods, one seed, a <=15 minute budget).
     out[("demo", "cpu")] = ExperimentPreset(
         "demo", "cpu", tasks=loop, methods=("td2-cfm", "td-cfm"), seeds=1, variants=_default_variant(),
-        ghm_preset="cpu", ghm_overrides=(("steps", 4000), ("widths", (128, 128, 128)), ("cond_widths", (128, 128))),
-        data=DataSpec(steps=30_000, preset="cpu"), policy=PolicySpec("cpu", steps=6000),
+        ghm_preset="cpu", ghm_overrides=(("steps", 3000), ("batch_size", 128), ("widths", (128, 128, 128)),
+                                          ("cond_widths", (128, 128))),
+        data=DataSpec(steps=30_000, preset="cpu"), policy=PolicySpec("cpu"),
         eval=EvalSpec(num_starts=16, num_samples=512),
-        note="demo: 4k GHM steps (128-wide), TD3 6k steps, 30k RND steps, 16 starts x 512 samples")
+        note="demo: 3k GHM steps (batch 128, 128-wide, auto target rate 0.05), TD3 cpu preset (15k steps), "
+             "30k RND steps, 16 starts x 512 samples")
     out[("demo", "tiny")] = dataclasses.replace(out[("table1", "tiny")], experiment="demo", tasks=loop,
                                                 methods=("td2-cfm", "td-cfm"), seeds=1)
     return out

@@ -123,9 +123,20 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def data_tag(data: Path) -> str:
+    """A short id of a dataset: its folder name and a hash of its metadata (or of its absolute path).
+
+    Why: a policy trained on one dataset must never be reused for another that has the same folder
+    name (``demo/data`` recollected with other settings, or two user-given ``--data`` folders).
+    """
+    meta = data / "metadata.json"
+    blob = meta.read_bytes() if meta.is_file() else str(data.resolve()).encode()
+    return f"{data.name}-{hashlib.sha256(blob).hexdigest()[:8]}"
+
+
 def policy_path(cache: Path, task: str, spec: PolicySpec, data: Path) -> Path:
     steps = "default" if spec.steps is None else str(spec.steps)
-    return cache / "policies" / f"{task}__{spec.preset}-{steps}__s{spec.seed}__{data.name}.safetensors"
+    return cache / "policies" / f"{task}__{spec.preset}-{steps}__s{spec.seed}__{data_tag(data)}.safetensors"
 
 
 def ensure_policy(task: str, spec: PolicySpec, data: Path, cache: Path,

@@ -1,0 +1,88 @@
+"""Report tables from synthetic rows: layout, paper columns, CSV, and the ablation sections."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tdflow.errors import TdflowError
+from tdflow.experiments.report import cells, write_report
+from tdflow.experiments.paper_numbers import lookup, paper_cell
+
+
+def _row(exp: str, task: str, method: str, seed: int, variant: str = "g0.99", gamma: float = 0.99,
+         **metrics: Any) -> dict[str, Any]:
+    m = {"emd_euclidean": 0.03, "emd_sqeuclidean": 0.001, "nll": -0.5, "mse_v": 10.0, **metrics}
+    return {"format": 1, "experiment": exp, "scale": "tiny", "task": task, "method": method, "seed": seed,
+            "variant": variant, "domain": task.split("-")[0], "gamma": gamma, "preset": f"{exp}/tiny",
+            "preset_note": "synthetic", "metrics": m, "samples_file": None, "ghm_meta": {"step": 10},
+            "eval": {"num_starts": 2, "num_samples": 32, "horizon": 20, "paper_protocol": False},
+            "timings": {"train_s": 1.0, "eval_s": 1.0}}
+
+
+def _write(run: Path, rows: list[dict[str, Any]]) -> None:
+    (run / "rows").mkdir(parents=True)
+    for i, r in enumerate(rows):
+        (run / "rows" / f"r{i}.json").write_text(json.dumps(r))
+
+
+def test_paper_numbers_are_typed_in() -> None:
+    assert paper_cell("maze", "loop", "td2-cfm", "mse_v") == (1.75, 0.13)  # Table 11
+    assert paper_cell("walker", "", "td-cfm", "emd") == (13.53, 0.11)  # Table 1
+    assert paper_cell("maze", "", "gan", "nll") is None  # the GAN has no density
+    assert lookup("table10", "maze", "loop", "td2-cfm", "mse_v@ode5") == (23.82, 2.05)
+    assert lookup("table2", "all", "", "td-cfm-c", "delta_emd") == (14.08, 12.42)
+
+
+def test_table1_layout_csv_and_ratios(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    rows = [_row("table1", "maze-loop", "td2-cfm", s, mse_v=v) for s, v in enumerate([1.0, 2.0, 3.0])]
+    rows += [_row("table1", "maze-loop", "td-cfm", s, mse_v=v) for s, v in enumerate([20.0, 20.0, 20.0])]
+    rows += [_row("table1", "maze-loop", "gan", s, nll=None) for s in range(3)]
+    _write(run, rows)
+    paths = write_report(run, reps=4000)  # P(all three resamples = 1) = 1/27 > 2.5 %: the bound is exactly 1
+    md = paths["markdown"].read_text()
+    # Table 1 layout: the domain is printed once, methods in the paper's order, the paper next to ours
+    assert "| maze | TD-CFM | 0.03 [0.03, 0.03] | 0.001 [0.001, 0.001] | -0.5 [-0.5, -0.5] | 20 [20, 20] |" in md
+    assert ("|  | TD²-CFM | 0.03 [0.03, 0.03] | 0.001 [0.001, 0.001] | -0.5 [-0.5, -0.5] | 2 [1, 3] | "
+            "0.021 (0) | -0.843 (0.027) | 8.74 (2.09) |") in md
+    assert "|  | TD²-CFM |" in md and "| 2 [1, 3] | 0.02 (0.001) | -0.674 (0.072) | 1.75 (0.13) |" in md
+    assert "| maze-loop | TD-CFM | 1× | 1× | +0.000 | 10× |" in md  # ratio to TD²-CFM
+    assert "| GAN |" in md and "1 of the paper's 5 tasks" in md and "fewer than the paper's" in md
+    with open(paths["csv"]) as f:
+        recs = list(csv.DictReader(f))
+    got = [r for r in recs if r["task"] == "maze-loop" and r["method"] == "td2-cfm" and r["metric"] == "mse_v"]
+    assert len(got) == 1 and float(got[0]["mean"]) == 2.0 and got[0]["paper_table"] == "table11"
+    gan_nll = [r for r in recs if r["method"] == "gan" and r["metric"] == "nll" and r["task"]]
+    assert gan_nll[0]["n"] == "0"
+
+
+def test_horizon_ode_and_curved_sections(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    rows = []
+    for g, v in [(0.8, 1.0), (0.99, 2.5)]:
+        rows += [_row("horizon", "maze-loop", "td2-cfm", s, f"g{g}", g, mse_v=v) for s in range(2)]
+    rows += [_row("ode-steps", "maze-loop", "td2-cfm", 0, f"ode{k}", emd_euclidean=0.1 / k) for k in (2, 5)]
+    for var, d in [("linear", 0.0), ("cosine", 1.0)]:
+        rows += [_row("curved", "maze-loop", "td-cfm-c", s, var, mse_v=10.0 + d * (s + 1)) for s in range(2)]
+    _write(run, rows)
+    paths = write_report(run, reps=200)
+    md = paths["markdown"].read_text()
+    assert "| TD²-CFM | 1 [1, 1] | 2.5 [2.5, 2.5] |" in md and "grows 2.5× from H=5 to H=100" in md
+    assert paths["horizon"].stat().st_size > 1000
+    assert "| maze-loop | TD²-CFM | 2 |" in md and "| -0.48 (0.21) | 0.076 (0.003) | 379.52 (81.75) |" in md
+    assert "| maze-loop | TD-CFM(C) | MSE(V) ↓ | 10 [10, 10] | 11.5 [11, 12] | 1.5 [1, 2] | +1.34e+03 |" in md
+    assert "| TD-CFM(C) | EMD (W1) ↓ | 0 [0, 0] | 14.08 (12.42) |" in md
+
+
+def test_report_bad_input(tmp_path: Path) -> None:
+    with pytest.raises(TdflowError, match="no rows/ folder"):
+        cells(__import__("tdflow.experiments.report", fromlist=["load_rows"]).load_rows(tmp_path))
+    (tmp_path / "rows").mkdir()
+    (tmp_path / "rows" / "x.json").write_text("{half")
+    with pytest.raises(TdflowError, match="corrupt row file"):
+        write_report(tmp_path)

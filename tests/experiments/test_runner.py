@@ -1,0 +1,147 @@
+"""The runner with the ``tiny`` preset on the real maze: rows, skip-on-restart, and bad input.
+
+One module-scoped run (real data collection, TD3, ground truth and GHM training, all a few steps)
+is shared by the tests; each bad-input test works on its own copy of the run folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import tdflow
+from tdflow.cli import main
+from tdflow.errors import TdflowError
+from tdflow.experiments.presets import PRESETS, get_preset
+from tdflow.experiments.rows import check_model, model_path
+from tdflow.experiments.runner import RowKey, plan_rows, run_experiment
+
+PRESET = dataclasses.replace(get_preset("table1", "tiny"), methods=("td-cfm", "gan"), seeds=1)
+
+
+@pytest.fixture(scope="module")
+def done(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    base = tmp_path_factory.mktemp("runner")
+    out, cache = base / "run", base / "cache"
+    summary = run_experiment(PRESET, out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
+    assert len(summary["done"]) == 2 and summary["skipped"] == 0
+    return out, cache
+
+
+def _copy(done: tuple[Path, Path], tmp_path: Path) -> tuple[Path, Path]:
+    out, cache = tmp_path / "run", tmp_path / "cache"
+    shutil.copytree(done[0], out)
+    shutil.copytree(done[1], cache)
+    return out, cache
+
+
+def test_rows_are_written_with_metrics_timings_and_versions(done: tuple[Path, Path]) -> None:
+    out, _ = done
+    rows = {p.stem: json.loads(p.read_text()) for p in (out / "rows").glob("*.json")}
+    assert set(rows) == {"maze-loop__td-cfm__g0.99__s0", "maze-loop__gan__g0.99__s0"}
+    td = rows["maze-loop__td-cfm__g0.99__s0"]
+    assert td["preset"] == "table1/tiny" and td["gamma"] == 0.99 and td["eval"]["num_starts"] == 2
+    assert np.isfinite(td["metrics"]["emd_euclidean"]) and np.isfinite(td["metrics"]["nll"])
+    assert rows["maze-loop__gan__g0.99__s0"]["metrics"]["nll"] is None  # no density
+    assert td["timings"]["train_s"] > 0 and td["versions"]["torch"].startswith("2.13")
+    assert td["inputs"]["policy_id"].startswith("file:") and Path(td["samples_file"]).is_file()
+    assert not list((out / "rows").glob(".*"))  # no temporary files left behind
+
+
+def test_restart_skips_finished_rows_and_reevaluates_saved_models(done: tuple[Path, Path], tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    out, cache = _copy(done, tmp_path)
+    before = (out / "rows" / "maze-loop__gan__g0.99__s0.json").read_text()
+    (out / "rows" / "maze-loop__td-cfm__g0.99__s0.json").unlink()  # as if evaluation had crashed
+    summary = run_experiment(PRESET, out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
+    assert summary["skipped"] == 1 and [r["row_id"] for r in summary["done"]] == ["maze-loop__td-cfm__g0.99__s0"]
+    assert summary["done"][0]["row"]["timings"]["model_reused"] is True  # trained model kept, not retrained
+    assert (out / "rows" / "maze-loop__gan__g0.99__s0.json").read_text() == before
+    capsys.readouterr()
+    again = run_experiment(PRESET, out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
+    assert again["skipped"] == 2 and not again["done"]
+    assert "2 already done, 0 to run" in capsys.readouterr().out
+
+
+def test_checkpoint_of_another_dimension_or_row_is_refused(done: tuple[Path, Path], tmp_path: Path) -> None:
+    out, cache = _copy(done, tmp_path)
+    key = RowKey("table1", "tiny", "maze-loop", "td-cfm", 0, "g0.99")
+    ghm = tdflow.load(model_path(out, key))
+    walker = SimpleNamespace(state_dim=24, action_dim=6)
+    with pytest.raises(TdflowError, match="checkpoint belongs to row maze-loop/td-cfm, not walker-run/td-cfm"):
+        check_model(ghm, model_path(out, key), dataclasses.replace(key, task="walker-run"), walker, 0.99)
+    # Without its sidecar (a bare checkpoint copied in), the dimensions still give it away.
+    sidecar = model_path(out, key).with_suffix(".json")
+    saved = sidecar.read_text()
+    sidecar.unlink()
+    with pytest.raises(TdflowError, match="state_dim 4, action_dim 2; task walker-run has 24, 6"):
+        check_model(ghm, model_path(out, key), dataclasses.replace(key, task="walker-run"), walker, 0.99)
+    with pytest.raises(TdflowError, match="checkpoint is td-cfm gamma=0.99, expected td-cfm gamma=0.9"):
+        check_model(ghm, model_path(out, key), key, SimpleNamespace(state_dim=4, action_dim=2), 0.9)
+    sidecar.write_text(saved)
+    # A checkpoint of another row placed where this row's model goes: one-line error, rows kept.
+    gan = dataclasses.replace(key, method="gan")
+    for suffix in (".pt", ".json"):
+        shutil.copy(model_path(out, key).with_suffix(suffix), model_path(out, gan).with_suffix(suffix))
+    (out / "rows" / f"{gan.row_id}.json").unlink()
+    with pytest.raises(TdflowError, match="belongs to row maze-loop/td-cfm, not maze-loop/gan"):
+        run_experiment(PRESET, out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
+    assert (out / "rows" / f"{key.row_id}.json").is_file()
+
+
+def test_policy_of_another_task_is_refused(done: tuple[Path, Path], tmp_path: Path) -> None:
+    out, cache = _copy(done, tmp_path)
+    (pol,) = (cache / "policies").glob("maze-loop__*.safetensors")
+    meta = json.loads(__import__("safetensors").safe_open(str(pol), "pt").metadata()["meta"])
+    from tdflow.policies import load_policy
+
+    p = load_policy(pol)
+    p.meta = {**meta, "task": "maze-reach_top_left"}
+    p.save(pol)
+    (out / "rows" / "maze-loop__gan__g0.99__s0.json").unlink()
+    with pytest.raises(TdflowError, match="policy was trained for task 'maze-reach_top_left', not 'maze-loop'"):
+        run_experiment(PRESET, out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
+    assert (out / "rows" / "maze-loop__td-cfm__g0.99__s0.json").is_file()
+
+
+def test_missing_ground_truth_file_is_a_one_line_error(done: tuple[Path, Path], tmp_path: Path) -> None:
+    out, cache = _copy(done, tmp_path)
+    (npz,) = (cache / "ground_truth").glob("*.npz")
+    npz.unlink()
+    (out / "rows" / "maze-loop__gan__g0.99__s0.json").unlink()
+    with pytest.raises(TdflowError, match=r"ground truth file .*\.npz does not exist") as e:
+        run_experiment(PRESET, out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
+    assert "\n" not in str(e.value)
+    assert list((cache / "ground_truth").glob("*.json"))  # the cache is not silently overwritten
+    assert (out / "rows" / "maze-loop__td-cfm__g0.99__s0.json").is_file()
+
+
+def test_bad_names_and_foreign_out_dir(done: tuple[Path, Path], tmp_path: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    out, cache = _copy(done, tmp_path)
+    with pytest.raises(TdflowError, match="unknown task 'maze-nowhere'"):
+        plan_rows(PRESET, tasks=["maze-nowhere"])
+    with pytest.raises(TdflowError, match="unknown method 'td3-cfm'"):
+        plan_rows(PRESET, methods=["td3-cfm"])
+    with pytest.raises(TdflowError, match="holds rows of preset 'table1/tiny', not 'horizon/tiny'"):
+        run_experiment(get_preset("horizon", "tiny"), out, cache, jobs=1)
+    assert main(["run", "table1", "--preset", "huge"]) == 2
+    assert "has no preset 'huge'" in capsys.readouterr().err
+
+
+def test_every_experiment_has_paper_and_cpu_presets() -> None:
+    for exp in ("table1", "horizon", "ode-steps", "curved", "quality"):
+        paper, cpu = PRESETS[(exp, "paper")], PRESETS[(exp, "cpu")]
+        assert paper.ghm_preset == "paper" and paper.seeds == 3
+        assert (paper.eval.num_starts, paper.eval.num_samples, paper.eval.horizon) == (64, 2048, 1000)
+        assert cpu.ghm_preset == "cpu"
+    assert len(PRESETS[("table1", "paper")].tasks) == 19
+    assert [v.gamma for v in PRESETS[("horizon", "paper")].variants] == [0.8, 0.9, 0.95, 0.98, 0.99]
+    rows = plan_rows(PRESETS[("ode-steps", "cpu")])
+    assert [dict(v.overrides)["eval_ode_steps"] for _, v in rows[::3]] == [2, 5, 10, 20]
