@@ -35,10 +35,9 @@ def test_rnd_collector_tiny(tmp_path: Path) -> None:
     assert set(meta["versions"]) >= {"mujoco", "dm_control", "torch", "tdflow"}
     ds = load(out)
     assert len(ds) == 400 and np.all(np.abs(ds.action) <= 1)
-    # Seed frames are U(-1, 1) (std 0.577); then the actor's mean plus N(0, 0.2) noise, whose spread
-    # is far smaller while the fresh actor's mean stays near 0.
-    a = np.asarray(ds.action)
-    assert a[:100].std() > 0.45 and a[100:].std() < 0.4
+    # Seed frames are U(-1, 1): mean 0, std 0.577 (the actor's actions are tested in test_rnd).
+    a = np.asarray(ds.action[:100])
+    assert abs(a.mean()) < 0.15 and 0.45 < a.std() < 0.7
 
 
 def test_random_collector_and_seed(tmp_path: Path) -> None:

@@ -81,5 +81,12 @@ def test_agent_update_changes_networks() -> None:
         torch.testing.assert_close(tp, tb + cfg.tau * (p.detach() - tb))
     rng = np.random.default_rng(0)
     assert agent.act(np.zeros(4, np.float32), 0, rng).shape == (2,)  # seed frame: uniform
-    a = agent.act(np.zeros(4, np.float32), 10**6, rng)
-    assert a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+    # After the seed frames: actor mean + N(0, stddev), clamped to [-1, 1].
+    o = np.full(4, 0.1, np.float32)
+    acts = np.stack([agent.act(o, 10**6, rng) for _ in range(4000)])
+    with torch.no_grad():
+        mean = agent.actor(torch.as_tensor(o)[None])[0].numpy()
+    assert acts.dtype == np.float32 and np.all(np.abs(acts) <= 1)
+    assert np.all(np.abs(mean) < 0.5)  # far from the clamp, so the noise is seen unclipped
+    np.testing.assert_allclose(acts.mean(0), mean, atol=0.02)
+    np.testing.assert_allclose(acts.std(0), cfg.stddev, rtol=0.06)
