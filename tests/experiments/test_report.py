@@ -86,3 +86,18 @@ def test_report_bad_input(tmp_path: Path) -> None:
     (tmp_path / "rows" / "x.json").write_text("{half")
     with pytest.raises(TdflowError, match="corrupt row file"):
         write_report(tmp_path)
+
+
+def test_quality_bench_table_ratios_and_goals(tmp_path: Path) -> None:
+    from tdflow.bench.quality import goal_lines, quality_table
+
+    rows = [_row("quality", "maze-loop", "td2-cfm", s, mse_v=2.0, emd_euclidean=0.02) for s in range(3)]
+    rows += [_row("quality", "maze-loop", "td-cfm", s, mse_v=30.0, emd_euclidean=0.05) for s in range(3)]
+    rows += [_row("quality", "maze-loop", "vae", s, mse_v=10.0, emd_euclidean=0.4, nll=None) for s in range(3)]
+    recs = cells(rows, reps=200)
+    table = "\n".join(quality_table(recs))
+    assert "| TD-CFM | 0.05 [0.05, 0.05] |" in table and "| 2.5× | 1× | +0.000 (diff) | 15× |" in table
+    goals = goal_lines(recs)
+    assert "goal MSE(V) TD-CFM / TD²-CFM = 15 (≥ 10: met)" in goals
+    assert "goal MSE(V) VAE / TD²-CFM = 5 (≥ 10: NOT met)" in goals
+    assert "goal lowest EMD (W1): TD²-CFM 0.0200 (met)" in goals

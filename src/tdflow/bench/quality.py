@@ -35,7 +35,8 @@ def quality_table(recs: list[dict[str, Any]]) -> list[str]:
     """The bench's table: per method, each metric's CI and its ratio to TD²-CFM."""
     sel = {(r["method"], r["metric"]): r for r in recs if r["task"] == "maze-loop"}
     methods = sorted({m for m, _ in sel}, key=_method_key)
-    head = ["method", *[LABELS[m] for m in METRICS], *[f"{LABELS[m].split(' ')[0]} / TD²-CFM" for m in METRICS]]
+    short = {"emd_euclidean": "W1", "emd_sqeuclidean": "EMD sq.", "nll": "NLL", "mse_v": "MSE(V)"}
+    head = ["method", *[LABELS[m] for m in METRICS], *[f"{short[m]} / TD²-CFM" for m in METRICS]]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in methods:
         cis = [sel[(m, x)]["ci"].format() for x in METRICS]
@@ -61,7 +62,11 @@ def goal_lines(recs: list[dict[str, Any]]) -> list[str]:
         return ["goal: no TD²-CFM rows yet"]
     for m in ("td-cfm", "gan", "vae"):
         if (m, "mse_v") in sel:
-            r = sel[(m, "mse_v")] / ref if ref else float("inf")
+            a = sel[(m, "mse_v")]
+            if ref == 0:
+                out.append(f"goal MSE(V) {METHOD_NAMES[m]} / TD²-CFM: undefined (TD²-CFM's MSE(V) is 0)")
+                continue
+            r = a / ref
             out.append(f"goal MSE(V) {METHOD_NAMES[m]} / TD²-CFM = {r:.3g} (≥ 10: {'met' if r >= 10 else 'NOT met'})")
     emds = {m: v for (m, x), v in sel.items() if x == "emd_euclidean" and np.isfinite(v)}
     if emds:
