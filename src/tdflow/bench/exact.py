@@ -59,36 +59,62 @@ def evaluate_ghm(ghm: tdflow.GHM, world: ExactWorld, s: torch.Tensor, a: torch.T
     return out
 
 
-def run_exact(cfg: ExactBenchConfig, methods: list[str], progress: bool = True, **overrides) -> dict:
-    """Train and evaluate ``methods``; returns ``{"baselines": ..., "rows": [...]}``."""
+def _setup(cfg: ExactBenchConfig):
     world = make_world(cfg.world)
-    data = world.dataset(cfg.dataset_size, seed=cfg.seed)
     s, a = ex.evaluation_points(world, cfg.eval_points, torch.Generator().manual_seed(10_000 + cfg.seed))
+    return world, s, a
+
+
+def run_one(cfg: ExactBenchConfig, method: str, progress: bool = True, threads: int | None = None,
+            **overrides) -> dict:
+    """Train one method on the world's dataset and evaluate it (a separate process can run this)."""
+    if threads is not None:
+        torch.set_num_threads(threads)
+    world, s, a = _setup(cfg)
+    data = world.dataset(cfg.dataset_size, seed=cfg.seed)
+    t0, c0 = time.perf_counter(), time.process_time()
+    ghm = tdflow.train(data, world.policy, method=method, gamma=cfg.gamma, steps=cfg.steps, seed=cfg.seed,
+                       device="cpu", preset=cfg.preset, progress=progress, **overrides)
+    res = {"method": method, "train_seconds": time.perf_counter() - t0, "train_cpu_seconds": time.process_time() - c0,
+           "ema": ghm.meta["ema"]}
+    res.update(evaluate_ghm(ghm, world, s, a, cfg.gamma, cfg.eval_samples, cfg.seed))
+    return res
+
+
+def run_exact(cfg: ExactBenchConfig, methods: list[str], progress: bool = True, jobs: int = 1,
+              **overrides) -> dict:
+    """Train and evaluate ``methods`` (``jobs`` at a time, one thread each when ``jobs > 1``).
+
+    Returns ``{"config": ..., "baselines": ..., "rows": [...]}``.
+    """
+    world, s, a = _setup(cfg)
     base = baselines(world, s, a, cfg.gamma, cfg.eval_samples, cfg.seed)
-    rows = []
-    for m in methods:
-        t0 = time.perf_counter()
-        ghm = tdflow.train(data, world.policy, method=m, gamma=cfg.gamma, steps=cfg.steps, seed=cfg.seed,
-                           device="cpu", preset=cfg.preset, progress=progress, **overrides)
-        train_s = time.perf_counter() - t0
-        res = evaluate_ghm(ghm, world, s, a, cfg.gamma, cfg.eval_samples, cfg.seed)
-        res.update(method=m, train_seconds=train_s, emd_ratio_one_step=res["emd"] / base["one_step"],
-                   ema=ghm.meta["ema"])
-        rows.append(res)
+    if jobs > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(run_one, cfg, m, False, 1, **overrides) for m in methods]
+            rows = [f.result() for f in futures]
+    else:
+        rows = [run_one(cfg, m, progress, **overrides) for m in methods]
+    for r in rows:
+        r["emd_ratio_one_step"] = r["emd"] / base["one_step"]
     return {"config": asdict(cfg), "baselines": base, "rows": rows}
 
 
 def format_table(result: dict) -> str:
     b = result["baselines"]
     c = result["config"]
-    lines = [f"world={c['world']} gamma={c['gamma']} steps={c['steps']} seed={c['seed']} preset={c['preset']}",
+    lines = [f"world={c['world']} gamma={c['gamma']} steps={c['steps']} seed={c['seed']} preset={c['preset']} "
+             f"eval={c['eval_points']} points x {c['eval_samples']} samples",
              f"baselines (EMD, sq. Euclidean): one-step {b['one_step']:.4f} | constant Gaussian "
              f"{b['constant_gaussian']:.4f} | two-sample floor {b['floor']:.4f}",
-             f"{'method':10s} {'KL/dim':>9s} {'EMD':>9s} {'EMD/one-step':>13s} {'train s':>8s}"]
+             f"{'method':10s} {'KL/dim':>9s} {'EMD':>9s} {'EMD/one-step':>13s} {'ema':>7s} {'train s':>8s} {'cpu s':>7s}"]
     for r in result["rows"]:
         kl = f"{r['kl_per_dim']:.4f}" if "kl_per_dim" in r else "—"
         lines.append(f"{r['method']:10s} {kl:>9s} {r['emd']:9.4f} {r['emd_ratio_one_step']:13.3f} "
-                     f"{r['train_seconds']:8.1f}")
+                     f"{r['ema']:7.4f} {r['train_seconds']:8.1f} {r['train_cpu_seconds']:7.1f}")
     return "\n".join(lines)
 
 
@@ -103,6 +129,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-points", type=int, default=d.eval_points)
     p.add_argument("--eval-samples", type=int, default=d.eval_samples)
     p.add_argument("--amp", default="none", choices=["none", "bf16"])
+    p.add_argument("--jobs", type=int, default=2, help="methods trained in parallel (one thread each)")
     p.add_argument("--paper-net", action="store_true", help="use the preset's network instead of the bench's")
     p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
 
@@ -114,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = {} if args.paper_net else dict(BENCH_NET)
     if args.amp != "none":
         overrides["amp"] = args.amp
-    result = run_exact(cfg, methods, **overrides)
+    result = run_exact(cfg, methods, jobs=args.jobs, **overrides)
     print(format_table(result))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
