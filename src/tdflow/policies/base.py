@@ -47,12 +47,13 @@ class Policy:
                 x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
             except (TypeError, ValueError) as e:
                 raise TdflowError(f"policy input: cannot convert obs to a float array ({e})") from None
+        shape = tuple(x.shape)
         single = x.ndim == 1
         if single:
             x = x[None]
         if x.ndim != 2 or (self.obs_dim is not None and x.shape[1] != self.obs_dim):
             want = "obs_dim" if self.obs_dim is None else self.obs_dim
-            raise TdflowError(f"policy input: expected obs of shape (N, {want}), got {tuple(obs.shape)}")
+            raise TdflowError(f"policy input: expected obs of shape (N, {want}), got {shape}")
         with torch.no_grad():
             a = self.act(x.to(device=self._device(), dtype=torch.float32))
         if single:
