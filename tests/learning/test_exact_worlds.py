@@ -9,7 +9,7 @@ Thresholds were fixed before the first run and are never loosened:
 import pytest
 import torch
 
-from tdflow.bench.exact import ExactBenchConfig, run_exact
+from tdflow.bench.exact import ExactBenchConfig, format_table, run_exact
 
 NET = dict(widths=(64, 64), cond_widths=(64,), time_freq_dim=32, time_widths=(32, 32))
 
@@ -19,6 +19,7 @@ def result():
     cfg = ExactBenchConfig(world="linear-gaussian", gamma=0.95, steps=1500, dataset_size=50_000, eval_points=16,
                            eval_samples=256, seed=0, preset="cpu")
     out = run_exact(cfg, ["td2-cfm", "td-cfm"], progress=False, **NET)
+    print("\n" + format_table(out))  # shown with `pytest -s` (and on failure)
     return out
 
 
