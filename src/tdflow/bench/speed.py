@@ -228,8 +228,22 @@ def bench_train(cfg: SpeedConfig, device: torch.device, peaks: dict[str, float],
 
 
 # ---------------------------------------------------------------------------------------- reference
-def bench_reference(cfg: SpeedConfig, device: torch.device, data: DeviceData, train_rows: list[dict]) -> list[dict]:
-    """Reference TD²-CFM step (fp32) per preset, with the real td2-cfm rows' speed-up over it."""
+def time_interleaved(fns: dict[str, Callable[[], Any]], repeats: int, device: torch.device) -> dict[str, float]:
+    """Median seconds per call of each ``fns`` entry, timed in alternation (A, B, C, A, B, C, ...).
+
+    Why: on a shared machine the load drifts over minutes; alternating the calls exposes every
+    implementation to the same load, so their ratio is robust where sequential blocks are not.
+    """
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            times[k] += time_calls(fn, 1, device)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+def bench_reference(cfg: SpeedConfig, device: torch.device, data: DeviceData) -> list[dict]:
+    """Reference TD²-CFM step (fp32) per preset, timed interleaved with the real td2-cfm step in each
+    precision; ``speedup_<prec>`` = real steps/s ÷ reference steps/s from that interleaved run."""
     rows = []
     ds, da = data.obs.shape[1], data.action.shape[1]
     for preset in cfg.presets:
@@ -238,11 +252,19 @@ def bench_reference(cfg: SpeedConfig, device: torch.device, data: DeviceData, tr
         field = ReferenceField(ds, ds + da, tc.net).to(device)
         ref = ReferenceTrainer(field, data.obs, data.action, data.next_obs, data.next_action, tc.batch_size,
                                cfg.gamma, ema=tc.ema or 1e-3, lr=tc.lr, num_steps=cfg.ode_steps, seed=cfg.seed)
-        st = step_stats(ref.train_step, cfg.repeats, device)
-        real = {r["precision"]: r["steps_per_s"] for r in train_rows
-                if r["preset"] == preset and r["method"] == "td2-cfm"}
-        rows.append({"preset": preset, **st,
-                     **{f"speedup_{p}": sps / st["steps_per_s"] for p, sps in real.items()}})
+        fns: dict[str, Callable[[], Any]] = {"reference": ref.train_step}
+        for prec in cfg.precisions:
+            tr = make_trainer("td2-cfm", train_config(preset, amp="bf16" if prec == "bf16" else "none"), data,
+                              cfg.gamma, device, cfg.seed)
+            fns[prec] = tr.train_step
+        flops = count_flops(ref.train_step)  # also the reference's warm-up
+        for k, fn in fns.items():
+            if k != "reference":
+                fn()
+        med = time_interleaved(fns, cfg.repeats, device)
+        rows.append({"preset": preset, "steps_per_s": 1.0 / med["reference"], "ms_per_step": 1e3 * med["reference"],
+                     "flops": flops, **{f"real_ms_{p}": 1e3 * med[p] for p in cfg.precisions},
+                     **{f"speedup_{p}": med["reference"] / med[p] for p in cfg.precisions}})
     return rows
 
 
@@ -341,7 +363,7 @@ def run_speed(cfg: SpeedConfig) -> dict:
     data = synthetic_data(max(8 * batch, 8192), cfg.state_dim, cfg.action_dim, device, cfg.seed)
     result["train"] = bench_train(cfg, device, peaks, data)
     if cfg.reference:
-        result["reference"] = bench_reference(cfg, device, data, result["train"])
+        result["reference"] = bench_reference(cfg, device, data)
     result["sampling"] = bench_sampling(cfg, device, data)
     if cfg.scaling:
         result["scaling"] = bench_scaling(cfg, device)
@@ -374,12 +396,13 @@ def format_tables(result: dict) -> str:
     out += [f"{r['preset']:7s} {r['what']:10s} {r['impl']:10s} {r['precision']:5s} {r['states_per_s']:10.0f} "
             f"{r['ms']:9.1f}" for r in result["sampling"]]
     if "reference" in result:
-        out += ["", "(d) reference TD²-CFM step (fp32, plain MLP field, torchdiffeq midpoint, no fusion)",
-                f"{'preset':7s} {'steps/s':>8s} {'ms/step':>9s} {'GFLOP/step':>10s} {'real fp32/ref':>13s} "
-                f"{'real bf16/ref':>13s}"]
-        out += [f"{r['preset']:7s} {r['steps_per_s']:8.3f} {r['ms_per_step']:9.1f} {r['flops'] / 1e9:10.2f} "
-                f"{_f(r.get('speedup_fp32'), '13.2f')} {_f(r.get('speedup_bf16'), '13.2f')}"
-                for r in result["reference"]]
+        out += ["", "(d) reference TD²-CFM step (fp32, plain MLP field, torchdiffeq midpoint, no fusion), timed "
+                "interleaved with the real td2-cfm step",
+                f"{'preset':7s} {'ref ms':>9s} {'ref GFLOP':>9s} {'real fp32 ms':>12s} {'real bf16 ms':>12s} "
+                f"{'fp32/ref':>8s} {'bf16/ref':>8s}  (speed-up = ref time / real time)"]
+        out += [f"{r['preset']:7s} {r['ms_per_step']:9.1f} {r['flops'] / 1e9:9.2f} {_f(r.get('real_ms_fp32'), '12.1f')} "
+                f"{_f(r.get('real_ms_bf16'), '12.1f')} {_f(r.get('speedup_fp32'), '8.2f')} "
+                f"{_f(r.get('speedup_bf16'), '8.2f')}" for r in result["reference"]]
     if "scaling" in result:
         out += ["", "scaling: TD²-CFM ms/step, one factor varied at a time (fp32)",
                 f"{'factor':9s} {'value':>6s} {'ds':>4s} {'width':>5s} {'batch':>5s} {'gamma':>6s} "
