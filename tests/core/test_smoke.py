@@ -156,3 +156,20 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
     good = tdflow.load(ck)
     assert good.meta["step"] == 6
     assert all(torch.isfinite(p).all() for p in good.nets.parameters())
+
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_every_method_trains_under_bf16_autocast(name):
+    import dataclasses
+
+    tr = _trainer(name)
+    tr.cfg = dataclasses.replace(tr.cfg, amp="bf16")
+    tr2 = Trainer(tr.method, tr.nets, tr.data, tr.cfg, 0.9, 0.25, torch.Generator().manual_seed(0),
+                  torch.device("cpu"), progress=False)
+    for _ in range(2):
+        metrics = tr2.train_step()
+    assert all(torch.isfinite(v).all() for v in metrics.values()), metrics
+    # the bf16 evaluation copy of the target tracks the fp32 EMA target
+    for p16, p32 in zip(tr2._target_eval.parameters(), tr2.target.parameters()):
+        assert p16.dtype == torch.bfloat16
+        torch.testing.assert_close(p16.float(), p32, atol=1e-2, rtol=1e-2)

@@ -84,6 +84,13 @@ class Trainer:
         self.last_saved_step: int | None = None
         self._online_params = [p for p in nets.parameters()]
         self._target_params = [p for p in self.target.parameters()]
+        # Under bf16 autocast the target nets are only ever evaluated in bf16. Autocast caches bf16 weight
+        # copies only for parameters that require grad, so the frozen target would be re-cast on each of
+        # its ~21 evaluations per step; a bf16 copy refreshed once per EMA update avoids that.
+        self._target_eval = self.target
+        if cfg.amp == "bf16":
+            self._target_eval = copy.deepcopy(self.target).to(torch.bfloat16)
+            self._target_eval_params = [p for p in self._target_eval.parameters()]
 
     # ------------------------------------------------------------------ one step
     def train_step(self) -> dict[str, torch.Tensor]:
@@ -97,7 +104,7 @@ class Trainer:
                 for pg in opt.param_groups:
                     pg[k] = v
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.amp == "bf16"):
-                loss, m = self.method.loss(group, self.nets, self.target, batch, ctx)
+                loss, m = self.method.loss(group, self.nets, self._target_eval, batch, ctx)
             opt.zero_grad(set_to_none=True)
             loss.float().backward()
             opt.step()
@@ -106,6 +113,8 @@ class Trainer:
         with torch.no_grad():
             # theta_bar <- zeta theta_bar + (1 - zeta) theta, for all parameters at once.
             torch._foreach_lerp_(self._target_params, self._online_params, self.ema)
+            if self._target_eval is not self.target:
+                torch._foreach_copy_(self._target_eval_params, self._target_params)
         self.step += 1
         return metrics
 
@@ -159,6 +168,8 @@ class Trainer:
     def load_state(self, payload: dict[str, Any]) -> None:
         self.nets.load_state_dict(payload["nets"])
         self.target.load_state_dict(payload["target"])
+        if self._target_eval is not self.target:
+            self._target_eval.load_state_dict(payload["target"])
         for g, o in self.optims.items():
             o.load_state_dict(payload["optims"][g])
         self.generator.set_state(payload["generator"].cpu())
