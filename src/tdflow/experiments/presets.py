@@ -126,12 +126,16 @@ _PAPER = dict(ghm_preset="paper", data=DataSpec(), policy=PolicySpec("paper"), e
               note="the paper's settings: Table 5 (3M steps, batch 1024, width 512, EMA 1e-3), "
                    "64 starts x 2048 samples, horizon 1000, 3 seeds; 10M-step RND data per domain")
 
-# cpu: GHM preset "cpu" (20k steps, batch 256, 256-wide nets, auto-EMA = 6/((1-gamma) steps), i.e.
-# 0.03 at gamma 0.99), the TD3 "cpu" preset, 100k RND steps per domain, and 32 starts x 1024 samples.
+# cpu: the GHM preset "cpu" made cheaper after measuring it: at batch 256 / width 256 a TD²-CFM step
+# cost ~0.65 CPU-s here (200 steps: 438 s wall at ~30 % of a core), i.e. ~3.6 CPU-hours for its 20k
+# steps; at batch 128 / width 128 the demo's 3k steps took ~270 CPU-s (~0.09 CPU-s a step). So: 10k
+# steps at batch 128 / width 128 (~15 CPU-min a row), auto target rate 6/((1-γ) steps) clipped to
+# 0.05 (500 turnovers at γ = 0.99), the TD3 "cpu" preset, 100k RND steps per domain, 32 x 1024 eval.
 _CPU_EVAL = EvalSpec(num_starts=32, num_samples=1024)
-_CPU = dict(ghm_preset="cpu", data=DataSpec(steps=100_000, preset="cpu"), policy=PolicySpec("cpu"),
-            eval=_CPU_EVAL, seeds=3,
-            note="cpu scale: 20k GHM steps (batch 256, width 256, auto target rate), TD3 cpu preset, "
+_CPU_NET = (("batch_size", 128), ("widths", (128, 128, 128)), ("cond_widths", (128, 128)))
+_CPU = dict(ghm_preset="cpu", ghm_overrides=(("steps", 10_000), *_CPU_NET),
+            data=DataSpec(steps=100_000, preset="cpu"), policy=PolicySpec("cpu"), eval=_CPU_EVAL, seeds=3,
+            note="cpu scale: 10k GHM steps (batch 128, width 128, auto target rate 0.05), TD3 cpu preset, "
                  "100k RND steps, 32 starts x 1024 samples (the paper: 64 x 2048)")
 
 # tiny: for tests only; runs in seconds and means nothing.
@@ -159,13 +163,14 @@ def _build() -> dict[tuple[str, str], ExperimentPreset]:
                 "walker-run", "cheetah-run", "quadruped-walk")
         out[(exp, "cpu")] = ExperimentPreset(exp, "cpu", **cpu_spec, **_CPU)  # type: ignore[arg-type]
         out[(exp, "tiny")] = ExperimentPreset(exp, "tiny", **spec, **_TINY)  # type: ignore[arg-type]
-    # cpu-long: maze loop only, aimed at the paper's loop row (Table 11). 150k steps keep the
-    # auto target rate at 6/((1-0.99) 150k) = 0.004 (600 turnovers, a fifth of the paper's 3,000).
+    # cpu-long: maze loop only, aimed at the paper's loop row (Table 11). 100k steps at ~0.09 CPU-s
+    # (measured at these sizes) is ~2.5 h a row on one core, so two seeds run in parallel; the auto target
+    # rate is 6/((1-0.99) 100k) = 0.006 (600 turnovers, a fifth of the paper's 3,000).
     out[("table1", "cpu-long")] = ExperimentPreset(
-        "table1", "cpu-long", tasks=loop, methods=("td2-cfm", "td-cfm"), seeds=3,
-        variants=_default_variant(), ghm_preset="cpu", ghm_overrides=(("steps", 150_000),),
+        "table1", "cpu-long", tasks=loop, methods=("td2-cfm",), seeds=2,
+        variants=_default_variant(), ghm_preset="cpu", ghm_overrides=(("steps", 100_000), *_CPU_NET),
         data=DataSpec(steps=300_000, preset="cpu"), policy=PolicySpec("cpu"), eval=EvalSpec(),
-        note="cpu-long: maze loop, 150k GHM steps (cpu net), 300k RND steps, the paper's 64 x 2048 protocol")
+        note="cpu-long: maze loop, 100k GHM steps (batch 128, width 128), 300k RND steps, the paper's 64 x 2048 protocol")
     # demo: what `tdflow demo` runs (maze loop, two methods, one seed, a <=15 minute budget).
     out[("demo", "cpu")] = ExperimentPreset(
         "demo", "cpu", tasks=loop, methods=("td2-cfm", "td-cfm"), seeds=1, variants=_default_variant(),
