@@ -229,7 +229,3 @@ def ci_of(recs: list[dict[str, Any]], **match: Any) -> CI | None:
         if all(r[k] == v for k, v in match.items()):
             return r["ci"]
     return None
-
-
-def _finite(x: float | None) -> bool:
-    return x is not None and bool(np.isfinite(x))
