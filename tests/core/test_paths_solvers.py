@@ -126,3 +126,13 @@ def test_ddim_with_exact_noise_predictor_recovers_gaussian(gen):
     # DDIM is first order: with few steps it under-disperses, and the error shrinks as steps grow.
     assert abs(stds[-1] - sigma) < 0.01
     assert abs(stds[0] - sigma) > abs(stds[1] - sigma) > abs(stds[2] - sigma)
+
+
+def test_ddim_clip_bounds_the_clean_prediction(gen):
+    s = VPSchedule()
+    wild = lambda x, tau: 50.0 * torch.ones_like(x)  # noqa: E731  a badly wrong noise predictor
+    x_T = torch.randn(64, 2, generator=gen)
+    free = ddim_sample(wild, x_T, s, 20)
+    clipped = ddim_sample(wild, x_T, s, 20, clip_x0=6.0)
+    assert free.abs().max() > 6.0
+    assert clipped.abs().max() <= 6.0 + 1e-6  # the last step returns the (clipped) x0 prediction

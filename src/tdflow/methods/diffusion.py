@@ -26,6 +26,8 @@ class DiffusionConfig:
     """DDIM steps for training targets and for sampling (§9 item 2: 20, as Table 5; eta = 0)."""
     pf_ode_steps: int = 20
     """Midpoint steps for the probability-flow likelihood ODE."""
+    clip_x0: float | None = 6.0
+    """Clamp DDIM's clean-data prediction to +-clip_x0 training-data standard deviations (None = off)."""
 
     @property
     def schedule(self) -> VPSchedule:
@@ -54,7 +56,8 @@ class DiffusionMethod(Method):
     def sample(self, nets, cond, generator, num_steps=None):
         net = nets["field"]
         x_T = torch.randn(cond.shape[0], net.state_dim, generator=generator, device=cond.device)
-        return ddim_sample(eps_fn(net, cond), x_T, self.schedule, num_steps or self.cfg.ddim_steps)
+        return ddim_sample(eps_fn(net, cond), x_T, self.schedule, num_steps or self.cfg.ddim_steps,
+                           clip_x0=self.cfg.clip_x0)
 
     def log_prob(self, nets, x, cond, num_steps, divergence, num_probes, generator):
         """PF-ODE likelihood. Flow time ``s in [0, 1]`` maps to ``tau = 1 - s (1 - tau_min)``, with

@@ -19,7 +19,7 @@ from tdflow.paths.solvers import EpsFn, ddim_sample
 def td2_dd_loss(
     eps_online: EpsFn, eps_target: EpsFn, schedule: VPSchedule, next_obs: torch.Tensor,
     tau_one: torch.Tensor, eps_one: torch.Tensor, x_T: torch.Tensor, stop: torch.Tensor,
-    gamma: float, ddim_steps: int,
+    gamma: float, ddim_steps: int, clip_x0: float | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """TD²-DD loss with explicit noise.
 
@@ -31,7 +31,7 @@ def td2_dd_loss(
     grid = schedule.ddim_grid(ddim_steps, next_obs.device, next_obs.dtype)
     tau_boot = grid[stop]
     with torch.no_grad():
-        x_hat = ddim_sample(eps_target, x_T, schedule, ddim_steps, stop_step=stop)
+        x_hat = ddim_sample(eps_target, x_T, schedule, ddim_steps, stop_step=stop, clip_x0=clip_x0)
         target_eps = eps_target(x_hat, tau_boot)
     x_one = schedule.noise(next_obs, eps_one, tau_one)
     pred = eps_online(torch.cat([x_one, x_hat]), torch.cat([tau_one, tau_boot]))
@@ -50,4 +50,5 @@ class TD2DD(DiffusionMethod):
         eps_one, x_T = torch.randn(s.shape, generator=g, device=dev), torch.randn(s.shape, generator=g, device=dev)
         stop = torch.randint(0, self.cfg.ddim_steps, (s.shape[0],), generator=g, device=dev)
         return td2_dd_loss(eps_fn(nets["field"], batch.cond, 2), eps_fn(target["field"], batch.next_cond),
-                           self.schedule, s, tau_one, eps_one, x_T, stop, ctx.gamma, self.cfg.ddim_steps)
+                           self.schedule, s, tau_one, eps_one, x_T, stop, ctx.gamma, self.cfg.ddim_steps,
+                           self.cfg.clip_x0)

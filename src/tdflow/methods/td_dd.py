@@ -15,10 +15,11 @@ from tdflow.paths.solvers import EpsFn, ddim_sample
 def td_dd_loss(
     eps_online: EpsFn, eps_target: EpsFn, schedule: VPSchedule, next_obs: torch.Tensor, tau: torch.Tensor,
     eps_one: torch.Tensor, eps_boot: torch.Tensor, x_T: torch.Tensor, gamma: float, ddim_steps: int,
+    clip_x0: float | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """TD-DD loss with explicit noise; ``eps_online`` takes ``2B`` rows; ``tau`` ``(B,)`` is shared."""
     with torch.no_grad():
-        x0_boot = ddim_sample(eps_target, x_T, schedule, ddim_steps)
+        x0_boot = ddim_sample(eps_target, x_T, schedule, ddim_steps, clip_x0=clip_x0)
     x_one = schedule.noise(next_obs, eps_one, tau)
     x_boot = schedule.noise(x0_boot, eps_boot, tau)
     pred = eps_online(torch.cat([x_one, x_boot]), torch.cat([tau, tau]))
@@ -36,4 +37,5 @@ class TDDD(DiffusionMethod):
         tau = self.schedule.sample_levels(s.shape[0], g, dev)
         eps_one, eps_boot, x_T = (torch.randn(s.shape, generator=g, device=dev) for _ in range(3))
         return td_dd_loss(eps_fn(nets["field"], batch.cond, 2), eps_fn(target["field"], batch.next_cond),
-                          self.schedule, s, tau, eps_one, eps_boot, x_T, ctx.gamma, self.cfg.ddim_steps)
+                          self.schedule, s, tau, eps_one, eps_boot, x_T, ctx.gamma, self.cfg.ddim_steps,
+                          self.cfg.clip_x0)

@@ -149,8 +149,12 @@ def ddim_sample(
     schedule: VPSchedule,
     num_steps: int,
     stop_step: torch.Tensor | None = None,
+    clip_x0: float | None = None,
 ) -> torch.Tensor:
     """Deterministic DDIM (eta = 0) from noise ``x_T`` ``(B, d)`` down the ``num_steps`` sub-grid.
+
+    ``clip_x0`` clamps each step's clean-data prediction to ``[-clip_x0, clip_x0]`` (in the GHM's
+    normalised units), the usual guard against the ``1/sqrt(alpha_bar)`` amplification at high noise.
 
     ``eps_fn(x, tau)`` predicts the noise at levels ``tau`` ``(B,)``. With ``stop_step`` ``(B,)`` of
     integers in ``[0, num_steps]``, sample ``i`` stops after ``stop_step[i]`` steps, i.e. at level
@@ -164,6 +168,8 @@ def ddim_sample(
     for k in range(last):
         eps = eps_fn(x, grid[k].expand(x.shape[0]))
         x0_hat = (x - (1 - ab[k]).sqrt() * eps) / ab[k].sqrt()
+        if clip_x0 is not None:
+            x0_hat = x0_hat.clamp(-clip_x0, clip_x0)
         x_next = ab[k + 1].sqrt() * x0_hat + (1 - ab[k + 1]).sqrt() * eps
         x = x_next if stop_step is None else torch.where((stop_step > k).unsqueeze(-1), x_next, x)
     return x
