@@ -80,6 +80,21 @@ def td_mix(loss_one_step: torch.Tensor, loss_bootstrap: torch.Tensor, gamma: flo
     return ((1.0 - gamma) * loss_one_step + gamma * loss_bootstrap).mean()
 
 
+def td_regression(
+    f_online, x_one: torch.Tensor, t_one: torch.Tensor, target_one: torch.Tensor,
+    x_boot: torch.Tensor, t_boot: torch.Tensor, target_boot: torch.Tensor, gamma: float,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The shared tail of every flow/diffusion TD loss: regress the online net onto the one-step and
+    bootstrap targets in one stacked ``2B`` forward pass, then mix with :func:`td_mix`.
+
+    ``f_online(x (2B, d), t (2B,))`` is bound to the ``(S, A)`` conditioning repeated twice.
+    """
+    pred = f_online(torch.cat([x_one, x_boot]), torch.cat([t_one, t_boot]))
+    p_one, p_boot = pred.chunk(2)
+    l_one, l_boot = sq_norm(p_one - target_one), sq_norm(p_boot - target_boot)
+    return td_mix(l_one, l_boot, gamma), {"loss_one": l_one.mean().detach(), "loss_boot": l_boot.mean().detach()}
+
+
 class Method:
     """Interface of a GHM method; subclasses override what differs."""
 

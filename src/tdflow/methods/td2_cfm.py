@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from tdflow.methods.base import Batch, Context, register, sq_norm, td_mix
+from tdflow.methods.base import Batch, Context, register, td_regression
 from tdflow.methods.flow import FlowMethod, field_fn, sample_times
 from tdflow.paths.affine import AffinePath
 from tdflow.paths.solvers import VelocityFn, midpoint
@@ -33,11 +33,7 @@ def td2_cfm_loss(
     with torch.no_grad():
         x_boot = midpoint(v_target, x0_boot, 0.0, t, num_steps)
         u_boot = v_target(x_boot, t)
-    pred = v_online(torch.cat([one.x_t, x_boot]), torch.cat([t, t]))
-    p_one, p_boot = pred.chunk(2)
-    l_one, l_boot = sq_norm(p_one - one.dx_t), sq_norm(p_boot - u_boot)
-    loss = td_mix(l_one, l_boot, gamma)
-    return loss, {"loss_one": l_one.mean().detach(), "loss_boot": l_boot.mean().detach()}
+    return td_regression(v_online, one.x_t, t, one.dx_t, x_boot, t, u_boot, gamma)
 
 
 @register

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from tdflow.methods.base import Batch, Context, register, sq_norm, td_mix
+from tdflow.methods.base import Batch, Context, register, td_regression
 from tdflow.methods.diffusion import DiffusionMethod, eps_fn
 from tdflow.paths.schedules import VPSchedule
 from tdflow.paths.solvers import EpsFn, ddim_sample
@@ -34,10 +34,7 @@ def td2_dd_loss(
         x_hat = ddim_sample(eps_target, x_T, schedule, ddim_steps, stop_step=stop, clip_x0=clip_x0)
         target_eps = eps_target(x_hat, tau_boot)
     x_one = schedule.noise(next_obs, eps_one, tau_one)
-    pred = eps_online(torch.cat([x_one, x_hat]), torch.cat([tau_one, tau_boot]))
-    p_one, p_boot = pred.chunk(2)
-    l_one, l_boot = sq_norm(p_one - eps_one), sq_norm(p_boot - target_eps)
-    return td_mix(l_one, l_boot, gamma), {"loss_one": l_one.mean().detach(), "loss_boot": l_boot.mean().detach()}
+    return td_regression(eps_online, x_one, tau_one, eps_one, x_hat, tau_boot, target_eps, gamma)
 
 
 @register

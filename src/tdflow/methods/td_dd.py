@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import torch
 
-from tdflow.methods.base import Batch, Context, register, sq_norm, td_mix
+from tdflow.methods.base import Batch, Context, register, td_regression
 from tdflow.methods.diffusion import DiffusionMethod, eps_fn
 from tdflow.paths.schedules import VPSchedule
 from tdflow.paths.solvers import EpsFn, ddim_sample
@@ -22,10 +22,7 @@ def td_dd_loss(
         x0_boot = ddim_sample(eps_target, x_T, schedule, ddim_steps, clip_x0=clip_x0)
     x_one = schedule.noise(next_obs, eps_one, tau)
     x_boot = schedule.noise(x0_boot, eps_boot, tau)
-    pred = eps_online(torch.cat([x_one, x_boot]), torch.cat([tau, tau]))
-    p_one, p_boot = pred.chunk(2)
-    l_one, l_boot = sq_norm(p_one - eps_one), sq_norm(p_boot - eps_boot)
-    return td_mix(l_one, l_boot, gamma), {"loss_one": l_one.mean().detach(), "loss_boot": l_boot.mean().detach()}
+    return td_regression(eps_online, x_one, tau, eps_one, x_boot, tau, eps_boot, gamma)
 
 
 @register
