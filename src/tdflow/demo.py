@@ -26,7 +26,9 @@ from typing import Any, Callable
 
 import torch
 
-DEFAULT_STEPS = 30_000  # about a minute on an idle core; coverage is then mostly the start room and one more
+# 150k maze steps: ~4 min on an idle core. Measured on one RND run (seed 0): at 30k steps the bottom-right
+# room is 1% covered and TD3 cannot learn loops; at 150k every room is >= 94% covered (200k: >= 95%).
+DEFAULT_STEPS = 150_000
 
 
 @dataclass

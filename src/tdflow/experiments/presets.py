@@ -130,13 +130,14 @@ _PAPER = dict(ghm_preset="paper", data=DataSpec(), policy=PolicySpec("paper"), e
 # cost ~0.65 CPU-s here (200 steps: 438 s wall at ~30 % of a core), i.e. ~3.6 CPU-hours for its 20k
 # steps; at batch 128 / width 128 the demo's 3k steps took ~270 CPU-s (~0.09 CPU-s a step). So: 10k
 # steps at batch 128 / width 128 (~15 CPU-min a row), auto target rate 6/((1-γ) steps) clipped to
-# 0.05 (500 turnovers at γ = 0.99), the TD3 "cpu" preset, 100k RND steps per domain, 32 x 1024 eval.
+# 0.05 (500 turnovers at γ = 0.99), the TD3 "cpu" preset, 200k RND steps per domain (the
+# maze RND explorer covers every room >= 95% at 200k, but the bottom-right room only ~49% at 100k), 32 x 1024 eval.
 _CPU_EVAL = EvalSpec(num_starts=32, num_samples=1024)
 _CPU_NET = (("batch_size", 128), ("widths", (128, 128, 128)), ("cond_widths", (128, 128)))
 _CPU = dict(ghm_preset="cpu", ghm_overrides=(("steps", 10_000), *_CPU_NET),
-            data=DataSpec(steps=100_000, preset="cpu"), policy=PolicySpec("cpu"), eval=_CPU_EVAL, seeds=3,
+            data=DataSpec(steps=200_000, preset="cpu"), policy=PolicySpec("cpu"), eval=_CPU_EVAL, seeds=3,
             note="cpu scale: 10k GHM steps (batch 128, width 128, auto target rate 0.05), TD3 cpu preset, "
-                 "100k RND steps, 32 starts x 1024 samples (the paper: 64 x 2048)")
+                 "200k RND steps, 32 starts x 1024 samples (the paper: 64 x 2048)")
 
 # tiny: for tests only; runs in seconds and means nothing.
 _TINY = dict(ghm_preset="tiny", ghm_overrides=(("steps", 30),), data=DataSpec(steps=400, preset="cpu"),
@@ -176,10 +177,10 @@ def _build() -> dict[tuple[str, str], ExperimentPreset]:
         "demo", "cpu", tasks=loop, methods=("td2-cfm", "td-cfm"), seeds=1, variants=_default_variant(),
         ghm_preset="cpu", ghm_overrides=(("steps", 3000), ("batch_size", 128), ("widths", (128, 128, 128)),
                                           ("cond_widths", (128, 128))),
-        data=DataSpec(steps=30_000, preset="cpu"), policy=PolicySpec("cpu"),
+        data=DataSpec(steps=150_000, preset="cpu"), policy=PolicySpec("cpu"),
         eval=EvalSpec(num_starts=16, num_samples=512),
         note="demo: 3k GHM steps (batch 128, 128-wide, auto target rate 0.05), TD3 cpu preset (15k steps), "
-             "30k RND steps, 16 starts x 512 samples")
+             "150k RND steps, 16 starts x 512 samples")
     out[("demo", "tiny")] = dataclasses.replace(out[("table1", "tiny")], experiment="demo", tasks=loop,
                                                 methods=("td2-cfm", "td-cfm"), seeds=1)
     return out
