@@ -197,6 +197,35 @@ def _policy_actions(policy: Policy, next_obs: torch.Tensor, action_dim: int, chu
     return torch.cat([call_policy(policy, c, action_dim) for c in next_obs.split(chunk)])
 
 
+def _policy_family(
+    policy: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], z_sampler: Callable[..., torch.Tensor],
+    data: Transitions, mean: torch.Tensor, std: torch.Tensor, dev: torch.device,
+) -> tuple[int, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]]:
+    """Check a policy family and its z sampler on a probe batch; return ``z_dim`` and ``pi_z(S')``.
+
+    The returned function takes *normalised* next states (the trainer's space) and un-normalises them
+    before calling the policy, which sees raw observations like everywhere else.
+    """
+    probe = z_sampler(2, torch.Generator(device=dev).manual_seed(0))
+    if not isinstance(probe, torch.Tensor) or probe.ndim != 2 or probe.shape[0] != 2:
+        got = tuple(probe.shape) if isinstance(probe, torch.Tensor) else type(probe).__name__
+        raise TdflowError(f"z_sampler(n, generator) must return a tensor of shape (n, z_dim), got {got} for n = 2")
+    z_dim = int(probe.shape[1])
+    try:
+        a = policy(data.next_obs[:2].to(dev), probe.to(dev))
+    except TypeError as e:
+        raise TdflowError(f"with z_sampler, policy must be called as policy(obs, z): {e}") from None
+    if not isinstance(a, torch.Tensor) or tuple(a.shape) != (2, data.action_dim):
+        got = tuple(a.shape) if hasattr(a, "shape") else type(a).__name__
+        raise TdflowError(f"policy(obs, z) must return a torch tensor of shape (N, {data.action_dim}), got {got}")
+
+    def next_action_fn(next_obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return policy(next_obs * std + mean, z).float()
+
+    return z_dim, next_action_fn
+
+
 def _norm_stats(data: Transitions, normalize: bool) -> tuple[torch.Tensor, torch.Tensor]:
     if not normalize:
         return torch.zeros(data.state_dim), torch.ones(data.state_dim)
@@ -210,13 +239,20 @@ def _norm_stats(data: Transitions, normalize: bool) -> tuple[torch.Tensor, torch
 def train(
     data: Transitions, policy: Policy, method: str = "td2-cfm", gamma: float = 0.99, steps: int | None = None,
     seed: int = 0, device: str | torch.device = "auto", *, preset: str = "cpu", log_dir: str | Path | None = None,
-    checkpoint: str | Path | None = None, resume: bool = False, progress: bool = True, **overrides: Any,
+    checkpoint: str | Path | None = None, resume: bool = False, progress: bool = True,
+    z_sampler: Callable[[int, torch.Generator], torch.Tensor] | None = None, **overrides: Any,
 ) -> GHM:
     """Train a GHM of ``policy``'s successor measure from off-policy transitions.
 
     Args:
         data: ``Transitions(obs, action, next_obs)``.
-        policy: batched deterministic policy ``obs (N, ds) -> action (N, da)`` (numpy or torch).
+        policy: batched deterministic policy ``obs (N, ds) -> action (N, da)`` (numpy or torch). With
+            ``z_sampler`` it is a policy *family* ``policy(obs (N, ds), z (N, dz)) -> action (N, da)``
+            called on torch tensors (e.g. ``tdflow.fb.FBModel.act``).
+        z_sampler: makes the GHM policy-conditioned (paper §5.2): ``z_sampler(n, generator) -> (n, dz)``
+            draws the embeddings of each batch (e.g. FB's training distribution); the network is
+            conditioned on ``(s, a, z)`` and bootstraps with ``A' = pi_z(S')``. Sample with
+            ``ghm.sample(obs, action, n, z=...)``.
         method: a name in ``tdflow.methods.METHODS``.
         gamma: discount in (0, 1).
         steps: gradient steps (default: the preset's).
@@ -243,20 +279,24 @@ def train(
         raise TdflowError(f"amp must be 'none' or 'bf16', got {cfg.amp!r}")
     dev = resolve_device(device)
     generator = seed_everything(seed, dev)
-    next_action = _policy_actions(policy, data.next_obs, data.action_dim)
     mean, std = _norm_stats(data, cfg.normalize)
+    z_dim, next_action, next_action_fn = 0, None, None
+    if z_sampler is None:
+        next_action = _policy_actions(policy, data.next_obs, data.action_dim).to(dev)
+    else:
+        z_dim, next_action_fn = _policy_family(policy, z_sampler, data, mean.to(dev), std.to(dev), dev)
     ema = cfg.ema if cfg.ema is not None else auto_ema(gamma, cfg.steps)
     method_obj = cls(mcfg, cfg.net)
-    nets = method_obj.build(data.state_dim, data.state_dim + data.action_dim).to(dev)
+    nets = method_obj.build(data.state_dim, data.state_dim + data.action_dim + z_dim).to(dev)
     meta = {"method": method, "gamma": gamma, "state_dim": data.state_dim, "action_dim": data.action_dim,
-            "z_dim": 0, "seed": seed, "method_config": dataclasses.asdict(mcfg),
+            "z_dim": z_dim, "seed": seed, "method_config": dataclasses.asdict(mcfg),
             "train_config": dataclasses.asdict(cfg), "norm": {"mean": mean, "std": std}}
     dd = DeviceData(((data.obs - mean) / std).to(dev), data.action.to(dev), ((data.next_obs - mean) / std).to(dev),
-                    next_action.to(dev))
+                    next_action, z_sampler, next_action_fn)
     trainer = Trainer(method_obj, nets, dd, cfg, gamma, ema, generator, dev, log_dir, checkpoint, meta, progress)
     if resume and checkpoint is not None and Path(checkpoint).exists():
         payload = load_checkpoint(checkpoint, map_location=dev)
-        for key in ("method", "state_dim", "action_dim", "gamma"):
+        for key in ("method", "state_dim", "action_dim", "gamma", "z_dim"):
             if payload["meta"].get(key) != meta[key]:
                 raise TdflowError(f"checkpoint {checkpoint}: {key} is {payload['meta'].get(key)!r}, "
                                   f"this run has {meta[key]!r}; cannot resume")
