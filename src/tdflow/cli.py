@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("tdflow.data.cli", "collect an ExORL-format offline dataset (rnd or random explorer)"),
     "coverage": ("tdflow.data.coverage", "plot and print the state coverage of a maze dataset"),
     "train-policy": ("tdflow.policies.cli", "train an offline TD3(+BC) evaluation policy for a task"),
+    "train-fb": ("tdflow.fb.cli", "pre-train a Forward-Backward representation; zero-shot returns per task"),
     "ground-truth": ("tdflow.eval.cli", "compute and cache Monte-Carlo successor-measure ground truth"),
     "bench": ("tdflow.bench", "benchmarks: exact (toy worlds), quality, speed, horizon"),
     "demo": ("tdflow.demo", "the main job: data, TD3, TD²-CFM and TD-CFM on maze loop, report and figure"),

@@ -1,0 +1,193 @@
+"""``tdflow train-fb DOMAIN``: pre-train FB on a reward-free dataset, save it, report zero-shot returns.
+
+Example::
+
+    tdflow train-fb maze --data /tmp/maze_rnd --preset cpu --out policies/fb-maze_s0.safetensors
+
+After training it prints the orthonormality error of B on the data and, for every task of the domain,
+the return of ``pi_{w_r}`` (``w_r`` inferred from up to ``reward_samples`` reward-relabelled
+transitions) over ``--episodes`` simulator episodes next to a uniform random policy's return on the
+same start states (mean ± std).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from tdflow.errors import TdflowError
+from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
+
+ORTHO_SAMPLES = 20_000  # dataset states on which the orthonormality error is measured
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("domain", help="maze, walker, cheetah or quadruped")
+    parser.add_argument("--data", default=None,
+                        help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
+                        "datasets/<domain>/rnd, where `tdflow collect` writes by default)")
+    parser.add_argument("--preset", default="cpu", help="FB preset: cpu, paper or tiny (default cpu)")
+    parser.add_argument("--steps", type=int, default=None, help="gradient steps (overrides the preset)")
+    parser.add_argument("--batch-size", type=int, default=None, help="minibatch size (overrides the preset)")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="any other FBConfig field, e.g. --set lr_f=3e-4 (repeatable)")
+    parser.add_argument("--out", default=None, help="model file (default: policies/fb-<domain>_s<seed>.safetensors)")
+    parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task (default 10; 0 = skip)")
+    parser.add_argument("--eval-seed", type=int, default=1000, help="env seed of the first evaluation episode")
+    parser.add_argument("--tasks", default=None, help="comma-separated subset of the domain's tasks (default all)")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--json", default=None, help="also write the results (returns, timings) to this JSON file")
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    import dataclasses
+
+    from tdflow.fb.config import FBConfig
+
+    types = {f.name: f.type for f in dataclasses.fields(FBConfig)}
+    out: dict[str, Any] = {}
+    if args.batch_size is not None:
+        out["batch_size"] = args.batch_size
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or key not in types:
+            raise TdflowError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(types))}")
+        t = str(types[key])
+        try:
+            if "tuple" in t:
+                out[key] = tuple(float(v) if "float" in t else int(v) for v in value.split(","))
+            elif t == "bool":
+                out[key] = value.lower() in ("1", "true", "yes")
+            elif t == "int":
+                out[key] = int(value)
+            elif t == "float":
+                out[key] = float(value)
+            else:
+                out[key] = value
+        except ValueError:
+            raise TdflowError(f"--set {item!r}: cannot parse {value!r} as {t}") from None
+    return out
+
+
+def _device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
+        raise TdflowError(f"--device: expected cpu, cuda or auto, got {name!r}")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise TdflowError(f"--device {name}: CUDA is not available")
+    return name
+
+
+def _tasks(domain: str, subset: str | None) -> list[str]:
+    from tdflow.envs import task_names
+
+    tasks = [t for t in task_names() if t.startswith(domain + "-")]
+    if subset is None:
+        return tasks
+    chosen = [t if t.startswith(domain + "-") else f"{domain}-{t}" for t in subset.split(",")]
+    bad = [t for t in chosen if t not in tasks]
+    if bad:
+        raise TdflowError(f"--tasks: {', '.join(bad)} not tasks of {domain}; choose from {', '.join(tasks)}")
+    return chosen
+
+
+def zero_shot(fb: Any, data_dir: Path, task: str, episodes: int, eval_seed: int, seed: int) -> dict[str, Any]:
+    """Infer ``w_r`` for ``task`` from the relabelled dataset and evaluate ``pi_{w_r}`` and a random policy."""
+    import numpy as np
+
+    from tdflow.data import load
+    from tdflow.envs import make
+    from tdflow.policies.base import RandomPolicy
+    from tdflow.policies.evaluate import evaluate_return
+
+    ds = load(data_dir, task=task, progress=False)
+    n = min(fb.config.reward_samples, len(ds))
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(len(ds), size=n, replace=False)) if n < len(ds) else np.arange(len(ds))
+    rewards = np.asarray(ds.reward[idx], np.float32)
+    row: dict[str, Any] = {"task": task, "reward_samples": int(n), "reward_mean": float(rewards.mean())}
+    try:
+        w = fb.infer_z(np.asarray(ds.next_obs[idx]), rewards)
+    except TdflowError as e:  # no reward in the data: nothing to infer, said so in the table
+        row["error"] = str(e)
+        return row
+    row["w_r"] = w.tolist()
+    if episodes > 0:
+        spec = make(task).spec
+        r_fb = evaluate_return(fb.policy(w), task, episodes, seed=eval_seed)
+        r_rand = evaluate_return(RandomPolicy(spec.action_dim, seed=seed), task, episodes, seed=eval_seed)
+        row.update(fb_returns=r_fb.tolist(), random_returns=r_rand.tolist(), fb_mean=float(r_fb.mean()),
+                   fb_std=float(r_fb.std()), random_mean=float(r_rand.mean()), random_std=float(r_rand.std()))
+    return row
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from tdflow.data import load
+    from tdflow.envs import domains
+    from tdflow.fb.config import get_fb_preset
+    from tdflow.fb.train import train_fb
+    from tdflow.types import Transitions
+
+    if args.domain not in domains():
+        raise TdflowError(f"unknown domain {args.domain!r}; choose from {', '.join(domains())}")
+    domain = args.domain
+    tasks = _tasks(domain, args.tasks)
+    overrides = _overrides(args)
+    config = get_fb_preset(domain, args.preset, **({"steps": args.steps} if args.steps else {}), **overrides)
+    device = _device(args.device)
+    torch.set_num_threads(max(1, args.threads))
+    data_dir = Path(args.data) if args.data else default_data_dir(domain)
+    if not data_dir.exists():
+        raise TdflowError(f"{data_dir}: dataset not found; pass --data DIR or set ${DATA_ENV_VAR} "
+                          f"(make one with `tdflow collect {domain} --algo rnd --steps 200000 --out DIR`)")
+    out = Path(args.out) if args.out else Path("policies") / f"fb-{domain}_s{args.seed}.safetensors"
+    t_start, c_start = time.perf_counter(), time.process_time()
+    ds = load(data_dir, domain=domain)
+    data = Transitions(np.array(ds.obs), np.array(ds.action), np.array(ds.next_obs))
+    print(f"{domain}: {len(data)} transitions from {data_dir}; preset {args.preset}: {config.steps} steps, "
+          f"batch {config.batch_size}, d {config.z_dim}, gamma {config.gamma}, goal_prob {config.goal_prob}")
+    fb = train_fb(data, domain, preset=config, seed=args.seed, device=device, progress=not args.no_progress)
+    fb.meta["data"] = str(data_dir)
+    fb.save(out)
+    tr = fb.meta["train"]
+    print(f"saved {out}  (train {tr['train_seconds']:.0f} s wall, {tr['cpu_seconds']:.0f} s CPU, "
+          f"{tr['steps_per_second']:.1f} steps/s)")
+    fb.to("cpu")
+    g = np.random.default_rng(args.seed)
+    sample = np.sort(g.choice(len(ds), size=min(ORTHO_SAMPLES, len(ds)), replace=False))
+    ortho = fb.orthonormality_error(np.asarray(ds.next_obs[sample]))
+    print(f"orthonormality error ||E[B B^T] - I||_F / sqrt(d) on {len(sample)} dataset states: {ortho:.3f}")
+    result: dict[str, Any] = {"domain": domain, "model": str(out), "preset": args.preset,
+                              "config": config.to_dict(), "train": tr, "orthonormality_error": ortho,
+                              "ortho_samples": int(len(sample)), "eval_seed": args.eval_seed, "tasks": []}
+    t0 = time.perf_counter()
+    for task in tasks:
+        row = zero_shot(fb, data_dir, task, args.episodes, args.eval_seed, args.seed)
+        result["tasks"].append(row)
+        if "error" in row:
+            print(f"  {task:32s} no w_r: {row['error']}")
+        elif args.episodes > 0:
+            print(f"  {task:32s} FB pi_w_r {row['fb_mean']:7.1f} ± {row['fb_std']:5.1f}   "
+                  f"random {row['random_mean']:7.1f} ± {row['random_std']:5.1f}")
+    result["eval_seconds"] = time.perf_counter() - t0
+    result["total_seconds"] = time.perf_counter() - t_start
+    result["total_cpu_seconds"] = time.process_time() - c_start
+    if args.episodes > 0:
+        print(f"zero-shot returns over {args.episodes} episodes (env seeds {args.eval_seed}..), "
+              f"{result['eval_seconds']:.0f} s")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0

@@ -1,0 +1,204 @@
+"""Offline FB pre-training on a reward-free dataset: :class:`FBLearner` (one update) and :func:`train_fb`.
+
+One update on a minibatch ``(s_i, a_i, s'_i)``, ``i = 1..b``:
+
+1. ``z_i`` from the training prior (``losses.sample_training_z``), goals ``s'`` of the same batch;
+2. ``a'_i = clip(pi(s'_i, z_i) + clip(N(0, 0.2^2), -0.3, 0.3), -1, 1)`` (online actor);
+3. ``Mbar = reduce_k Fbar_k(s', a', z) Bbar(s')^T`` with the EMA targets, ``M_k = F_k(s, a, z) B(s')^T``;
+4. F and B step on ``fb_loss(M, Mbar, gamma) + ortho_coef * orthonormality_loss(B(s'))``;
+5. every ``policy_update_freq`` steps, pi steps on ``-mean reduce_k F_k(s, pi(s, z), z)^T z``;
+6. ``Fbar, Bbar <- (1 - tau) * bar + tau * online``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import sys
+import time
+from contextlib import nullcontext
+from typing import Any
+
+import torch
+from torch import nn
+
+from tdflow.errors import TdflowError
+from tdflow.fb.config import FBConfig, get_fb_preset
+from tdflow.fb.losses import (
+    actor_loss,
+    fb_loss,
+    orthonormality_loss,
+    reduce_ensemble,
+    sample_training_z,
+    target_action,
+)
+from tdflow.fb.model import FBModel, build_networks
+from tdflow.types import Transitions
+
+STD_FLOOR = 1e-3  # keeps (near-)constant observation features from being blown up by the normalisation
+
+
+class FBLearner:
+    """Online and target FB networks with their optimisers; all randomness comes from ``seed``."""
+
+    def __init__(self, data: Transitions, config: FBConfig, seed: int = 0, device: str | torch.device = "cpu") -> None:
+        self.config = c = config
+        dev = torch.device(device)
+        ds, da = data.state_dim, data.action_dim
+        # Network init draws from the global RNG: fork it so seeding here leaves the caller's stream alone.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            nets = build_networks(ds, da, c)
+        self.forward, self.backward, self.actor = (m.to(dev) for m in nets)
+        self.forward_target, self.backward_target = _frozen_copy(self.forward), _frozen_copy(self.backward)
+        obs = data.obs.to(dev)
+        if c.normalize_obs:
+            self.obs_mean, self.obs_std = obs.mean(0), obs.std(0).clamp_min(STD_FLOOR)
+        else:
+            self.obs_mean, self.obs_std = torch.zeros(ds, device=dev), torch.ones(ds, device=dev)
+        # Normalise the whole dataset once rather than every minibatch.
+        self.obs_n = (obs - self.obs_mean) / self.obs_std
+        self.next_obs_n = (data.next_obs.to(dev) - self.obs_mean) / self.obs_std
+        self.action = data.action.to(dev)
+        adam = dict(betas=c.adam_betas, eps=c.adam_eps)
+        self.opt_f = torch.optim.Adam(self.forward.parameters(), lr=c.lr_f, **adam)
+        self.opt_b = torch.optim.Adam(self.backward.parameters(), lr=c.lr_b, **adam)
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=c.lr_actor, **adam)
+        self.generator = torch.Generator(device=dev).manual_seed(seed)
+        self.device = dev
+        self.step = 0
+
+    def _autocast(self) -> Any:
+        if not self.config.bf16:
+            return nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+
+    def update(self) -> dict[str, torch.Tensor]:
+        """One FB step (and an actor step every ``policy_update_freq``); detached scalar metrics, no host sync."""
+        c, g = self.config, self.generator
+        idx = torch.randint(self.obs_n.shape[0], (c.batch_size,), generator=g, device=self.device)
+        s, a, s2 = self.obs_n[idx], self.action[idx], self.next_obs_n[idx]
+        z = sample_training_z(c.batch_size, c.z_dim, c.goal_prob, g, self.backward, s2)
+        with torch.no_grad(), self._autocast():
+            a2 = target_action(self.actor(s2, z), c.policy_noise, c.noise_clip, g)
+            target_f = self.forward_target(s2, a2, z).float()
+            target_b = self.backward_target(s2).float()
+            target_m = reduce_ensemble(target_f @ target_b.T, c.target_reduction)
+        with self._autocast():
+            f = self.forward(s, a, z).float()
+            b = self.backward(s2).float()
+        m = f @ b.T
+        loss_fb, offdiag, diag = fb_loss(m, target_m, c.gamma)
+        loss_orth = orthonormality_loss(b)
+        loss = loss_fb + c.ortho_coef * loss_orth
+        self.opt_f.zero_grad(set_to_none=True)
+        self.opt_b.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt_f.step()
+        self.opt_b.step()
+        self.step += 1
+        out = {"fb_loss": loss_fb.detach(), "offdiag": offdiag.detach(), "diag": diag.detach(),
+               "orth_loss": loss_orth.detach()}
+        if self.step % c.policy_update_freq == 0:
+            out.update(self._actor_step(s, z))
+        _polyak(self.forward_target, self.forward, c.tau)
+        _polyak(self.backward_target, self.backward, c.tau)
+        return out
+
+    def _actor_step(self, s: torch.Tensor, z: torch.Tensor) -> dict[str, torch.Tensor]:
+        self.forward.requires_grad_(False)  # the actor loss must not leave gradients on F
+        with self._autocast():
+            pi = self.actor(s, z)
+            f_pi = self.forward(s, pi, z).float()
+        loss, q = actor_loss(f_pi, z, self.config.actor_reduction)
+        self.opt_actor.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt_actor.step()
+        self.forward.requires_grad_(True)
+        return {"actor_loss": loss.detach(), "q": q.detach().mean()}
+
+    def model(self, domain: str, meta: dict[str, Any] | None = None) -> FBModel:
+        """An :class:`FBModel` with copies of the online networks (training can go on independently)."""
+        nets = [copy.deepcopy(m) for m in (self.forward, self.backward, self.actor)]
+        return FBModel(*nets, self.obs_mean.clone(), self.obs_std.clone(), domain, self.config, meta)
+
+
+def _frozen_copy(module: nn.Module) -> nn.Module:
+    m = copy.deepcopy(module)
+    m.requires_grad_(False)
+    return m
+
+
+@torch.no_grad()
+def _polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """``theta_bar <- (1 - tau) * theta_bar + tau * theta`` for every parameter."""
+    torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
+
+
+def _check_data(data: Any, domain: str) -> None:
+    from tdflow.envs import domains, make, task_names
+
+    if not isinstance(data, Transitions):
+        raise TdflowError(f"train_fb: data must be tdflow.Transitions, got {type(data).__name__}")
+    if domain not in domains():
+        raise TdflowError(f"train_fb: unknown domain {domain!r}; choose from {', '.join(domains())}")
+    spec = make(next(t for t in task_names() if t.startswith(domain + "-"))).spec
+    if (data.state_dim, data.action_dim) != (spec.obs_dim, spec.action_dim):
+        raise TdflowError(f"train_fb: data has obs_dim {data.state_dim}, action_dim {data.action_dim}; the "
+                          f"{domain} env has {spec.obs_dim}, {spec.action_dim} (pass env observations, not GHM states)")
+    if data.action.abs().max() > 1.0 + 1e-5:
+        raise TdflowError(f"train_fb: actions must lie in [-1, 1], max |a| = {float(data.action.abs().max()):.3g}")
+
+
+def train_fb(
+    data: Transitions,
+    domain: str,
+    preset: str | FBConfig = "cpu",
+    seed: int = 0,
+    steps: int | None = None,
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+    log_every: int = 100,
+    **overrides: Any,
+) -> FBModel:
+    """Train FB offline on ``data`` (env observations, actions in [-1, 1]) of ``domain``.
+
+    Args:
+        data: ``Transitions(obs (N, obs_dim), action (N, action_dim), next_obs (N, obs_dim))``.
+        domain: maze, walker, cheetah or quadruped (the dims are checked against its env).
+        preset: ``"paper"``, ``"cpu"`` or ``"tiny"`` (per domain, :func:`get_fb_preset`) or an :class:`FBConfig`.
+        steps: overrides ``config.steps``; ``overrides``: any other :class:`FBConfig` field.
+
+    Returns:
+        The :class:`FBModel` (on ``device``); ``model.meta["train"]`` holds the losses averaged over the
+        last ``log_every`` steps, wall and CPU seconds and steps/s.
+    """
+    from tqdm.auto import tqdm
+
+    _check_data(data, domain)
+    if steps is not None:
+        overrides["steps"] = steps
+    config = preset.replace(**overrides) if isinstance(preset, FBConfig) else get_fb_preset(domain, preset, **overrides)
+    learner = FBLearner(data, config, seed=seed, device=device)
+    t0, c0 = time.perf_counter(), time.process_time()
+    sums: dict[str, torch.Tensor] = {}
+    last: dict[str, float] = {}
+    bar = tqdm(range(config.steps), desc=f"fb {domain}", disable=not progress, file=sys.stderr, mininterval=1.0)
+    for i in bar:
+        for k, v in learner.update().items():
+            sums[k] = sums[k] + v if k in sums else v
+        if (i + 1) % log_every == 0 or i + 1 == config.steps:
+            n = (i % log_every) + 1
+            last = {k: float(v) / n for k, v in sums.items()}  # host sync only here
+            sums = {}
+            if not math.isfinite(last["fb_loss"]):
+                raise TdflowError(f"FB diverged at step {i + 1}: fb loss {last['fb_loss']}")
+            bar.set_postfix(fb=f"{last['fb_loss']:.3g}", orth=f"{last['orth_loss']:.3g}",
+                            q=f"{last.get('q', float('nan')):.3g}",
+                            sps=f"{(i + 1) / (time.perf_counter() - t0):.1f}", refresh=False)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    summary = {**last, "train_seconds": wall, "cpu_seconds": cpu,
+               "steps_per_second": config.steps / max(wall, 1e-9), "threads": torch.get_num_threads()}
+    meta = {"seed": int(seed), "num_transitions": len(data), "train": summary,
+            "normalization": {"mean": learner.obs_mean.tolist(), "std": learner.obs_std.tolist()}}
+    return learner.model(domain, meta)
