@@ -1,0 +1,270 @@
+"""MPPI with a learned one-step model: the planning baseline of paper §6.4 (Table 9).
+
+At every planning step, for each of ``E`` lockstep episodes, starting from the mean ``μ`` ``(H, da)``
+(the previous plan shifted in time; zeros at the first step) and ``σ = init_std``:
+
+for ``num_rounds`` rounds:
+
+1. sample ``K = num_candidates`` action sequences ``A_k = clip(μ + σ ⊙ ε_k, −1, 1)``,
+   ``ε_k ~ N(0, I)`` (with ``include_mean``, candidate 0 is ``μ`` itself);
+2. roll all ``E · K`` of them out with the model in one batch, ``ŝ_{h+1} = f(ŝ_h, a_h)``;
+3. score ``J_k = Σ_{h<H} γ^h r(ŝ_{h+1}, a_h)`` with the task's reward function (the env pays
+   ``r(s_{t+1}, a_t)``; the actions feed the maze reach tasks' control term);
+4. keep the ``M = num_elites`` best (stable sort: ties go to the lower index) and set
+   ``w_m = softmax_m((J_m − max J) / (temperature · (std_m J_m + 1e-8)))``,
+   ``μ ← Σ_m w_m A_m``, ``σ ← clip(sqrt(Σ_m w_m (A_m − μ)²), min_std, max_std)``.
+
+The temperature is in units of the elites' return spread, so one value works across tasks whose
+returns differ in scale; when every elite scores the same (no reward in reach), the weights are
+uniform. The planner then executes ``μ[0], …, μ[replan_every − 1]`` over the next env steps and
+replans from ``μ`` shifted by ``replan_every`` (the tail filled with zeros).
+
+Episode ``e`` of a batch draws its noise from its own generator seeded ``seed + e``, so a batch of
+``E`` episodes plans exactly as ``E`` planners with seeds ``seed, seed + 1, …`` run one by one
+(up to the model's float rounding across batch sizes).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from tdflow.errors import TdflowError, check_gamma
+from tdflow.policies.base import Policy
+
+DEFAULT_HORIZON = {"maze": 128}  # paper §6.4: 128 for the maze, 32 for locomotion
+LOCOMOTION_HORIZON = 32
+
+
+@dataclass(frozen=True)
+class MPPIConfig:
+    """MPPI settings (defaults = the ``paper`` preset)."""
+
+    horizon: int | None = None
+    """Planning horizon H; None: 128 for the maze, 32 for the other domains (paper §6.4)."""
+    num_candidates: int = 256
+    num_rounds: int = 10
+    num_elites: int = 64
+    temperature: float = 0.5
+    """Softmax temperature over the elites, in units of their return std (see the module docstring)."""
+    gamma: float = 0.99
+    init_std: float = 1.0
+    """σ at the start of every planning step (the mean is warm-started; the std is not)."""
+    min_std: float = 0.05
+    max_std: float = 1.0
+    replan_every: int = 1
+    """Plan every this many env steps and execute the planned means in between (1 = MPC)."""
+    include_mean: bool = True
+    """Candidate 0 of every round is the current mean, so a round never loses the best-so-far mean."""
+
+    def __post_init__(self) -> None:
+        check_gamma(self.gamma)
+        for name in ("num_candidates", "num_rounds", "num_elites", "replan_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise TdflowError(f"MPPIConfig.{name} must be a positive integer, got {v!r}")
+        if self.horizon is not None and (isinstance(self.horizon, bool) or not isinstance(self.horizon, int)
+                                         or self.horizon < 1):
+            raise TdflowError(f"MPPIConfig.horizon must be a positive integer or None, got {self.horizon!r}")
+        if self.num_elites > self.num_candidates:
+            raise TdflowError(f"MPPIConfig.num_elites ({self.num_elites}) exceeds num_candidates "
+                              f"({self.num_candidates})")
+        if self.horizon is not None and self.replan_every > self.horizon:
+            raise TdflowError(f"MPPIConfig.replan_every ({self.replan_every}) exceeds horizon ({self.horizon})")
+        if not float(self.temperature) > 0.0:
+            raise TdflowError(f"MPPIConfig.temperature must be > 0, got {self.temperature!r}")
+        if not 0.0 < float(self.min_std) <= float(self.max_std):
+            raise TdflowError(f"MPPIConfig: need 0 < min_std <= max_std, got {self.min_std!r}, {self.max_std!r}")
+        if not float(self.min_std) <= float(self.init_std) <= float(self.max_std):
+            raise TdflowError(f"MPPIConfig.init_std must lie in [min_std, max_std], got {self.init_std!r}")
+
+    def horizon_for(self, domain: str) -> int:
+        """The horizon used in ``domain`` (``horizon`` if set, else the paper's per-domain value)."""
+        h = self.horizon if self.horizon is not None else DEFAULT_HORIZON.get(domain, LOCOMOTION_HORIZON)
+        if self.replan_every > h:
+            raise TdflowError(f"MPPIConfig.replan_every ({self.replan_every}) exceeds the {domain} horizon ({h})")
+        return h
+
+    def replace(self, **overrides: Any) -> MPPIConfig:
+        """A copy with ``overrides`` (unknown names raise a one-line TdflowError)."""
+        known = {f.name for f in dataclasses.fields(self)}
+        bad = sorted(set(overrides) - known)
+        if bad:
+            raise TdflowError(f"MPPIConfig: unknown field(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
+        return dataclasses.replace(self, **overrides)
+
+
+# paper: exactly §6.4 (256 / 10 / 64, H = 128 maze, 32 others), replanning every step.
+# cpu: sized so that one 1000-step maze episode takes about a minute of one core with the cpu
+# dynamics model (measured in docs/mppi.md): a quarter of the candidates and elites, 3 rounds,
+# the paper's horizon, replanning every 8 steps. tiny: tests.
+PRESETS: dict[str, MPPIConfig] = {
+    "paper": MPPIConfig(),
+    "cpu": MPPIConfig(num_candidates=64, num_rounds=3, num_elites=16, replan_every=8),
+    "tiny": MPPIConfig(horizon=8, num_candidates=16, num_rounds=2, num_elites=4, replan_every=2),
+}
+
+
+def preset(name: str, **overrides: Any) -> MPPIConfig:
+    """Named config with overrides, e.g. ``preset("cpu", replan_every=4)``."""
+    if name not in PRESETS:
+        raise TdflowError(f"unknown MPPI preset {name!r}; choose from {', '.join(PRESETS)}")
+    return PRESETS[name].replace(**overrides)
+
+
+def _config(cfg: MPPIConfig | str) -> MPPIConfig:
+    if isinstance(cfg, MPPIConfig):
+        return cfg
+    if isinstance(cfg, str):
+        return preset(cfg)
+    raise TdflowError(f"MPPI config must be an MPPIConfig or a preset name, got {type(cfg).__name__}")
+
+
+def elite_update(values: torch.Tensor, actions: torch.Tensor, cfg: MPPIConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """One refinement of ``(μ, σ)`` from scored candidates (step 4 of the module docstring).
+
+    Args:
+        values: returns ``J`` ``(E, K)``. actions: candidates ``(E, K, H, da)``.
+
+    Returns:
+        ``(mean, std)``, each ``(E, H, da)``.
+    """
+    order = torch.sort(values, dim=1, descending=True, stable=True).indices[:, : cfg.num_elites]
+    j = torch.gather(values, 1, order)  # (E, M), best first
+    a = torch.gather(actions, 1, order[:, :, None, None].expand(-1, -1, *actions.shape[2:]))
+    scale = cfg.temperature * (j.std(dim=1, keepdim=True, unbiased=False) + 1e-8)
+    w = torch.softmax((j - j[:, :1]) / scale, dim=1)[:, :, None, None]
+    mean = (w * a).sum(1)
+    std = (w * (a - mean[:, None]) ** 2).sum(1).sqrt().clamp(cfg.min_std, cfg.max_std)
+    return mean, std
+
+
+class MPPIPlanner(Policy):
+    """A stateful batched policy that plans with ``model`` for ``task``.
+
+    ``planner(obs (E, obs_dim)) -> actions (E, action_dim)`` in [-1, 1] (numpy or torch, as every
+    :class:`~tdflow.policies.base.Policy`); consecutive calls are consecutive env steps of the same
+    ``E`` episodes. :meth:`reset` starts new episodes (clears the warm start and re-seeds).
+
+    Args:
+        model: anything with ``obs_dim``, ``action_dim`` and ``predict(obs (N, ds), action (N, da))
+            -> next_obs (N, ds)`` on torch tensors (e.g. :class:`~tdflow.planning.dynamics.DynamicsModel`).
+        task: the task whose ``tdflow.envs.reward_fn`` scores the predicted states.
+        cfg: an :class:`MPPIConfig` or a preset name. seed: episode ``e`` uses seed ``seed + e``.
+
+    Attributes:
+        stats: ``plans`` (planning calls), ``plan_wall_s`` / ``plan_cpu_s`` (their total wall and
+            process CPU seconds) since the last reset.
+    """
+
+    def __init__(self, model: Any, task: str, cfg: MPPIConfig | str = "cpu", seed: int = 0) -> None:
+        from tdflow.envs import make, reward_fn
+
+        self.cfg = _config(cfg)
+        env = make(task)
+        spec = env.spec
+        if spec.domain == "quadruped":
+            raise TdflowError("MPPI plans on env observations, but the quadruped rewards need the root height and "
+                              "quaternion of its GHM state, which its observation lacks; use maze, walker or cheetah")
+        for name in ("obs_dim", "action_dim", "predict"):
+            if not hasattr(model, name):
+                raise TdflowError(f"MPPIPlanner: model has no {name!r} (need obs_dim, action_dim and predict)")
+        self.model, self.task, self.seed = model, task, int(seed)
+        self.obs_dim, self.action_dim = int(model.obs_dim), int(model.action_dim)
+        self.check_compatible(task, spec.obs_dim, spec.action_dim, source=f"MPPIPlanner({task})")
+        self.horizon = self.cfg.horizon_for(spec.domain)
+        self.reward = reward_fn(task)
+        self._discount = self.cfg.gamma ** torch.arange(self.horizon, dtype=torch.float32)
+        self.reset()
+
+    def _device(self) -> torch.device:
+        dev = getattr(self.model, "device", None)
+        return dev if isinstance(dev, torch.device) else torch.device("cpu")
+
+    def reset(self) -> None:
+        """Forget the warm start and the episode count; re-seed (the planner is as new)."""
+        self._mean: torch.Tensor | None = None  # (E, H, da): the current plan
+        self._offset = 0  # env steps executed from the current plan
+        self._gens: list[torch.Generator] = []
+        self.stats = {"plans": 0, "plan_wall_s": 0.0, "plan_cpu_s": 0.0}
+
+    def check_compatible(self, task: str | None = None, obs_dim: int | None = None,
+                         action_dim: int | None = None, source: str = "MPPI planner") -> None:
+        """Raise a one-line TdflowError if the planner does not plan for ``task`` / these dims."""
+        if task is not None and task != self.task:
+            raise TdflowError(f"{source}: the MPPI planner plans for {self.task!r}, not {task!r}")
+        if obs_dim is not None and int(obs_dim) != self.obs_dim:
+            raise TdflowError(f"{source}: the dynamics model's obs_dim is {self.obs_dim}, env has {obs_dim}")
+        if action_dim is not None and int(action_dim) != self.action_dim:
+            raise TdflowError(f"{source}: the dynamics model's action_dim is {self.action_dim}, env has {action_dim}")
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        e = obs.shape[0]
+        if self._mean is None:
+            self._gens = [torch.Generator().manual_seed(self.seed + i) for i in range(e)]
+            warm = torch.zeros(e, self.horizon, self.action_dim, device=obs.device)
+        elif self._mean.shape[0] != e:
+            raise TdflowError(f"MPPIPlanner: planning for {self._mean.shape[0]} episodes, got a batch of {e}; "
+                              "call reset() to start new episodes")
+        if self._mean is None or self._offset >= self.cfg.replan_every:
+            if self._mean is not None:
+                k = self._offset
+                warm = torch.cat([self._mean[:, k:], torch.zeros_like(self._mean[:, :k])], dim=1)
+            t0, c0 = time.perf_counter(), time.process_time()
+            self._mean = self.plan(obs, warm)
+            self.stats["plans"] += 1
+            self.stats["plan_wall_s"] += time.perf_counter() - t0
+            self.stats["plan_cpu_s"] += time.process_time() - c0
+            self._offset = 0
+        action = self._mean[:, self._offset]
+        self._offset += 1
+        return action
+
+    def plan(self, obs: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        """Refine ``mean`` ``(E, H, da)`` from states ``obs`` ``(E, ds)``; returns the final mean ``(E, H, da)``."""
+        cfg, (e, h, da) = self.cfg, mean.shape
+        k = cfg.num_candidates
+        std = torch.full_like(mean, cfg.init_std)
+        start = obs.repeat_interleave(k, dim=0)  # (E*K, ds), episode-major
+        for _ in range(cfg.num_rounds):
+            eps = torch.stack([torch.randn(k, h, da, generator=g) for g in self._gens]).to(mean.device)
+            cand = (mean[:, None] + std[:, None] * eps).clamp(-1.0, 1.0)  # (E, K, H, da)
+            if cfg.include_mean:
+                cand[:, 0] = mean
+            values = self.returns(start, cand.reshape(e * k, h, da)).reshape(e, k)
+            mean, std = elite_update(values, cand, cfg)
+        return mean
+
+    def returns(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Discounted model returns ``Σ_h γ^h r(ŝ_{h+1}, a_h)``: obs ``(N, ds)``, actions ``(N, H, da)`` -> ``(N,)``."""
+        s, states = obs, []
+        for t in range(actions.shape[1]):
+            s = self.model.predict(s, actions[:, t])
+            states.append(s)
+        r = self.reward(torch.stack(states, 1), actions)  # (N, H)
+        r = torch.as_tensor(r, dtype=torch.float32, device=actions.device)
+        return (r * self._discount[: actions.shape[1]].to(r.device)).sum(-1)
+
+
+def evaluate_mppi(model: Any, task: str, episodes: int = 3, seed: int = 0, cfg: MPPIConfig | str = "cpu",
+                  progress: bool = True, info: dict[str, Any] | None = None) -> np.ndarray:
+    """Undiscounted simulator returns ``(episodes,)`` of MPPI on ``task`` (env seeds ``seed, seed + 1, …``).
+
+    The planner (row ``e`` seeded ``seed + e``) is reset first; :func:`~tdflow.policies.evaluate_return`
+    runs the episodes in lockstep with a progress bar over env steps. If ``info`` is a dict it receives
+    the planner's ``stats`` plus ``wall_s`` / ``cpu_s`` of the whole evaluation.
+    """
+    from tdflow.policies.evaluate import evaluate_return
+
+    planner = MPPIPlanner(model, task, cfg, seed=seed)
+    planner.reset()
+    t0, c0 = time.perf_counter(), time.process_time()
+    returns = evaluate_return(planner, task, episodes=episodes, seed=seed, progress=progress)
+    if info is not None:
+        info.update(planner.stats, wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0)
+    return returns
