@@ -81,7 +81,8 @@ class DynamicsConfig:
         known = {f.name for f in dataclasses.fields(self)}
         bad = sorted(set(overrides) - known)
         if bad:
-            raise TdflowError(f"DynamicsConfig: unknown field(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
+            raise TdflowError(f"DynamicsConfig: unknown field(s) {', '.join(bad)}; "
+                              f"known: {', '.join(sorted(known))}")
         return dataclasses.replace(self, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
@@ -138,11 +139,13 @@ class DynamicsModel(nn.Module):
         meta: JSON-able facts saved with the model (seed, training summary, anything the caller adds).
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, config: DynamicsConfig, meta: dict[str, Any] | None = None):
+    def __init__(self, obs_dim: int, action_dim: int, config: DynamicsConfig,
+                 meta: dict[str, Any] | None = None) -> None:
         super().__init__()
         self.obs_dim, self.action_dim, self.config = int(obs_dim), int(action_dim), config
         self.meta: dict[str, Any] = dict(meta or {})
-        self.net = ResidualDeltaNet(self.obs_dim + self.action_dim, self.obs_dim, config.hidden, config.ensemble)
+        ds, da = self.obs_dim, self.action_dim
+        self.net = ResidualDeltaNet(ds + da, ds, config.hidden, config.ensemble)
         for name, dim in (("obs", self.obs_dim), ("action", self.action_dim), ("delta", self.obs_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
@@ -156,15 +159,17 @@ class DynamicsModel(nn.Module):
         return sum(p.numel() for p in self.net.parameters())
 
     def set_statistics(self, obs: torch.Tensor, action: torch.Tensor, next_obs: torch.Tensor) -> None:
-        """Per-dimension mean/std of ``s``, ``a`` and ``Δs`` from the data ``(N, ·)`` (std floored at 1e-6)."""
+        """Per-dimension mean/std of ``s``, ``a`` and ``Δs`` from data ``(N, ·)`` (std floored at 1e-6)."""
         delta = (next_obs - obs).double()
         for name, x in (("obs", obs.double()), ("action", action.double()), ("delta", delta)):
             getattr(self, f"{name}_mean").copy_(x.mean(0))
-            getattr(self, f"{name}_std").copy_(x.std(0).clamp_min(1e-6) if x.shape[0] > 1 else torch.ones(x.shape[1]))
+            std = x.std(0).clamp_min(1e-6) if x.shape[0] > 1 else torch.ones(x.shape[1])
+            getattr(self, f"{name}_std").copy_(std)
 
     def inputs(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Normalised network input ``(..., ds + da)``."""
-        return torch.cat([(obs - self.obs_mean) / self.obs_std, (action - self.action_mean) / self.action_std], -1)
+        obs_n = (obs - self.obs_mean) / self.obs_std
+        return torch.cat([obs_n, (action - self.action_mean) / self.action_std], -1)
 
     def members(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Every member's normalised Δ prediction: ``(N, ds), (N, da) -> (n, N, ds)`` (with grad)."""
@@ -174,7 +179,8 @@ class DynamicsModel(nn.Module):
     def _check(self, obs: Any, action: Any, what: str) -> tuple[torch.Tensor, torch.Tensor]:
         o, a = _as_float(obs, "obs", self.device), _as_float(action, "action", self.device)
         if o.ndim != 2 or o.shape[1] != self.obs_dim:
-            raise TdflowError(f"DynamicsModel.{what}: obs must have shape (N, {self.obs_dim}), got {tuple(o.shape)}")
+            raise TdflowError(f"DynamicsModel.{what}: obs must have shape (N, {self.obs_dim}), "
+                              f"got {tuple(o.shape)}")
         want = (o.shape[0], self.action_dim) if what == "predict" else (o.shape[0], "H", self.action_dim)
         ok = a.ndim == len(want) and a.shape[0] == o.shape[0] and a.shape[-1] == self.action_dim
         if not ok:
@@ -211,7 +217,8 @@ class DynamicsModel(nn.Module):
         if obs_dim is not None and int(obs_dim) != self.obs_dim:
             raise TdflowError(f"{source}: dynamics model obs_dim is {self.obs_dim}, expected {obs_dim}")
         if action_dim is not None and int(action_dim) != self.action_dim:
-            raise TdflowError(f"{source}: dynamics model action_dim is {self.action_dim}, expected {action_dim}")
+            raise TdflowError(f"{source}: dynamics model action_dim is {self.action_dim}, "
+                              f"expected {action_dim}")
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write ``.safetensors`` (tensors + JSON meta in the header); parent folders are created."""
@@ -220,8 +227,10 @@ class DynamicsModel(nn.Module):
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        meta = {**self.meta, "obs_dim": self.obs_dim, "action_dim": self.action_dim, "config": self.config.to_dict()}
-        save_file(tensors, str(path), metadata={"format": FORMAT, "version": VERSION, "meta": json.dumps(meta)})
+        meta = {**self.meta, "obs_dim": self.obs_dim, "action_dim": self.action_dim,
+                "config": self.config.to_dict()}
+        header = {"format": FORMAT, "version": VERSION, "meta": json.dumps(meta)}
+        save_file(tensors, str(path), metadata=header)
         return path
 
 
@@ -285,8 +294,9 @@ def _device(device: str | torch.device) -> torch.device:
     return dev
 
 
-def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed: int = 0, steps: int | None = None,
-                   device: str | torch.device = "cpu", progress: bool = True, **overrides: Any) -> DynamicsModel:
+def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed: int = 0,
+                   steps: int | None = None, device: str | torch.device = "cpu", progress: bool = True,
+                   **overrides: Any) -> DynamicsModel:
     """Fit a :class:`DynamicsModel` to ``data`` by MSE on standardised ``Δs`` (AdamW, uniform minibatches).
 
     Args:
@@ -304,7 +314,10 @@ def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed
         raise TdflowError(f"train_dynamics: data must be a tdflow.Transitions, got {type(data).__name__}")
     if steps is not None:
         overrides["steps"] = steps
-    cfg = preset.replace(**overrides) if isinstance(preset, DynamicsConfig) else _preset(str(preset), **overrides)
+    if isinstance(preset, DynamicsConfig):
+        cfg = preset.replace(**overrides)
+    else:
+        cfg = _preset(str(preset), **overrides)
     dev = _device(device)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
@@ -315,7 +328,8 @@ def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed
         obs, act, nxt = data.obs.to(dev), data.action.to(dev), data.next_obs.to(dev)
         x = model.inputs(obs, act)
         y = (nxt - obs - model.delta_mean) / model.delta_std
-    opt = torch.optim.AdamW(model.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, eps=cfg.adam_eps)
+    opt = torch.optim.AdamW(model.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
+                            eps=cfg.adam_eps)
     sched = (torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 0.5 * (1.0 + math.cos(math.pi * i / cfg.steps)))
              if cfg.lr_decay else None)
     g = torch.Generator(device=dev).manual_seed(int(seed))

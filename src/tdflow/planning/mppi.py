@@ -29,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -75,11 +75,13 @@ class MPPIConfig:
             raise TdflowError(f"MPPIConfig.num_elites ({self.num_elites}) exceeds num_candidates "
                               f"({self.num_candidates})")
         if self.horizon is not None and self.replan_every > self.horizon:
-            raise TdflowError(f"MPPIConfig.replan_every ({self.replan_every}) exceeds horizon ({self.horizon})")
+            raise TdflowError(f"MPPIConfig.replan_every ({self.replan_every}) exceeds horizon "
+                              f"({self.horizon})")
         if not float(self.temperature) > 0.0:
             raise TdflowError(f"MPPIConfig.temperature must be > 0, got {self.temperature!r}")
         if not 0.0 < float(self.min_std) <= float(self.max_std):
-            raise TdflowError(f"MPPIConfig: need 0 < min_std <= max_std, got {self.min_std!r}, {self.max_std!r}")
+            raise TdflowError(f"MPPIConfig: need 0 < min_std <= max_std, got {self.min_std!r}, "
+                              f"{self.max_std!r}")
         if not float(self.min_std) <= float(self.init_std) <= float(self.max_std):
             raise TdflowError(f"MPPIConfig.init_std must lie in [min_std, max_std], got {self.init_std!r}")
 
@@ -87,7 +89,8 @@ class MPPIConfig:
         """The horizon used in ``domain`` (``horizon`` if set, else the paper's per-domain value)."""
         h = self.horizon if self.horizon is not None else DEFAULT_HORIZON.get(domain, LOCOMOTION_HORIZON)
         if self.replan_every > h:
-            raise TdflowError(f"MPPIConfig.replan_every ({self.replan_every}) exceeds the {domain} horizon ({h})")
+            raise TdflowError(f"MPPIConfig.replan_every ({self.replan_every}) exceeds the {domain} "
+                              f"horizon ({h})")
         return h
 
     def replace(self, **overrides: Any) -> MPPIConfig:
@@ -95,7 +98,8 @@ class MPPIConfig:
         known = {f.name for f in dataclasses.fields(self)}
         bad = sorted(set(overrides) - known)
         if bad:
-            raise TdflowError(f"MPPIConfig: unknown field(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
+            raise TdflowError(f"MPPIConfig: unknown field(s) {', '.join(bad)}; "
+                              f"known: {', '.join(sorted(known))}")
         return dataclasses.replace(self, **overrides)
 
 
@@ -125,7 +129,8 @@ def _config(cfg: MPPIConfig | str) -> MPPIConfig:
     raise TdflowError(f"MPPI config must be an MPPIConfig or a preset name, got {type(cfg).__name__}")
 
 
-def elite_update(values: torch.Tensor, actions: torch.Tensor, cfg: MPPIConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def elite_update(values: torch.Tensor, actions: torch.Tensor,
+                 cfg: MPPIConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """One refinement of ``(μ, σ)`` from scored candidates (step 4 of the module docstring).
 
     Args:
@@ -142,6 +147,55 @@ def elite_update(values: torch.Tensor, actions: torch.Tensor, cfg: MPPIConfig) -
     mean = (w * a).sum(1)
     std = (w * (a - mean[:, None]) ** 2).sum(1).sqrt().clamp(cfg.min_std, cfg.max_std)
     return mean, std
+
+
+def model_returns(predict: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], reward: Callable[..., Any],
+                  obs: torch.Tensor, actions: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Discounted model returns ``J = Σ_h γ^h r(ŝ_{h+1}, a_h)`` with ``ŝ_0 = obs`` and
+    ``ŝ_{h+1} = predict(ŝ_h, a_h)`` (sequential in time, batched over all ``N`` sequences).
+
+    Args:
+        obs: start states ``(N, ds)``. actions: ``(N, H, da)``. reward: ``r(states (N, H, ds),
+            actions (N, H, da)) -> (N, H)`` (e.g. ``tdflow.envs.reward_fn(task)``).
+
+    Returns:
+        ``(N,)`` float32.
+    """
+    s, states = obs, []
+    for t in range(actions.shape[1]):
+        s = predict(s, actions[:, t])
+        states.append(s)
+    r = torch.as_tensor(reward(torch.stack(states, 1), actions), dtype=torch.float32, device=actions.device)
+    discount = gamma ** torch.arange(actions.shape[1], dtype=torch.float32, device=r.device)
+    return (r * discount).sum(-1)
+
+
+def mppi_plan(predict: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], reward: Callable[..., Any],
+              obs: torch.Tensor, mean: torch.Tensor, cfg: MPPIConfig,
+              generators: list[torch.Generator]) -> torch.Tensor:
+    """``cfg.num_rounds`` rounds of sampling, scoring and elite refinement (module docstring, steps 1–4).
+
+    Args:
+        predict, reward: as in :func:`model_returns`.
+        obs: current states ``(E, ds)``. mean: initial mean ``(E, H, da)`` (the warm start).
+        generators: one ``torch.Generator`` per row of ``obs`` (row ``e`` draws from ``generators[e]``).
+
+    Returns:
+        The refined mean ``(E, H, da)``; its first action is what the planner executes.
+    """
+    (e, h, da), k = mean.shape, cfg.num_candidates
+    if len(generators) != e:
+        raise TdflowError(f"mppi_plan: need one generator per episode ({e}), got {len(generators)}")
+    std = torch.full_like(mean, cfg.init_std)
+    start = obs.repeat_interleave(k, dim=0)  # (E*K, ds), episode-major like the candidates
+    for _ in range(cfg.num_rounds):
+        eps = torch.stack([torch.randn(k, h, da, generator=g) for g in generators]).to(mean.device)
+        cand = (mean[:, None] + std[:, None] * eps).clamp(-1.0, 1.0)  # (E, K, H, da)
+        if cfg.include_mean:
+            cand[:, 0] = mean
+        values = model_returns(predict, reward, start, cand.reshape(e * k, h, da), cfg.gamma).reshape(e, k)
+        mean, std = elite_update(values, cand, cfg)
+    return mean
 
 
 class MPPIPlanner(Policy):
@@ -169,17 +223,18 @@ class MPPIPlanner(Policy):
         env = make(task)
         spec = env.spec
         if spec.domain == "quadruped":
-            raise TdflowError("MPPI plans on env observations, but the quadruped rewards need the root height and "
-                              "quaternion of its GHM state, which its observation lacks; use maze, walker or cheetah")
+            raise TdflowError("MPPI plans on env observations, but the quadruped rewards need the root "
+                              "height and quaternion of its GHM state, which its observation lacks; "
+                              "use maze, walker or cheetah")
         for name in ("obs_dim", "action_dim", "predict"):
             if not hasattr(model, name):
-                raise TdflowError(f"MPPIPlanner: model has no {name!r} (need obs_dim, action_dim and predict)")
+                raise TdflowError(f"MPPIPlanner: model has no {name!r} "
+                                  "(need obs_dim, action_dim and predict)")
         self.model, self.task, self.seed = model, task, int(seed)
         self.obs_dim, self.action_dim = int(model.obs_dim), int(model.action_dim)
         self.check_compatible(task, spec.obs_dim, spec.action_dim, source=f"MPPIPlanner({task})")
         self.horizon = self.cfg.horizon_for(spec.domain)
         self.reward = reward_fn(task)
-        self._discount = self.cfg.gamma ** torch.arange(self.horizon, dtype=torch.float32)
         self.reset()
 
     def _device(self) -> torch.device:
@@ -201,7 +256,8 @@ class MPPIPlanner(Policy):
         if obs_dim is not None and int(obs_dim) != self.obs_dim:
             raise TdflowError(f"{source}: the dynamics model's obs_dim is {self.obs_dim}, env has {obs_dim}")
         if action_dim is not None and int(action_dim) != self.action_dim:
-            raise TdflowError(f"{source}: the dynamics model's action_dim is {self.action_dim}, env has {action_dim}")
+            raise TdflowError(f"{source}: the dynamics model's action_dim is {self.action_dim}, "
+                              f"env has {action_dim}")
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         e = obs.shape[0]
@@ -209,7 +265,8 @@ class MPPIPlanner(Policy):
             self._gens = [torch.Generator().manual_seed(self.seed + i) for i in range(e)]
             warm = torch.zeros(e, self.horizon, self.action_dim, device=obs.device)
         elif self._mean.shape[0] != e:
-            raise TdflowError(f"MPPIPlanner: planning for {self._mean.shape[0]} episodes, got a batch of {e}; "
+            raise TdflowError(f"MPPIPlanner: planning for {self._mean.shape[0]} episodes, "
+                              f"got a batch of {e}; "
                               "call reset() to start new episodes")
         if self._mean is None or self._offset >= self.cfg.replan_every:
             if self._mean is not None:
@@ -226,29 +283,8 @@ class MPPIPlanner(Policy):
         return action
 
     def plan(self, obs: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
-        """Refine ``mean`` ``(E, H, da)`` from states ``obs`` ``(E, ds)``; returns the final mean ``(E, H, da)``."""
-        cfg, (e, h, da) = self.cfg, mean.shape
-        k = cfg.num_candidates
-        std = torch.full_like(mean, cfg.init_std)
-        start = obs.repeat_interleave(k, dim=0)  # (E*K, ds), episode-major
-        for _ in range(cfg.num_rounds):
-            eps = torch.stack([torch.randn(k, h, da, generator=g) for g in self._gens]).to(mean.device)
-            cand = (mean[:, None] + std[:, None] * eps).clamp(-1.0, 1.0)  # (E, K, H, da)
-            if cfg.include_mean:
-                cand[:, 0] = mean
-            values = self.returns(start, cand.reshape(e * k, h, da)).reshape(e, k)
-            mean, std = elite_update(values, cand, cfg)
-        return mean
-
-    def returns(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Discounted model returns ``Σ_h γ^h r(ŝ_{h+1}, a_h)``: obs ``(N, ds)``, actions ``(N, H, da)`` -> ``(N,)``."""
-        s, states = obs, []
-        for t in range(actions.shape[1]):
-            s = self.model.predict(s, actions[:, t])
-            states.append(s)
-        r = self.reward(torch.stack(states, 1), actions)  # (N, H)
-        r = torch.as_tensor(r, dtype=torch.float32, device=actions.device)
-        return (r * self._discount[: actions.shape[1]].to(r.device)).sum(-1)
+        """Refine ``mean`` ``(E, H, da)`` from states ``obs`` ``(E, ds)``; returns the new ``(E, H, da)``."""
+        return mppi_plan(self.model.predict, self.reward, obs, mean, self.cfg, self._gens)
 
 
 def evaluate_mppi(model: Any, task: str, episodes: int = 3, seed: int = 0, cfg: MPPIConfig | str = "cpu",
