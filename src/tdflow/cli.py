@@ -25,6 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("tdflow.demo", "the main job: data, TD3, TD²-CFM and TD-CFM on maze loop, report and figure"),
     "run": ("tdflow.experiments.cli", "run an experiment's rows (table1, horizon, ode-steps, curved) at a preset"),
     "report": ("tdflow.experiments.report", "Markdown/CSV tables with bootstrap CIs next to the paper's numbers"),
+    "train-ghm": ("tdflow.planning.train_ghm", "train a policy-conditioned GHM of an FB policy family (for GPI)"),
+    "plan": ("tdflow.planning.cli", "GPI planning in the simulator: gpi, fb, fb-gpi or switching; return and latency"),
 }
 
 

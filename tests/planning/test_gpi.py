@@ -275,7 +275,7 @@ def test_end_to_end_tiny_ghm_in_the_simulator():
     reward = torch.as_tensor(tdflow.envs.reward_fn("maze-reach_top_left")(data.next_obs.numpy()))
     ghm = tdflow.train(data, fb.act, method="td2-cfm", gamma=0.99, steps=5, preset="tiny", progress=False,
                        device="cpu", z_sampler=lambda n, g: fb.sample_z(n, g, data.next_obs))
-    w_r = fb.infer_z(data.next_obs, reward + 0.1)  # + 0.1: random data may never reach the goal
+    w_r = fb.infer_z(data.next_obs, reward)
     cfg = gpi_preset("tiny", num_candidates=6, num_samples=4, candidates="train")
     planner = GPIPlanner(ghm, fb, "maze-reach_top_left", w_r, cfg, seed=0, obs_pool=data.next_obs)
     envs = [tdflow.envs.make("maze-reach_top_left", seed=i) for i in range(2)]

@@ -105,7 +105,7 @@ class GPIConfig(CandidateConfig):
 # 1.5 min of CPU for one 1,000-step maze episode (the simulator's share is negligible).
 GPI_PRESETS: dict[str, GPIConfig] = {
     "paper": GPIConfig(),
-    "cpu": GPIConfig(num_candidates=24, num_samples=16, replan_every=4, episodes=5, reward_samples=50_000),
+    "cpu": GPIConfig(num_candidates=24, num_samples=16, replan_every=4, episodes=5),
     "tiny": GPIConfig(num_candidates=4, num_samples=4, replan_every=1, episodes=1, reward_samples=2_000),
 }
 

@@ -124,8 +124,7 @@ class SwitchingConfig(CandidateConfig):
 # every 4 steps, about GHM-GPI's cpu cost (docs/planning.md has the measured latency).
 SWITCHING_PRESETS: dict[str, SwitchingConfig] = {
     "paper": SwitchingConfig(),
-    "cpu": SwitchingConfig(num_candidates=4, num_outer=8, num_inner=4, replan_every=4, episodes=3,
-                           reward_samples=50_000),
+    "cpu": SwitchingConfig(num_candidates=4, num_outer=8, num_inner=4, replan_every=4, episodes=3),
     "tiny": SwitchingConfig(num_candidates=2, num_outer=2, num_inner=2, replan_every=1, episodes=1,
                             reward_samples=2_000),
 }

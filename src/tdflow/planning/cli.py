@@ -1,0 +1,191 @@
+"""``tdflow plan TASK``: GPI planning in the simulator with a policy-conditioned GHM and its FB model.
+
+Examples::
+
+    tdflow plan maze-loop --ghm models/ghm-maze_g0.99.pt --fb policies/fb-maze_s0.safetensors --preset cpu
+    tdflow plan maze-loop --fb policies/fb-maze_s0.safetensors --planner fb-gpi --candidates local
+    tdflow plan maze-loop --ghm models/ghm-maze_g0.99.pt --ghm-switch models/ghm-maze_g0.95.pt \\
+        --fb policies/fb-maze_s0.safetensors --planner switching
+
+Planners: ``gpi`` (GHM-GPI, eq. 15), ``fb`` (FB's zero-shot ``π_{w_r}``), ``fb-gpi`` (the same candidates
+scored by FB's ``F^T w_r``), ``switching`` (GPI over geometric switching policies, two GHMs). ``w_r`` is
+inferred from the dataset relabelled for the task (``--preset``'s ``reward_samples`` transitions, 250,000
+at ``paper``, capped by the data); the same transitions' states are the goal pool of the ``train``
+candidates. Prints the return (mean ± std over the episodes) and the per-planning-step latency.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from tdflow.errors import TdflowError
+from tdflow.planning.train_ghm import file_sha256, load_fb_file, resolve_data_dir
+from tdflow.policies.cli import DATA_ENV_VAR
+
+PLANNERS = ("gpi", "fb", "fb-gpi", "switching")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("task", help="task name, e.g. maze-loop (see `tdflow tasks`)")
+    parser.add_argument("--fb", required=True, help="FB model file (`tdflow train-fb`)")
+    parser.add_argument("--ghm", default=None, help="policy-conditioned GHM at the task discount (`tdflow train-ghm`)")
+    parser.add_argument("--ghm-switch", default=None, help="switching planner: the GHM at the lower discount γβ")
+    parser.add_argument("--planner", default="gpi", choices=PLANNERS, help="default gpi")
+    parser.add_argument("--candidates", default=None, choices=("random", "local", "train"),
+                        help="candidate distribution D(W) (default: the preset's, train)")
+    parser.add_argument("--preset", default="cpu", help="planner preset: cpu, paper or tiny (default cpu)")
+    parser.add_argument("--episodes", type=int, default=None, help="simulator episodes (default: the preset's)")
+    parser.add_argument("--num-candidates", type=int, default=None, help="K, w_r included (overrides the preset)")
+    parser.add_argument("--num-samples", type=int, default=None, help="GHM samples per candidate (gpi)")
+    parser.add_argument("--num-outer", type=int, default=None, help="switching: samples of the γβ GHM per z1")
+    parser.add_argument("--num-inner", type=int, default=None, help="switching: γ-GHM samples per outer sample")
+    parser.add_argument("--replan-every", type=int, default=None, help="plan every k env steps, holding z*")
+    parser.add_argument("--local-scale", type=float, default=None, help="σ of the local perturbation U[-σ, σ]^d")
+    parser.add_argument("--no-redraw", action="store_true", help="draw the candidates once per episode")
+    parser.add_argument("--reward-samples", type=int, default=None, help="transitions for w_r (overrides the preset)")
+    parser.add_argument("--data", default=None,
+                        help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
+                        "datasets/<domain>/rnd)")
+    parser.add_argument("--seed", type=int, default=0, help="planner seed: candidates, GHM noise, w_r subset")
+    parser.add_argument("--eval-seed", type=int, default=1000, help="env seed of the first episode (default 1000)")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--json", default=None, help="also write the results (returns, latency, config) here")
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from tdflow.planning.gpi import gpi_preset
+    from tdflow.planning.switching import switching_preset
+
+    over: dict[str, Any] = {}
+    for flag, field in (("candidates", "candidates"), ("episodes", "episodes"), ("num_candidates", "num_candidates"),
+                        ("replan_every", "replan_every"), ("local_scale", "local_scale"),
+                        ("reward_samples", "reward_samples")):
+        if getattr(args, flag) is not None:
+            over[field] = getattr(args, flag)
+    if args.no_redraw:
+        over["redraw"] = False
+    own = ("num_outer", "num_inner") if args.planner == "switching" else ("num_samples",)
+    for flag in ("num_samples", "num_outer", "num_inner"):
+        if getattr(args, flag) is not None:
+            if flag not in own:
+                raise TdflowError(f"--{flag.replace('_', '-')} does not apply to --planner {args.planner}")
+            over[flag] = getattr(args, flag)
+    return (switching_preset if args.planner == "switching" else gpi_preset)(args.preset, **over)
+
+
+def _load_ghm(path: str | None, flag: str, fb_path: str, device: str) -> Any:
+    import tdflow
+
+    if path is None:
+        raise TdflowError(f"{flag} FILE is required for this planner")
+    ghm = tdflow.load(path, device=device)
+    want = ghm.meta.get("fb", {}).get("sha256")
+    if want is not None and want != file_sha256(fb_path):
+        raise TdflowError(f"{path}: this GHM was trained for the policy family of another FB model "
+                          f"({ghm.meta['fb'].get('path')}), not {fb_path}")
+    return ghm
+
+
+def infer_task(fb: Any, data_dir: Path, task: str, n: int, seed: int) -> tuple[Any, Any, int]:
+    """``w_r`` from up to ``n`` transitions of the dataset relabelled for ``task``, and their states ``s'``.
+
+    Returns:
+        ``(w_r (z_dim,), next_obs (n, obs_dim) tensor, n used)``.
+    """
+    import numpy as np
+    import torch
+
+    from tdflow.data import load
+
+    ds = load(data_dir, task=task, progress=False)
+    n = min(int(n), len(ds))
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(len(ds), size=n, replace=False)) if n < len(ds) else np.arange(len(ds))
+    next_obs = torch.as_tensor(np.asarray(ds.next_obs[idx], np.float32))
+    rewards = torch.as_tensor(np.asarray(ds.reward[idx], np.float32))
+    return fb.infer_z(next_obs, rewards), next_obs, n
+
+
+def _planner(args: argparse.Namespace, cfg: Any, fb: Any, w_r: Any, pool: Any, device: str) -> Any:
+    from tdflow.planning.baselines import FBGPIPlanner, FBZeroShot
+    from tdflow.planning.gpi import GPIPlanner
+    from tdflow.planning.switching import SwitchingGPIPlanner
+
+    if args.planner == "fb":
+        return FBZeroShot(fb, args.task, w_r)
+    if args.planner == "fb-gpi":
+        return FBGPIPlanner(fb, args.task, w_r, cfg, args.seed, pool)
+    ghm = _load_ghm(args.ghm, "--ghm", args.fb, device)
+    if args.planner == "gpi":
+        return GPIPlanner(ghm, fb, args.task, w_r, cfg, args.seed, pool)
+    switch = _load_ghm(args.ghm_switch, "--ghm-switch", args.fb, device)
+    return SwitchingGPIPlanner(ghm, switch, fb, args.task, w_r, cfg, args.seed, pool)
+
+
+def _latency_line(lat: dict[str, Any]) -> str:
+    if "actor_steps" in lat:
+        return f"no planning; actor {lat['cpu_mean_s'] * 1e3:.2f} ms CPU per step"
+    if not lat.get("planning_steps"):
+        return "no planning steps"
+    e = max(1, lat["episodes_per_step"])
+    return (f"planning latency per step ({lat['planning_steps']} steps, {e} episodes per batched call): "
+            f"wall {lat['wall_mean_s']:.3f} s (median {lat['wall_median_s']:.3f}, max {lat['wall_max_s']:.3f}), "
+            f"CPU {lat['cpu_mean_s']:.3f} s; per episode-state {lat['cpu_mean_s'] / e * 1e3:.1f} ms CPU")
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from tdflow.api import resolve_device
+    from tdflow.planning.gpi import task_domain
+    from tdflow.policies.evaluate import evaluate_return, format_returns
+
+    domain = task_domain(args.task)  # validates the name; refuses the quadruped
+    cfg = _config(args)
+    if args.planner not in ("gpi", "switching") and (args.ghm or args.ghm_switch):
+        raise TdflowError(f"--planner {args.planner} uses no GHM; drop --ghm/--ghm-switch")
+    if args.planner == "gpi" and args.ghm_switch:
+        raise TdflowError("--ghm-switch is for --planner switching")
+    torch.set_num_threads(max(1, args.threads))
+    device = str(resolve_device(args.device))
+    fb = load_fb_file(args.fb, domain, device)
+    data_dir = resolve_data_dir(args.data, domain)
+    w_r, pool, n = infer_task(fb, data_dir, args.task, cfg.reward_samples, args.seed)
+    planner = _planner(args, cfg, fb, w_r, pool, device)
+    print(f"{args.task}: planner {args.planner}, preset {args.preset} ({_describe(args.planner, cfg)}); "
+          f"w_r from {n} transitions of {data_dir}")
+    t0, c0 = time.perf_counter(), time.process_time()
+    returns = evaluate_return(planner, args.task, cfg.episodes, seed=args.eval_seed, progress=not args.no_progress)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    lat, choice = planner.latency_summary(), planner.choice_summary()
+    print(f"return over {cfg.episodes} episodes (env seeds {args.eval_seed}..): {format_returns(returns)}  "
+          f"({wall:.0f} s wall, {cpu:.0f} s CPU)")
+    print(_latency_line(lat) + (f"; w_r chosen {choice['frac_w_r']:.0%} of the time" if choice else ""))
+    if args.json:
+        result = {"task": args.task, "planner": args.planner, "preset": args.preset,
+                  "config": cfg.to_dict() if args.planner != "fb" else None, "fb": args.fb, "ghm": args.ghm,
+                  "ghm_switch": args.ghm_switch, "data": str(data_dir), "reward_samples": n, "seed": args.seed,
+                  "eval_seed": args.eval_seed, "returns": np.asarray(returns).tolist(),
+                  "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
+                  "latency": lat, "choices": choice, "eval_seconds": {"wall": wall, "cpu": cpu},
+                  "w_r": torch.as_tensor(w_r).tolist()}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+def _describe(planner: str, cfg: Any) -> str:
+    if planner == "fb":
+        return "follow pi_{w_r}"
+    if planner == "switching":
+        return (f"{cfg.num_candidates}² pairs from {cfg.candidates}, {cfg.num_outer} outer × {cfg.num_inner} "
+                f"inner samples, replan every {cfg.replan_every}")
+    extra = f" × {cfg.num_samples} samples" if planner == "gpi" else ""
+    return f"{cfg.num_candidates} candidates from {cfg.candidates}{extra}, replan every {cfg.replan_every}"

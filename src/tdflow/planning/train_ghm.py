@@ -1,0 +1,108 @@
+"""``tdflow train-ghm DOMAIN --fb FB_FILE``: train a policy-conditioned GHM of an FB policy family (§5.2).
+
+Example::
+
+    tdflow train-ghm maze --fb policies/fb-maze_s0.safetensors --data /tmp/maze_rnd --preset cpu \\
+        --out models/ghm-maze_g0.99.pt
+    tdflow train-ghm maze --fb policies/fb-maze_s0.safetensors --gamma 0.95 --out models/ghm-maze_g0.95.pt
+
+The GHM models ``m^{π_z}(· | s, a)`` for every ``z`` of the FB actor ``π_z = fb.act(·, z)``: the network
+is conditioned on ``(s, a, z)``, each batch draws its ``z`` from FB's training distribution
+(``fb.sample_z`` with the dataset's states as the goal pool, spec §9 item 10) and bootstraps with
+``A' = π_z(S')``. The file records the domain and a SHA-256 of the FB file, which ``tdflow plan`` checks.
+A second GHM at a lower discount (``--gamma 0.95``) is what ``tdflow plan --planner switching`` needs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import time
+from pathlib import Path
+from typing import Any
+
+from tdflow.errors import TdflowError
+from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("domain", help="maze, walker or cheetah (the quadruped's GHM state is not its observation)")
+    parser.add_argument("--fb", required=True, help="FB model file (`tdflow train-fb`)")
+    parser.add_argument("--data", default=None,
+                        help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
+                        "datasets/<domain>/rnd)")
+    parser.add_argument("--method", default="td2-cfm", help="GHM method (default td2-cfm; see tdflow.methods)")
+    parser.add_argument("--gamma", type=float, default=0.99, help="GHM discount (default 0.99)")
+    parser.add_argument("--preset", default="cpu",
+                        help="GHM training preset: cpu, tiny, paper or paper-multi (Table 5 multi-policy)")
+    parser.add_argument("--steps", type=int, default=None, help="gradient steps (overrides the preset)")
+    parser.add_argument("--out", default=None,
+                        help="GHM file (default: models/ghm-<domain>_<method>_g<gamma>_s<seed>.pt)")
+    parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file's bytes (identifies the FB model a GHM was trained for)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_fb_file(path: str | Path, domain: str, device: str = "cpu") -> Any:
+    """``tdflow.fb.load_fb(path, domain)`` on ``device`` (a seam for tests)."""
+    from tdflow.fb import load_fb
+
+    return load_fb(path, domain=domain, device=device)
+
+
+def resolve_data_dir(data: str | None, domain: str) -> Path:
+    """``--data`` or the default dataset folder of ``domain``; a missing folder is a one-line error."""
+    d = Path(data) if data else default_data_dir(domain)
+    if not d.exists():
+        raise TdflowError(f"{d}: dataset not found; pass --data DIR or set ${DATA_ENV_VAR}")
+    return d
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    import tdflow
+    from tdflow.api import resolve_device
+    from tdflow.data import load
+    from tdflow.envs import domains
+    from tdflow.errors import check_gamma
+
+    if args.domain not in domains():
+        raise TdflowError(f"unknown domain {args.domain!r}; choose from {', '.join(domains())}")
+    if args.domain == "quadruped":
+        raise TdflowError("quadruped: the GHM state adds physics (root height, quaternion) to the observation, "
+                          "so FB's actor cannot act on GHM samples; not supported")
+    gamma = check_gamma(args.gamma)
+    torch.set_num_threads(max(1, args.threads))
+    device = resolve_device(args.device)
+    fb = load_fb_file(args.fb, args.domain, str(device))
+    data_dir = resolve_data_dir(args.data, args.domain)
+    data = load(data_dir, domain=args.domain, progress=not args.no_progress).transitions()
+    if data.state_dim != fb.obs_dim or data.action_dim != fb.action_dim:
+        raise TdflowError(f"{data_dir}: state/action dims ({data.state_dim}, {data.action_dim}) differ from the FB "
+                          f"model's ({fb.obs_dim}, {fb.action_dim})")
+    pool = data.next_obs.to(device)
+    out = Path(args.out) if args.out else Path("models") / f"ghm-{args.domain}_{args.method}_g{gamma}_s{args.seed}.pt"
+    print(f"{args.domain}: {data.obs.shape[0]} transitions from {data_dir}; FB z_dim {fb.z_dim}; "
+          f"{args.method} at gamma {gamma}, preset {args.preset}")
+    t0, c0 = time.perf_counter(), time.process_time()
+    ghm = tdflow.train(data, fb.act, method=args.method, gamma=gamma, steps=args.steps, seed=args.seed,
+                       device=device, preset=args.preset, progress=not args.no_progress,
+                       z_sampler=lambda n, g: fb.sample_z(n, g, obs_pool=pool))
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    ghm.meta.update(domain=args.domain, data=str(data_dir),
+                    fb={"path": str(args.fb), "sha256": file_sha256(args.fb), "z_dim": int(fb.z_dim)},
+                    train_seconds={"wall": wall, "cpu": cpu})
+    ghm.save(out)
+    print(f"saved {out}  ({ghm.meta['step']} steps, {wall:.0f} s wall, {cpu:.0f} s CPU)")
+    return 0
