@@ -275,6 +275,9 @@ def train(
     cfg, mcfg = apply_overrides(get_preset(preset), cls.config_cls(), overrides)
     if cfg.steps < 1 or cfg.batch_size < 1:
         raise TdflowError(f"steps and batch_size must be >= 1, got {cfg.steps} and {cfg.batch_size}")
+    if not 0.0 <= cfg.horizon_warmup <= 1.0:
+        raise TdflowError(f"horizon_warmup must lie in [0, 1], got {cfg.horizon_warmup!r}")
+    check_gamma(cfg.gamma_start)
     if cfg.amp not in ("none", "bf16"):
         raise TdflowError(f"amp must be 'none' or 'bf16', got {cfg.amp!r}")
     dev = resolve_device(device)

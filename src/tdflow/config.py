@@ -31,6 +31,11 @@ class TrainConfig:
     """``"none"`` or ``"bf16"`` (autocast of the forward passes; master weights stay fp32)."""
     normalize: bool = True
     """Standardise states per dimension with the data's mean/std (§9 item 17); undone on output."""
+    horizon_warmup: float = 0.0
+    """Horizon curriculum: over this fraction of the steps the training discount ``gamma_t`` grows so that
+    the effective horizon ``1/(1-gamma_t)`` rises linearly from ``1/(1-gamma_start)`` to ``1/(1-gamma)``
+    (0 = off, train at ``gamma`` throughout). gamma-models burn in faster at a short horizon."""
+    gamma_start: float = 0.9
     log_every: int = 200
     checkpoint_every: int = 0
     """Save a checkpoint every N steps (0 = only at the end) when a checkpoint path is given."""

@@ -173,3 +173,40 @@ def test_every_method_trains_under_bf16_autocast(name):
     for p16, p32 in zip(tr2._target_eval.parameters(), tr2.target.parameters()):
         assert p16.dtype == torch.bfloat16
         torch.testing.assert_close(p16.float(), p32, atol=1e-2, rtol=1e-2)
+
+
+def test_horizon_curriculum_schedule():
+    from tdflow.training.trainer import horizon_schedule
+
+    g = [horizon_schedule(0.99, k, 1000, 0.5, 0.9) for k in range(0, 1001, 50)]
+    assert g[0] == pytest.approx(0.9) and g[-1] == 0.99
+    assert all(a <= b for a, b in zip(g, g[1:]))  # monotone
+    assert horizon_schedule(0.99, 250, 1000, 0.5, 0.9) == pytest.approx(1 - 1 / 55.0)  # horizon 10 -> 100, halfway 55
+    assert horizon_schedule(0.99, 500, 1000, 0.5, 0.9) == pytest.approx(0.99)
+    assert horizon_schedule(0.99, 10, 1000, 0.0, 0.9) == 0.99  # off
+
+
+def test_horizon_curriculum_reaches_the_loss():
+    # the loss sees the scheduled gamma: record what the method is given
+    import tdflow
+    from tdflow.methods.td2_cfm import TD2CFM
+
+    seen = []
+    orig = TD2CFM.loss
+
+    def spy(self, group, nets, target, batch, ctx):
+        seen.append(ctx.gamma)
+        return orig(self, group, nets, target, batch, ctx)
+
+    TD2CFM.loss = spy
+    try:
+        s = torch.randn(64, 2)
+        data = tdflow.Transitions(obs=s, action=torch.zeros(64, 1), next_obs=s)
+        tdflow.train(data, lambda o: torch.zeros(o.shape[0], 1), method="td2-cfm", gamma=0.99, steps=10,
+                     preset="tiny", progress=False, horizon_warmup=0.5, gamma_start=0.9)
+    finally:
+        TD2CFM.loss = orig
+    assert seen[0] == pytest.approx(0.9) and seen[-1] == pytest.approx(0.99) and len(seen) == 10
+    with pytest.raises(TdflowError, match="horizon_warmup"):
+        tdflow.train(data, lambda o: torch.zeros(o.shape[0], 1), steps=1, preset="tiny", progress=False,
+                     horizon_warmup=2.0)

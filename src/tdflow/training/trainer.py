@@ -50,6 +50,16 @@ class DeviceData:
         return Batch(self.obs[idx], self.action[idx], next_obs, next_action, z)
 
 
+def horizon_schedule(gamma: float, step: int, steps: int, warmup: float, gamma_start: float) -> float:
+    """Discount whose effective horizon ``1/(1-g)`` rises linearly from ``1/(1-gamma_start)`` to ``1/(1-gamma)``
+    over the first ``warmup * steps`` steps, then stays at ``gamma``. Never above ``gamma``."""
+    if warmup <= 0.0 or gamma_start >= gamma:
+        return gamma
+    frac = min(1.0, step / max(1.0, warmup * steps))
+    h0, h1 = 1.0 / (1.0 - gamma_start), 1.0 / (1.0 - gamma)
+    return 1.0 - 1.0 / (h0 + frac * (h1 - h0))
+
+
 def group_parameters(method: Method, nets: nn.ModuleDict, group: str) -> list[nn.Parameter]:
     return [p for name in method.group_nets[group] for p in nets[name].parameters()]
 
@@ -92,11 +102,15 @@ class Trainer:
             self._target_eval = copy.deepcopy(self.target).to(torch.bfloat16)
             self._target_eval_params = [p for p in self._target_eval.parameters()]
 
+    def gamma_at(self, step: int) -> float:
+        """The training discount at ``step``: ``gamma``, or the horizon curriculum of ``cfg.horizon_warmup``."""
+        return horizon_schedule(self.gamma, step, self.cfg.steps, self.cfg.horizon_warmup, self.cfg.gamma_start)
+
     # ------------------------------------------------------------------ one step
     def train_step(self) -> dict[str, torch.Tensor]:
         """One update of every group, then the EMA target update; returns detached metrics."""
         batch = self.data.sample(self.cfg.batch_size, self.generator)
-        ctx = Context(self.gamma, self.step, self.step / max(1, self.cfg.steps), self.generator)
+        ctx = Context(self.gamma_at(self.step), self.step, self.step / max(1, self.cfg.steps), self.generator)
         metrics: dict[str, torch.Tensor] = {}
         for group in self.method.groups:
             opt = self.optims[group]
