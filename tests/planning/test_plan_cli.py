@@ -130,3 +130,14 @@ def test_train_ghm_bad_input(standin, maze_dir, tmp_path, capsys):
     walker_fb = tmp_path / "walker_fb.safetensors"
     walker_fb.write_text("walker")
     assert "domain 'walker'" in _error(capsys, ["train-ghm", "maze", "--fb", str(walker_fb), "--data", str(maze_dir)])
+
+
+def test_train_ghm_resumes_from_its_checkpoint(standin, maze_dir, tmp_path):
+    import tdflow
+
+    ck, out = tmp_path / "ck.pt", tmp_path / "g.pt"
+    common = ["train-ghm", "maze", "--fb", str(standin), "--data", str(maze_dir), "--preset", "tiny", "--out",
+              str(out), "--checkpoint", str(ck), "--checkpoint-every", "2", "--no-progress"]
+    assert main([*common, "--steps", "4"]) == 0 and ck.exists()
+    assert main([*common, "--steps", "6", "--resume"]) == 0
+    assert tdflow.load(out).meta["step"] == 6

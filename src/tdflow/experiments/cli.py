@@ -54,6 +54,11 @@ def parse_data(items: list[str]) -> dict[str, Path]:
 def run(args: argparse.Namespace) -> int:
     from tdflow.experiments.runner import plan_rows, run_experiment
 
+    import torch
+
+    # The prepare stage (data collection, TD3, ground truth) runs in this process: without this it would use
+    # every core's OpenMP threads, which on a shared or busy machine slows small-network updates ~40x.
+    torch.set_num_threads(max(1, args.threads))
     preset = get_preset(args.experiment, args.preset)
     if args.jobs is not None and args.jobs < 1:
         raise TdflowError(f"--jobs must be >= 1, got {args.jobs}")

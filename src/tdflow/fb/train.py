@@ -60,7 +60,8 @@ class FBLearner:
         self.obs_n = (obs - self.obs_mean) / self.obs_std
         self.next_obs_n = (data.next_obs.to(dev) - self.obs_mean) / self.obs_std
         self.action = data.action.to(dev)
-        adam = dict(betas=c.adam_betas, eps=c.adam_eps)
+        # fused Adam: one kernel for all parameters (the per-tensor loop was ~10 % of a cpu-preset step)
+        adam = dict(betas=c.adam_betas, eps=c.adam_eps, fused=True)
         self.opt_f = torch.optim.Adam(self.forward.parameters(), lr=c.lr_f, **adam)
         self.opt_b = torch.optim.Adam(self.backward.parameters(), lr=c.lr_b, **adam)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=c.lr_actor, **adam)

@@ -222,7 +222,7 @@ class MPPIPlanner(Policy):
         self.cfg = _config(cfg)
         env = make(task)
         spec = env.spec
-        if spec.domain == "quadruped":
+        if spec.domain == "quadruped" or spec.state_dim != spec.obs_dim:
             raise TdflowError("MPPI plans on env observations, but the quadruped rewards need the root "
                               "height and quaternion of its GHM state, which its observation lacks; "
                               "use maze, walker or cheetah")
@@ -265,9 +265,8 @@ class MPPIPlanner(Policy):
             self._gens = [torch.Generator().manual_seed(self.seed + i) for i in range(e)]
             warm = torch.zeros(e, self.horizon, self.action_dim, device=obs.device)
         elif self._mean.shape[0] != e:
-            raise TdflowError(f"MPPIPlanner: planning for {self._mean.shape[0]} episodes, "
-                              f"got a batch of {e}; "
-                              "call reset() to start new episodes")
+            raise TdflowError(f"MPPIPlanner: planning for {self._mean.shape[0]} episodes, got a batch "
+                              f"of {e}; call reset() to start new episodes")
         if self._mean is None or self._offset >= self.cfg.replan_every:
             if self._mean is not None:
                 k = self._offset

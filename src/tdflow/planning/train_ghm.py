@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=None, help="gradient steps (overrides the preset)")
     parser.add_argument("--out", default=None,
                         help="GHM file (default: models/ghm-<domain>_<method>_g<gamma>_s<seed>.pt)")
+    parser.add_argument("--checkpoint", default=None, help="training checkpoint file (written every --checkpoint-every steps)")
+    parser.add_argument("--checkpoint-every", type=int, default=500, help="checkpoint cadence in steps (default 500)")
+    parser.add_argument("--resume", action="store_true", help="continue from --checkpoint if it exists")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -83,6 +86,11 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError("quadruped: the GHM state adds physics (root height, quaternion) to the observation, "
                           "so FB's actor cannot act on GHM samples; not supported")
     gamma = check_gamma(args.gamma)
+    if args.resume and not args.checkpoint:
+        raise TdflowError("--resume needs --checkpoint FILE")
+    ckpt: dict[str, Any] = {}
+    if args.checkpoint:
+        ckpt = dict(checkpoint=args.checkpoint, resume=args.resume, checkpoint_every=max(1, args.checkpoint_every))
     torch.set_num_threads(max(1, args.threads))
     device = resolve_device(args.device)
     fb = load_fb_file(args.fb, args.domain, str(device))
@@ -98,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     t0, c0 = time.perf_counter(), time.process_time()
     ghm = tdflow.train(data, fb.act, method=args.method, gamma=gamma, steps=args.steps, seed=args.seed,
                        device=device, preset=args.preset, progress=not args.no_progress,
-                       z_sampler=lambda n, g: fb.sample_z(n, g, obs_pool=pool))
+                       z_sampler=lambda n, g: fb.sample_z(n, g, obs_pool=pool), **ckpt)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ghm.meta.update(domain=args.domain, data=str(data_dir),
                     fb={"path": str(args.fb), "sha256": file_sha256(args.fb), "z_dim": int(fb.z_dim)},
