@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("tdflow.bench", "benchmarks: exact (toy worlds), quality, speed, horizon"),
     "demo": ("tdflow.demo", "the main job: data, TD3, TD²-CFM and TD-CFM on maze loop, report and figure"),
     "run": ("tdflow.experiments.cli", "run an experiment's rows (table1, horizon, ode-steps, curved) at a preset"),
+    "gpi-study": ("tdflow.planning.study", "the planning study (Table 15/17, Fig. 3): FB, FB-GPI, GHM-GPI, switching, MPPI"),
     "report": ("tdflow.experiments.report", "Markdown/CSV tables with bootstrap CIs next to the paper's numbers"),
     "train-ghm": ("tdflow.planning.train_ghm", "train a policy-conditioned GHM of an FB policy family (for GPI)"),
     "plan": ("tdflow.planning.cli", "GPI planning in the simulator: gpi, fb, fb-gpi or switching; return and latency"),

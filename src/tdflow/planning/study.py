@@ -1,0 +1,425 @@
+"""The planning study of paper §5.2 (Table 15, Fig. 3, Tables 9 and 17): ``tdflow gpi-study DOMAIN``.
+
+Per seed, everything is trained once on the domain's reward-free data and reused for every task:
+
+1. FB (``tdflow.fb``): the policy family ``pi_z`` and the zero-shot task embedding ``w_r``;
+2. one policy-conditioned GHM per method at ``gamma`` (z from FB's training distribution, §9 item 10),
+   plus, for the switching planner, the first method's GHM at the lower discount ``switch_gamma``;
+3. the one-step dynamics model of the MPPI baseline.
+
+Then, for every task, the planners run the same simulator episodes (env seeds ``1000, 1001, ...``):
+``fb`` (follow ``pi_{w_r}``), ``fb-gpi`` (candidates scored by ``F^T w_r``), ``gpi-<method>`` (eq. 15),
+``switching-<method>`` (GPI over geometric switching policies, beyond the paper) and ``mppi``. One JSON row
+per (task, planner, candidate distribution, seed) under ``<out>/rows``; finished rows are skipped on restart,
+trained models under ``<out>/models`` are reused. ``tdflow gpi-study --report-only`` writes the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tdflow.errors import TdflowError
+from tdflow.experiments.presets import DataSpec
+
+MAZE_TASKS = ("maze-fast_slow", "maze-loop", "maze-reach_bottom_left", "maze-reach_bottom_left_long",
+              "maze-reach_bottom_right", "maze-reach_top_left", "maze-reach_top_right", "maze-square")
+GPI_TASKS = {
+    "maze": MAZE_TASKS,
+    "walker": ("walker-run", "walker-spin", "walker-stand", "walker-walk"),
+    "cheetah": ("cheetah-flip", "cheetah-flip_backward", "cheetah-run", "cheetah-run_backward", "cheetah-walk",
+                "cheetah-walk_backward"),
+}
+TD_METHODS = ("td-dd", "td2-dd", "td-cfm", "td-cfm-c", "td2-cfm")
+PLANNER_KINDS = ("fb", "fb-gpi", "gpi", "switching", "mppi")
+
+
+@dataclass(frozen=True)
+class StudyPreset:
+    """Everything that fixes the rows of one planning study at one scale."""
+
+    scale: str
+    domain: str
+    tasks: tuple[str, ...]
+    seeds: int
+    data: DataSpec
+    fb_preset: str
+    ghm_methods: tuple[str, ...]
+    ghm_preset: str
+    ghm_overrides: tuple[tuple[str, Any], ...] = ()
+    gamma: float = 0.99
+    switch_gamma: float | None = 0.95
+    switch_overrides: tuple[tuple[str, Any], ...] = ()
+    dynamics_preset: str = "cpu"
+    planner_preset: str = "cpu"  # tdflow.planning.gpi / switching presets (candidates, samples, re-planning)
+    mppi_preset: str = "cpu"
+    candidates: tuple[str, ...] = ("train",)
+    episodes: int = 3
+    planners: tuple[str, ...] = PLANNER_KINDS
+    note: str = ""
+
+    @property
+    def name(self) -> str:
+        return f"gpi-{self.domain}/{self.scale}"
+
+
+_CPU_GHM = (("steps", 6000), ("batch_size", 128), ("widths", (128, 128, 128)), ("cond_widths", (128, 128)))
+
+
+def _presets() -> dict[tuple[str, str], StudyPreset]:
+    out = {}
+    for domain, tasks in GPI_TASKS.items():
+        out[(domain, "paper")] = StudyPreset(
+            "paper", domain, tasks, seeds=3, data=DataSpec(), fb_preset="paper", ghm_methods=TD_METHODS,
+            ghm_preset="paper-multi", planner_preset="paper", mppi_preset="paper",
+            candidates=("random", "local", "train"), episodes=100,
+            note="the paper's settings: Table 8 FB, Table 5 multi-policy GHMs (8M steps, 1024 wide, EMA 1e-4), "
+                 "256 candidates x 128 samples re-planned every step, 100 episodes, 3 seeds, 10M RND steps")
+        cpu_tasks = tasks if domain == "maze" else tasks[2:4] if domain == "walker" else ("cheetah-run", "cheetah-walk")
+        out[(domain, "cpu")] = StudyPreset(
+            "cpu", domain, cpu_tasks, seeds=2 if domain == "maze" else 1, data=DataSpec(steps=200_000, preset="cpu"),
+            fb_preset="cpu", ghm_methods=("td2-cfm",), ghm_preset="cpu", ghm_overrides=_CPU_GHM,
+            switch_overrides=(("steps", 4000),), episodes=3,
+            note="cpu scale (fewer of everything, said here): FB cpu preset; one TD²-CFM GHM (6k steps, batch 128, "
+                 "128 wide) + a 4k-step γ = 0.95 GHM for switching; planners' cpu presets (GPI 24 candidates x 16 "
+                 "samples, switching 4² pairs, MPPI 64 x 3 rounds, re-planned every 4 / 4 / 8 steps); Train "
+                 "candidates only; 3 episodes per task; 200k RND steps (the paper: 256 x 128, every step, "
+                 "100 episodes, 10M steps)")
+        out[(domain, "tiny")] = dataclasses.replace(
+            out[(domain, "cpu")], scale="tiny", tasks=("maze-reach_top_left",) if domain == "maze" else tasks[:1], seeds=1, data=DataSpec(steps=2000, preset="cpu"),
+            fb_preset="tiny", ghm_preset="tiny", ghm_overrides=(("steps", 20),), switch_overrides=(("steps", 20),),
+            dynamics_preset="tiny", planner_preset="tiny", mppi_preset="tiny", episodes=1,
+            note="tiny test scale: numbers are meaningless")
+    return out
+
+
+PRESETS = _presets()
+
+
+def get_study_preset(domain: str, scale: str) -> StudyPreset:
+    if domain == "quadruped":
+        raise TdflowError("quadruped: its GHM state adds physics (root height, quaternion) to the observation FB acts "
+                          "on, so GHM samples cannot be fed to pi_z; the planning study supports maze, walker, cheetah")
+    if (domain, scale) not in PRESETS:
+        scales = sorted({s for _, s in PRESETS})
+        raise TdflowError(f"no planning-study preset for domain {domain!r} at scale {scale!r}; domains "
+                          f"{', '.join(GPI_TASKS)}, scales {', '.join(scales)}")
+    return PRESETS[(domain, scale)]
+
+
+# ------------------------------------------------------------------------------------------- rows
+def planner_rows(p: StudyPreset) -> list[tuple[str, str | None, str | None]]:
+    """``(row planner name, method or None, candidate distribution or None)`` of one task and seed."""
+    rows: list[tuple[str, str | None, str | None]] = []
+    for kind in p.planners:
+        if kind in ("fb", "mppi"):
+            rows.append((kind, None, None))
+        elif kind == "fb-gpi":
+            rows += [("fb-gpi", None, c) for c in p.candidates]
+        elif kind == "gpi":
+            rows += [(f"gpi-{m}", m, c) for m in p.ghm_methods for c in p.candidates]
+        elif kind == "switching" and p.switch_gamma is not None:
+            rows += [(f"switching-{p.ghm_methods[0]}", p.ghm_methods[0], c) for c in p.candidates]
+    return rows
+
+
+def row_id(task: str, planner: str, cand: str | None, seed: int) -> str:
+    return f"{task}__{planner}__{cand or 'none'}__s{seed}"
+
+
+def _atomic_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
+
+
+# ------------------------------------------------------------------------------------- artefacts
+def _timed(fn: Any) -> tuple[Any, float, float]:
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def ensure_fb(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool) -> tuple[Any, Path]:
+    from tdflow.fb import load_fb, train_fb
+
+    path = models / f"fb_s{seed}.safetensors"
+    if path.is_file():
+        return load_fb(path, domain=p.domain), path
+    print(f"[fb] seed {seed}: training FB ({p.fb_preset})", flush=True)
+    fb, wall, cpu = _timed(lambda: train_fb(data, p.domain, preset=p.fb_preset, seed=seed, progress=progress))
+    fb.save(path)
+    orth = fb.orthonormality_error(data.next_obs[:4096])
+    _atomic_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu, "orthonormality_error": orth})
+    print(f"[fb] seed {seed}: {wall:.0f} s wall, {cpu:.0f} s CPU; orthonormality error {orth:.3f}", flush=True)
+    return fb, path
+
+
+def ensure_ghm(p: StudyPreset, data: Any, fb: Any, fb_path: Path, method: str, gamma: float,
+               overrides: tuple[tuple[str, Any], ...], seed: int, models: Path, progress: bool) -> Any:
+    """A policy-conditioned GHM of FB's family (the same recipe as ``tdflow train-ghm``), cached."""
+    import tdflow
+    from tdflow.planning.train_ghm import file_sha256
+
+    path = models / f"ghm_{method}_g{gamma}_s{seed}.pt"
+    if path.is_file():
+        return tdflow.load(path)
+    pool = data.next_obs
+    over = dict(p.ghm_overrides)
+    over.update(overrides)
+    print(f"[ghm] seed {seed}: {method} at gamma {gamma} ({p.ghm_preset}, {over})", flush=True)
+    ghm, wall, cpu = _timed(lambda: tdflow.train(
+        data, fb.act, method=method, gamma=gamma, seed=seed, preset=p.ghm_preset, progress=progress,
+        z_sampler=lambda n, g: fb.sample_z(n, g, obs_pool=pool), **over))
+    ghm.meta.update(domain=p.domain, fb={"path": str(fb_path), "sha256": file_sha256(fb_path), "z_dim": int(fb.z_dim)},
+                    train_seconds={"wall": wall, "cpu": cpu})
+    ghm.save(path)
+    print(f"[ghm] seed {seed}: {method} g{gamma}: {wall:.0f} s wall, {cpu:.0f} s CPU", flush=True)
+    return ghm
+
+
+def ensure_dynamics(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool) -> Any:
+    from tdflow.planning.dynamics import load_dynamics, train_dynamics
+
+    path = models / f"dynamics_s{seed}.safetensors"
+    if path.is_file():
+        return load_dynamics(path, obs_dim=data.state_dim, action_dim=data.action_dim)
+    print(f"[dynamics] seed {seed}: training the one-step model ({p.dynamics_preset})", flush=True)
+    model, wall, cpu = _timed(lambda: train_dynamics(data, p.dynamics_preset, seed=seed, progress=progress))
+    model.save(path)
+    _atomic_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu})
+    return model
+
+
+# ---------------------------------------------------------------------------------------- a seed
+def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: bool = False,
+             threads: int = 1) -> list[dict[str, Any]]:
+    """Train the seed's models (cached) and evaluate every pending (task, planner) row of that seed."""
+    import torch
+
+    from tdflow.data import load
+    from tdflow.planning.baselines import FBGPIPlanner, FBZeroShot
+    from tdflow.planning.cli import infer_task
+    from tdflow.planning.gpi import GPIPlanner, gpi_preset
+    from tdflow.planning.mppi import MPPIPlanner
+    from tdflow.planning.mppi import preset as mppi_preset
+    from tdflow.planning.switching import SwitchingGPIPlanner, switching_preset
+    from tdflow.policies.evaluate import evaluate_return
+
+    torch.set_num_threads(max(1, threads))
+    rows_dir, models = out / "rows", out / "models"
+    todo = [(t, r) for t in p.tasks for r in planner_rows(p) if not (rows_dir / f"{row_id(t, r[0], r[2], seed)}.json").is_file()]
+    if not todo:
+        return []
+    data = load(data_dir, domain=p.domain, progress=False).transitions()
+    fb, fb_path = ensure_fb(p, data, seed, models, progress)
+    names = {r[0] for _, r in todo}
+    ghms = {m: ensure_ghm(p, data, fb, fb_path, m, p.gamma, (), seed, models, progress)
+            for m in {r[1] for _, r in todo if r[1] is not None}}
+    switch = None
+    if any(n.startswith("switching-") for n in names) and p.switch_gamma is not None:
+        switch = ensure_ghm(p, data, fb, fb_path, p.ghm_methods[0], p.switch_gamma, p.switch_overrides, seed,
+                            models, progress)
+    dyn = ensure_dynamics(p, data, seed, models, progress) if "mppi" in names else None
+    gcfg, scfg = gpi_preset(p.planner_preset), switching_preset(p.planner_preset)
+    done = []
+    for task in p.tasks:
+        mine = [r for t, r in todo if t == task]
+        if not mine:
+            continue
+        w_r, pool, n_r = infer_task(fb, data_dir, task, gcfg.reward_samples, seed)
+        for name, method, cand in mine:
+            if name == "fb":
+                planner, cfg = FBZeroShot(fb, task, w_r), None
+            elif name == "fb-gpi":
+                cfg = gcfg.replace(candidates=cand)
+                planner = FBGPIPlanner(fb, task, w_r, cfg, seed, pool)
+            elif name.startswith("gpi-"):
+                cfg = gcfg.replace(candidates=cand)
+                planner = GPIPlanner(ghms[method], fb, task, w_r, cfg, seed, pool)
+            elif name.startswith("switching-"):
+                cfg = scfg.replace(candidates=cand)
+                planner = SwitchingGPIPlanner(ghms[method], switch, fb, task, w_r, cfg, seed, pool)
+            else:
+                cfg = mppi_preset(p.mppi_preset)
+                planner = MPPIPlanner(dyn, task, cfg, seed)
+            if hasattr(planner, "reset"):
+                planner.reset()
+            (returns, wall, cpu) = _timed(lambda: evaluate_return(planner, task, p.episodes, seed=1000,
+                                                                  progress=progress))
+            lat = planner.latency_summary() if hasattr(planner, "latency_summary") else {}
+            row = {"study": p.name, "domain": p.domain, "task": task, "planner": name, "method": method,
+                   "candidates": cand, "seed": seed, "episodes": p.episodes, "env_seeds": [1000, 1000 + p.episodes - 1],
+                   "returns": np.asarray(returns).tolist(), "return_mean": float(np.mean(returns)),
+                   "return_std": float(np.std(returns)), "eval_wall_s": wall, "eval_cpu_s": cpu,
+                   "latency": lat, "reward_samples": n_r,
+                   "config": cfg.to_dict() if cfg is not None and hasattr(cfg, "to_dict") else None}
+            _atomic_json(rows_dir / f"{row_id(task, name, cand, seed)}.json", row)
+            print(f"[row] {task} {name}{'/' + cand if cand else ''} s{seed}: return {row['return_mean']:.1f} ± "
+                  f"{row['return_std']:.1f} ({wall:.0f} s wall, {cpu:.0f} s CPU)", flush=True)
+            done.append(row)
+    return done
+
+
+def _seed_job(args: tuple[StudyPreset, str, str, int, int]) -> int:
+    p, out, data_dir, seed, threads = args
+    return len(run_seed(p, Path(out), Path(data_dir), seed, progress=False, threads=threads))
+
+
+def run_study(p: StudyPreset, out: Path, cache: Path, seeds: int | None = None, jobs: int = 1,
+              data_path: Path | None = None, threads: int = 1, progress: bool = True) -> int:
+    """Prepare the data, then run the seeds (``jobs`` at a time in spawned processes). Returns rows computed."""
+    from tdflow.experiments.runner import ensure_data
+
+    n = p.seeds if seeds is None else int(seeds)
+    if n < 1:
+        raise TdflowError(f"--seeds must be >= 1, got {n}")
+    out.mkdir(parents=True, exist_ok=True)
+    preset_file = out / "preset.json"
+    mine = {**dataclasses.asdict(p), "name": p.name}
+    if preset_file.is_file():
+        old = json.loads(preset_file.read_text())
+        if old.get("name") != p.name or old.get("tasks") != list(p.tasks):
+            raise TdflowError(f"{out}: holds the study {old.get('name')}, not {p.name}; use another --out")
+    _atomic_json(preset_file, mine)
+    data_dir, _ = ensure_data(p.domain, p.data, cache, data_path)
+    print(f"[study] {p.name}: {len(p.tasks)} tasks x {len(planner_rows(p))} planners x {n} seeds -> {out}\n"
+          f"[study] {p.note}", flush=True)
+    if jobs <= 1 or n == 1:
+        return sum(len(run_seed(p, out, data_dir, s, progress, threads)) for s in range(n))
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=min(jobs, n), mp_context=mp.get_context("spawn")) as pool:
+        return sum(pool.map(_seed_job, [(p, str(out), str(data_dir), s, threads) for s in range(n)]))
+
+
+# ---------------------------------------------------------------------------------------- report
+def load_study_rows(out: Path) -> list[dict[str, Any]]:
+    rows = [json.loads(f.read_text()) for f in sorted((out / "rows").glob("*.json"))]
+    if not rows:
+        raise TdflowError(f"{out}/rows: no finished rows to report")
+    return rows
+
+
+def _label(r: dict[str, Any]) -> str:
+    return r["planner"] + (f" ({r['candidates']})" if r.get("candidates") else "")
+
+
+def _order(label: str) -> tuple[int, str]:
+    """Table column order: fb, fb-gpi, gpi-*, switching-*, mppi."""
+    name = label.split(" ")[0]
+    kind = name if name in ("fb", "fb-gpi", "mppi") else name.split("-")[0]
+    return PLANNER_KINDS.index(kind), label
+
+
+def study_tables(rows: list[dict[str, Any]], reps: int = 2000) -> tuple[list[str], list[list[Any]]]:
+    """Markdown lines (per-task returns, domain mean, % improvement over FB) and CSV records."""
+    from tdflow.experiments.stats import bootstrap_ci
+
+    tasks = sorted({r["task"] for r in rows})
+    labels = sorted({_label(r) for r in rows}, key=_order)
+    seeds = sorted({r["seed"] for r in rows})
+    by = {(r["task"], _label(r), r["seed"]): r["return_mean"] for r in rows}
+    lines = ["| Task | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+    csv: list[list[Any]] = [["task", "planner", "seed", "return_mean"]]
+    for r in rows:
+        csv.append([r["task"], _label(r), r["seed"], r["return_mean"]])
+    for t in tasks:
+        cells = []
+        for lab in labels:
+            vals = [by[(t, lab, s)] for s in seeds if (t, lab, s) in by]
+            ci = bootstrap_ci(vals, reps=reps) if vals else None
+            cells.append("—" if ci is None else f"{ci.format(4)} (n={ci.n})")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    # Domain mean per seed (tasks complete for that seed only), then % improvement over FB per seed.
+    dom: dict[str, dict[int, float]] = {}
+    for lab in labels:
+        for s in seeds:
+            vals = [by.get((t, lab, s)) for t in tasks]
+            if all(v is not None for v in vals):
+                dom.setdefault(lab, {})[s] = float(np.mean(vals))
+    mean_cells, imp_cells = [], []
+    fb = dom.get("fb", {})
+    for lab in labels:
+        d = dom.get(lab, {})
+        ci = bootstrap_ci(list(d.values()), reps=reps) if d else None
+        mean_cells.append("—" if ci is None else ci.format(4))
+        common = [s for s in d if s in fb and fb[s] != 0]
+        if lab == "fb" or not common:
+            imp_cells.append("—")
+        else:
+            imp = [100.0 * (d[s] - fb[s]) / abs(fb[s]) for s in common]
+            c = bootstrap_ci(imp, reps=reps)
+            imp_cells.append(f"{c.point:+.1f} % [{c.lo:+.1f}, {c.hi:+.1f}]")
+    lines.append("| **domain mean** | " + " | ".join(mean_cells) + " |")
+    lines.append("| **% over FB** | " + " | ".join(imp_cells) + " |")
+    return lines, csv
+
+
+def write_report(out: Path) -> Path:
+    rows = load_study_rows(out)
+    preset = json.loads((out / "preset.json").read_text()) if (out / "preset.json").is_file() else {}
+    table, csv = study_tables(rows)
+    seeds = sorted({r["seed"] for r in rows})
+    lat = {}
+    for r in rows:
+        if r.get("latency", {}).get("planning_steps"):
+            lat.setdefault(_label(r), []).append(r["latency"]["cpu_mean_s"] / max(1, r["latency"].get("episodes_per_step", 1)))
+    lines = [f"# Planning study {preset.get('name', out.name)}", "",
+             f"* {preset.get('note', '')}",
+             f"* seeds: {', '.join(map(str, seeds))}; each cell: mean over seeds of the mean return over "
+             f"{rows[0]['episodes']} episodes (env seeds {rows[0]['env_seeds'][0]}..{rows[0]['env_seeds'][1]}, the same "
+             "for every planner), 95 % percentile bootstrap interval over seeds, n = seeds",
+             "* % over FB: per seed, 100 × (domain mean − FB's domain mean) / |FB's|, then mean and interval over seeds",
+             "", *table, "",
+             "CPU time per planning call and episode (mean over rows; this machine, one thread):", "",
+             *[f"* {k}: {1e3 * float(np.mean(v)):.0f} ms" for k, v in sorted(lat.items())], "",
+             "The paper's Table 17 / Table 9 numbers (GPU, 100 episodes, 256 x 128) are in docs/planning_study.md."]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    import csv as csvmod
+
+    with open(out / "report.csv", "w", newline="") as f:
+        csvmod.writer(f).writerows(csv)
+    return out / "report.md"
+
+
+# ------------------------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("domain", help=f"one of {', '.join(GPI_TASKS)}")
+    parser.add_argument("--preset", default="cpu", help="paper, cpu or tiny (default cpu)")
+    parser.add_argument("--seeds", type=int, default=None, help="number of seeds 0..N-1 (default: the preset's)")
+    parser.add_argument("--out", default=None, help="study folder (default runs/gpi-<domain>-<preset>)")
+    parser.add_argument("--cache", default=None, help="data cache (default $TDFLOW_CACHE or runs/cache)")
+    parser.add_argument("--data", default=None, help="use this dataset folder instead of collecting one")
+    parser.add_argument("--jobs", type=int, default=1, help="seeds run in parallel (default 1)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per job (default 1)")
+    parser.add_argument("--report-only", action="store_true", help="only write report.md/report.csv from the rows")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from tdflow.experiments.cli import default_cache
+
+    torch.set_num_threads(max(1, args.threads))
+    p = get_study_preset(args.domain, args.preset)
+    out = Path(args.out) if args.out else Path("runs") / f"gpi-{args.domain}-{args.preset}"
+    if not args.report_only:
+        if args.data is not None and not Path(args.data).is_dir():
+            raise TdflowError(f"--data {args.data}: folder does not exist")
+        cache = Path(args.cache) if args.cache else default_cache()
+        n = run_study(p, out, cache, args.seeds, args.jobs, Path(args.data) if args.data else None, args.threads,
+                      progress=sys.stderr.isatty())
+        print(f"[study] {n} rows computed")
+    print(f"[report] {write_report(out)}")
+    return 0
