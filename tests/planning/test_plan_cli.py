@@ -141,3 +141,13 @@ def test_train_ghm_resumes_from_its_checkpoint(standin, maze_dir, tmp_path):
     assert main([*common, "--steps", "4"]) == 0 and ck.exists()
     assert main([*common, "--steps", "6", "--resume"]) == 0
     assert tdflow.load(out).meta["step"] == 6
+
+
+def test_plan_latency_only(ghms, standin, maze_dir, tmp_path, capsys):
+    js = tmp_path / "lat.json"
+    rc = main(["plan", TASK, "--fb", str(standin), "--data", str(maze_dir), "--preset", "tiny", "--episodes", "2",
+               "--ghm", str(ghms["0.99"]), "--latency-steps", "3", "--json", str(js), "--no-progress"])
+    assert rc == 0
+    assert "3 env steps of 2 episode(s)" in capsys.readouterr().out
+    lat = json.loads(js.read_text())["latency"]
+    assert lat["planning_steps"] == 3 and lat["episodes_per_step"] == 2 and lat["wall_max_s"] >= lat["wall_mean_s"]

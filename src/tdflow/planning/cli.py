@@ -55,6 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--latency-steps", type=int, default=None,
+                        help="only time this many planning steps from the episodes' start states (no returns)")
     parser.add_argument("--json", default=None, help="also write the results (returns, latency, config) here")
 
 
@@ -155,12 +157,15 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError("--ghm-switch is for --planner switching")
     torch.set_num_threads(max(1, args.threads))
     device = str(resolve_device(args.device))
-    fb = load_fb_file(args.fb, domain, device)
+    # FB stays on the CPU: the planners draw candidates with CPU generators; the GHM runs on --device.
+    fb = load_fb_file(args.fb, domain, "cpu")
     data_dir = resolve_data_dir(args.data, domain)
     w_r, pool, n = infer_task(fb, data_dir, args.task, cfg.reward_samples, args.seed)
     planner = _planner(args, cfg, fb, w_r, pool, device)
     print(f"{args.task}: planner {args.planner}, preset {args.preset} ({_describe(args.planner, cfg)}); "
           f"w_r from {n} transitions of {data_dir}")
+    if args.latency_steps is not None:
+        return _latency_only(args, cfg, planner, data_dir, n)
     t0, c0 = time.perf_counter(), time.process_time()
     returns = evaluate_return(planner, args.task, cfg.episodes, seed=args.eval_seed, progress=not args.no_progress)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -176,6 +181,38 @@ def run(args: argparse.Namespace) -> int:
                   "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
                   "latency": lat, "choices": choice, "eval_seconds": {"wall": wall, "cpu": cpu},
                   "w_r": torch.as_tensor(w_r).tolist()}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+def measure_latency(planner: Any, task: str, steps: int, episodes: int, seed: int) -> dict[str, Any]:
+    """Run ``steps`` env steps of ``episodes`` real episodes (env seeds ``seed..``) and return the planner's
+    latency summary; every step is a planning step when ``replan_every = 1``."""
+    import numpy as np
+
+    from tdflow.envs import make
+
+    if steps < 1:
+        raise TdflowError(f"--latency-steps must be >= 1, got {steps}")
+    envs = [make(task, seed=seed + i) for i in range(episodes)]
+    spec = envs[0].spec
+    planner.check_compatible(task=task, obs_dim=spec.obs_dim, action_dim=spec.action_dim, source=task)
+    obs = np.stack([e.reset() for e in envs])
+    for _ in range(steps):
+        a = np.asarray(planner(obs), dtype=np.float64)
+        obs = np.stack([e.step(ai)[0] for e, ai in zip(envs, a)])
+    return planner.latency_summary()
+
+
+def _latency_only(args: argparse.Namespace, cfg: Any, planner: Any, data_dir: Path, n: int) -> int:
+    lat = measure_latency(planner, args.task, args.latency_steps, cfg.episodes, args.eval_seed)
+    print(f"{args.latency_steps} env steps of {cfg.episodes} episode(s): " + _latency_line(lat))
+    if args.json:
+        result = {"task": args.task, "planner": args.planner, "preset": args.preset,
+                  "config": cfg.to_dict() if args.planner != "fb" else None, "fb": args.fb, "ghm": args.ghm,
+                  "ghm_switch": args.ghm_switch, "data": str(data_dir), "reward_samples": n,
+                  "latency_steps": args.latency_steps, "latency": lat, "threads": args.threads}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result, indent=1))
     return 0

@@ -255,6 +255,8 @@ class CandidatePlanner(Policy):
         if cfg.candidates == "train" and obs_pool is not None:
             obs_pool = torch.as_tensor(obs_pool, dtype=torch.float32)
         self.obs_pool = obs_pool
+        # a probe draw now, so that a D(W) that cannot be drawn (e.g. ``train`` without a pool) fails here
+        draw_candidates(cfg.candidates, fb, self.w_r, 2, torch.Generator().manual_seed(0), obs_pool, cfg.local_scale)
         self.reset()
 
     # ------------------------------------------------------------------ to override

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -90,7 +91,12 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError("--resume needs --checkpoint FILE")
     ckpt: dict[str, Any] = {}
     if args.checkpoint:
-        ckpt = dict(checkpoint=args.checkpoint, resume=args.resume, checkpoint_every=max(1, args.checkpoint_every))
+        from tdflow.config import get_preset
+
+        every = max(1, args.checkpoint_every)
+        # the trainer checkpoints only on logging steps: log on a divisor of both cadences
+        ckpt = dict(checkpoint=args.checkpoint, resume=args.resume, checkpoint_every=every,
+                    log_every=math.gcd(get_preset(args.preset).log_every, every))
     torch.set_num_threads(max(1, args.threads))
     device = resolve_device(args.device)
     fb = load_fb_file(args.fb, args.domain, str(device))
