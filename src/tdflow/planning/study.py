@@ -52,6 +52,7 @@ class StudyPreset:
     seeds: int
     data: DataSpec
     fb_preset: str
+    fb_overrides: tuple[tuple[str, Any], ...] = ()
     ghm_methods: tuple[str, ...]
     ghm_preset: str
     ghm_overrides: tuple[tuple[str, Any], ...] = ()
@@ -60,6 +61,7 @@ class StudyPreset:
     switch_overrides: tuple[tuple[str, Any], ...] = ()
     dynamics_preset: str = "cpu"
     planner_preset: str = "cpu"  # tdflow.planning.gpi / switching presets (candidates, samples, re-planning)
+    planner_overrides: tuple[tuple[str, Any], ...] = ()  # applied to the GPI, FB-GPI and switching configs
     mppi_preset: str = "cpu"
     candidates: tuple[str, ...] = ("train",)
     episodes: int = 3
@@ -86,17 +88,17 @@ def _presets() -> dict[tuple[str, str], StudyPreset]:
         cpu_tasks = tasks if domain == "maze" else tasks[2:4] if domain == "walker" else ("cheetah-run", "cheetah-walk")
         out[(domain, "cpu")] = StudyPreset(
             "cpu", domain, cpu_tasks, seeds=2 if domain == "maze" else 1, data=DataSpec(steps=200_000, preset="cpu"),
-            fb_preset="cpu", ghm_methods=("td2-cfm",), ghm_preset="cpu", ghm_overrides=_CPU_GHM,
-            switch_overrides=(("steps", 4000),), episodes=3,
-            note="cpu scale (fewer of everything, said here): FB cpu preset; one TD²-CFM GHM (6k steps, batch 128, "
+            fb_preset="cpu", fb_overrides=(("steps", 10_000),), ghm_methods=("td2-cfm",), ghm_preset="cpu", ghm_overrides=_CPU_GHM,
+            switch_overrides=(("steps", 4000),), planner_overrides=(("replan_every", 10),), episodes=2,
+            note="cpu scale (fewer of everything, said here): FB cpu preset at 10k steps; one TD²-CFM GHM (6k steps, batch 128, "
                  "128 wide) + a 4k-step γ = 0.95 GHM for switching; planners' cpu presets (GPI 24 candidates x 16 "
-                 "samples, switching 4² pairs, MPPI 64 x 3 rounds, re-planned every 4 / 4 / 8 steps); Train "
-                 "candidates only; 3 episodes per task; 200k RND steps (the paper: 256 x 128, every step, "
+                 "samples, switching 4² pairs, MPPI 64 x 3 rounds; GPI and switching re-plan every 10 steps, MPPI "
+                 "every 8); Train candidates only; 2 episodes per task; 200k RND steps (the paper: 256 x 128, every step, "
                  "100 episodes, 10M steps)")
         out[(domain, "tiny")] = dataclasses.replace(
             out[(domain, "cpu")], scale="tiny", tasks=("maze-reach_top_left",) if domain == "maze" else tasks[:1], seeds=1, data=DataSpec(steps=2000, preset="cpu"),
-            fb_preset="tiny", ghm_preset="tiny", ghm_overrides=(("steps", 20),), switch_overrides=(("steps", 20),),
-            dynamics_preset="tiny", planner_preset="tiny", mppi_preset="tiny", episodes=1,
+            fb_preset="tiny", fb_overrides=(), ghm_preset="tiny", ghm_overrides=(("steps", 20),), switch_overrides=(("steps", 20),),
+            dynamics_preset="tiny", planner_preset="tiny", planner_overrides=(), mppi_preset="tiny", episodes=1,
             note="tiny test scale: numbers are meaningless")
     return out
 
@@ -156,7 +158,8 @@ def ensure_fb(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool
     if path.is_file():
         return load_fb(path, domain=p.domain), path
     print(f"[fb] seed {seed}: training FB ({p.fb_preset})", flush=True)
-    fb, wall, cpu = _timed(lambda: train_fb(data, p.domain, preset=p.fb_preset, seed=seed, progress=progress))
+    fb, wall, cpu = _timed(lambda: train_fb(data, p.domain, preset=p.fb_preset, seed=seed, progress=progress,
+                                            **dict(p.fb_overrides)))
     fb.save(path)
     orth = fb.orthonormality_error(data.next_obs[:4096])
     _atomic_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu, "orthonormality_error": orth})
@@ -230,7 +233,8 @@ def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: boo
         switch = ensure_ghm(p, data, fb, fb_path, p.ghm_methods[0], p.switch_gamma, p.switch_overrides, seed,
                             models, progress)
     dyn = ensure_dynamics(p, data, seed, models, progress) if "mppi" in names else None
-    gcfg, scfg = gpi_preset(p.planner_preset), switching_preset(p.planner_preset)
+    over = dict(p.planner_overrides)
+    gcfg, scfg = gpi_preset(p.planner_preset, **over), switching_preset(p.planner_preset, **over)
     done = []
     for task in p.tasks:
         mine = [r for t, r in todo if t == task]
