@@ -52,9 +52,9 @@ class StudyPreset:
     seeds: int
     data: DataSpec
     fb_preset: str
-    fb_overrides: tuple[tuple[str, Any], ...] = ()
     ghm_methods: tuple[str, ...]
     ghm_preset: str
+    fb_overrides: tuple[tuple[str, Any], ...] = ()
     ghm_overrides: tuple[tuple[str, Any], ...] = ()
     gamma: float = 0.99
     switch_gamma: float | None = 0.95
