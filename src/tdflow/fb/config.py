@@ -39,7 +39,7 @@ class FBConfig:
     policy_update_freq: int = 1  # actor step every this many FB steps
     num_forward: int = 2  # forward heads in the ensemble
     actor_reduction: str = "min"  # ensemble reduction of F^T z for the actor ("min" = mean - std for 2 heads)
-    target_reduction: str = "min"  # ensemble reduction of the target M-bar
+    target_reduction: str = "mean"  # ensemble reduction of the target M-bar (FB-CPR line: no target pessimism)
     forward_hidden: int = 1024  # F: width of the two input branches and of the trunk
     forward_feature: int = 512  # F: output width of each input branch (phi(s, a), phi(s, z))
     backward_hidden: tuple[int, ...] = (256, 256)  # B: hidden widths
@@ -114,12 +114,13 @@ _PAPER: dict[str, FBConfig] = {
                      goal_prob=0.5),
 }
 
-# cpu: the same losses, z prior, noise, EMA, ortho coefficient, gamma and d per domain; smaller nets,
-# batch and step count, and LR 1e-4 for every net (the maze's 1e-6 cannot move B or pi in 1e4 steps).
-# Sized from the step costs measured on one core of the project machine (docs/fb.md, "Measured").
-_CPU_SCALE: dict[str, Any] = dict(steps=20_000, batch_size=256, forward_hidden=256, forward_feature=128,
-                                  backward_hidden=(256, 256), actor_hidden=256, actor_feature=128,
-                                  lr_f=1e-4, lr_b=1e-4, lr_actor=1e-4)
+# cpu: the same losses, z prior, noise, EMA, ortho coefficient, gamma and d per domain; smaller nets and
+# batch, 24k steps and LR 1e-3 for every net (the maze's 1e-6 cannot move B or pi in 1e4 steps). Sized
+# from step costs measured on one core of the project machine and chosen on validation episodes
+# (env seeds 5000..) among the runs in docs/fb.md, "Measured".
+_CPU_SCALE: dict[str, Any] = dict(steps=24_000, batch_size=256, forward_hidden=128, forward_feature=64,
+                                  backward_hidden=(256, 256), actor_hidden=128, actor_feature=64,
+                                  lr_f=1e-3, lr_b=1e-3, lr_actor=1e-3)
 _CPU: dict[str, FBConfig] = {d: c.replace(**_CPU_SCALE) for d, c in _PAPER.items()}
 
 # tiny: seconds, for tests (same algorithm, d = 16).

@@ -118,12 +118,13 @@ def fb_loss(M: torch.Tensor, target_M: torch.Tensor, gamma: float) -> tuple[torc
 def _offdiag_mean_sq(x: torch.Tensor) -> torch.Tensor:
     """``mean_{i != j} x[..., i, j]^2`` of square matrices ``(..., b, b)`` -> ``(...)``.
 
-    Computed as (all - diagonal) / (b (b - 1)): boolean-mask indexing costs a quarter of a cpu-preset
-    step on one core (measured), this costs nothing extra.
+    A multiply by the off-diagonal 0/1 matrix: boolean-mask indexing cost a quarter of a cpu-preset step
+    on one core (measured), and subtracting the diagonal from the full sum loses precision when the
+    diagonal dominates (it does: M_ii >> M_ij).
     """
     b = x.shape[-1]
-    sq = x.square()
-    return (sq.sum(dim=(-2, -1)) - torch.diagonal(sq, dim1=-2, dim2=-1).sum(-1)) / (b * (b - 1))
+    off = 1.0 - torch.eye(b, dtype=x.dtype, device=x.device)
+    return (x * off).square().sum(dim=(-2, -1)) / (b * (b - 1))
 
 
 def orthonormality_loss(B: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,62 @@
+"""`tdflow train-fb` end to end on a tiny ExORL folder written from the real simulator."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tdflow.cli import main
+
+
+@pytest.fixture(scope="module")
+def exorl_dir(tmp_path_factory):
+    from tdflow.data import make_episode, write_episode
+    from tdflow.envs import make
+
+    folder = tmp_path_factory.mktemp("fb_exorl")
+    env, rng = make("maze-reach_top_left", seed=0), np.random.default_rng(0)
+    for i in range(2):
+        obs, phys, act, rew = [env.reset()], [env.get_state()], [np.zeros(2)], [0.0]
+        last = False
+        while not last:
+            a = rng.uniform(-1, 1, 2)
+            o, r, last = env.step(a)
+            obs.append(o), phys.append(env.get_state()), act.append(a), rew.append(r)
+        write_episode(folder, i, make_episode(np.array(obs), np.array(act), np.array(rew), np.array(phys)))
+    return folder
+
+
+def test_train_fb_cli(exorl_dir, tmp_path, capsys) -> None:
+    out, js = tmp_path / "fb.safetensors", tmp_path / "r.json"
+    rc = main(["train-fb", "maze", "--data", str(exorl_dir), "--preset", "tiny", "--steps", "20",
+               "--episodes", "1", "--tasks", "loop,maze-reach_top_left", "--out", str(out), "--json", str(js),
+               "--no-progress", "--set", "z_dim=8"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "orthonormality error" in text and "maze-loop" in text and "random" in text
+    res = json.loads(js.read_text())
+    assert [r["task"] for r in res["tasks"]] == ["maze-loop", "maze-reach_top_left"]
+    assert res["config"]["z_dim"] == 8 and res["config"]["steps"] == 20
+    for row in res["tasks"]:
+        assert row["reward_samples"] == 2000  # capped by the dataset size
+        if row["reward_mean"] == 0.0:  # no reward anywhere in the data: reported, not evaluated
+            assert "no direction" in row["error"] and "fb_returns" not in row
+        else:
+            assert len(row["fb_returns"]) == 1 and len(row["random_returns"]) == 1 and len(row["w_r"]) == 8
+    assert "fb_returns" in res["tasks"][1]  # the start room is the reach_top_left goal room: rewards exist
+    assert res["orthonormality_error"] >= 0.0 and res["train"]["cpu_seconds"] > 0
+    from tdflow.fb import load_fb
+
+    fb = load_fb(out, domain="maze")
+    assert fb.z_dim == 8 and fb.meta["data"] == str(exorl_dir)
+
+
+def test_train_fb_cli_errors(exorl_dir, tmp_path, capsys) -> None:
+    assert main(["train-fb", "pendulum", "--data", str(exorl_dir)]) == 2
+    assert main(["train-fb", "maze", "--data", str(tmp_path / "nope")]) == 2
+    assert main(["train-fb", "maze", "--data", str(exorl_dir), "--tasks", "run"]) == 2
+    assert main(["train-fb", "maze", "--data", str(exorl_dir), "--set", "bogus=1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("tdflow: error:") == 4

@@ -1,0 +1,104 @@
+"""FB training: configs and presets, determinism, target EMA, input checks and B's orthonormality."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from tdflow.errors import TdflowError
+from tdflow.fb import PRESETS, FBConfig, get_fb_preset, train_fb
+from tdflow.fb.train import FBLearner
+
+
+def test_presets_follow_table_8() -> None:
+    p = {d: get_fb_preset(d, "paper") for d in ("walker", "cheetah", "quadruped", "maze")}
+    assert [p[d].z_dim for d in p] == [100, 50, 50, 100]
+    assert [p[d].batch_size for d in p] == [2048, 1024, 2048, 1024]
+    assert [p[d].steps for d in p] == [3_000_000] * 3 + [5_000_000]
+    assert [p[d].gamma for d in p] == [0.98, 0.98, 0.98, 0.99]
+    assert [p[d].goal_prob for d in p] == [0.0, 0.0, 0.0, 0.5]
+    assert (p["maze"].lr_f, p["maze"].lr_b, p["maze"].lr_actor) == (1e-4, 1e-6, 1e-6)
+    assert all((c.tau, c.ortho_coef, c.policy_noise, c.noise_clip, c.policy_update_freq, c.reward_samples)
+               == (0.01, 1.0, 0.2, 0.3, 1, 250_000) for c in p.values())
+    # cpu / tiny keep the algorithm: same d (cpu), gamma, goal prob, noise, EMA and ortho coefficient
+    for name in ("cpu", "tiny"):
+        for d, c in PRESETS[name].items():
+            ref = p[d]
+            assert (c.gamma, c.goal_prob, c.tau, c.ortho_coef, c.policy_noise, c.noise_clip) == \
+                (ref.gamma, ref.goal_prob, ref.tau, ref.ortho_coef, ref.policy_noise, ref.noise_clip)
+            assert name != "cpu" or c.z_dim == ref.z_dim
+
+
+def test_config_errors() -> None:
+    with pytest.raises(TdflowError, match="unknown FB preset"):
+        get_fb_preset("maze", "huge")
+    with pytest.raises(TdflowError, match="unknown domain"):
+        get_fb_preset("pendulum", "cpu")
+    with pytest.raises(TdflowError, match="unknown field"):
+        get_fb_preset("maze", "cpu", zdim=3)
+    for bad in (dict(goal_prob=1.5), dict(gamma=1.0), dict(batch_size=1), dict(actor_reduction="max"),
+                dict(lr_f=0.0), dict(backward_hidden=())):
+        with pytest.raises(TdflowError):
+            FBConfig(**bad)
+    c = get_fb_preset("maze", "tiny")
+    assert FBConfig.from_dict(c.to_dict()) == c
+
+
+def test_data_checks(maze_data) -> None:
+    from tdflow.types import Transitions
+
+    with pytest.raises(TdflowError, match="walker env"):
+        train_fb(maze_data, "walker", preset="tiny", steps=1, progress=False)
+    with pytest.raises(TdflowError, match="unknown domain"):
+        train_fb(maze_data, "mars", preset="tiny", steps=1, progress=False)
+    with pytest.raises(TdflowError, match="Transitions"):
+        train_fb({"obs": maze_data.obs}, "maze", preset="tiny", steps=1, progress=False)
+    big = Transitions(maze_data.obs, maze_data.action * 3.0, maze_data.next_obs)
+    with pytest.raises(TdflowError, match=r"\[-1, 1\]"):
+        train_fb(big, "maze", preset="tiny", steps=1, progress=False)
+
+
+def _params(fb) -> list[torch.Tensor]:
+    return [p for m in (fb.forward_net, fb.backward_net, fb.actor) for p in m.parameters()]
+
+
+def test_same_seed_same_parameters(maze_data) -> None:
+    a = train_fb(maze_data, "maze", preset="tiny", steps=20, seed=3, progress=False)
+    b = train_fb(maze_data, "maze", preset="tiny", steps=20, seed=3, progress=False)
+    c = train_fb(maze_data, "maze", preset="tiny", steps=20, seed=4, progress=False)
+    assert all(torch.equal(x, y) for x, y in zip(_params(a), _params(b)))
+    assert not all(torch.equal(x, y) for x, y in zip(_params(a), _params(c)))
+    assert a.meta["train"]["fb_loss"] == b.meta["train"]["fb_loss"]
+
+
+def test_update_moves_online_and_targets_follow_ema(maze_data) -> None:
+    cfg = get_fb_preset("maze", "tiny")
+    learner = FBLearner(maze_data, cfg, seed=0)
+    before = [p.clone() for p in learner.forward.parameters()]
+    actor_before = [p.clone() for p in learner.actor.parameters()]
+    m = learner.update()
+    assert all(torch.isfinite(v) for v in m.values()) and {"fb_loss", "orth_loss", "q"} <= set(m)
+    after = list(learner.forward.parameters())
+    assert any(not torch.equal(x, y) for x, y in zip(before, after))
+    assert any(not torch.equal(x, y) for x, y in zip(actor_before, learner.actor.parameters()))
+    # targets start as copies: after one step, bar = (1 - tau) * theta_0 + tau * theta_1
+    for t, b0, b1 in zip(learner.forward_target.parameters(), before, after):
+        assert torch.allclose(t, (1 - cfg.tau) * b0 + cfg.tau * b1, atol=1e-7)
+
+
+# Measured quantity: ||C - I_d||_F / sqrt(d), C = (1/N) sum_n B(s'_n) B(s'_n)^T over the N = 4000 training
+# next-states (losses.orthonormality_error; 0 = orthonormal, sqrt(d - 1) = 3.87 = collapsed, sampling
+# floor sqrt(d / N) = 0.06). Measured for the tiny preset (d = 16), seeds 0 / 1 / 2: untrained 1.89 / 1.81 /
+# 1.81, after 600 steps 0.25 / 0.32 / 0.29. The threshold 0.6 sits 2x above the trained and 3x below the
+# untrained values, so the test fails if training does not orthonormalise B or if B starts orthonormal.
+ORTHO_THRESHOLD = 0.6
+
+
+def test_backward_becomes_near_orthonormal(maze_data) -> None:
+    cfg = get_fb_preset("maze", "tiny")
+    untrained = FBLearner(maze_data, cfg, seed=0).model("maze")
+    trained = train_fb(maze_data, "maze", preset="tiny", steps=600, seed=0, progress=False)
+    states = maze_data.next_obs
+    e0, e1 = untrained.orthonormality_error(states), trained.orthonormality_error(states)
+    assert e0 > ORTHO_THRESHOLD, f"untrained B already orthonormal? error {e0:.3f}"
+    assert e1 < ORTHO_THRESHOLD, f"B not near-orthonormal after training: error {e1:.3f} (untrained {e0:.3f})"
