@@ -88,9 +88,9 @@ def _presets() -> dict[tuple[str, str], StudyPreset]:
         cpu_tasks = tasks if domain == "maze" else tasks[2:4] if domain == "walker" else ("cheetah-run", "cheetah-walk")
         out[(domain, "cpu")] = StudyPreset(
             "cpu", domain, cpu_tasks, seeds=2 if domain == "maze" else 1, data=DataSpec(steps=200_000, preset="cpu"),
-            fb_preset="cpu", fb_overrides=(("steps", 10_000),), ghm_methods=("td2-cfm",), ghm_preset="cpu", ghm_overrides=_CPU_GHM,
+            fb_preset="cpu", ghm_methods=("td2-cfm",), ghm_preset="cpu", ghm_overrides=_CPU_GHM,
             switch_overrides=(("steps", 4000),), planner_overrides=(("replan_every", 10),), episodes=2,
-            note="cpu scale (fewer of everything, said here): FB cpu preset at 10k steps; one TD²-CFM GHM (6k steps, batch 128, "
+            note="cpu scale (fewer of everything, said here): FB cpu preset (24k steps, 128 wide); one TD²-CFM GHM (6k steps, batch 128, "
                  "128 wide) + a 4k-step γ = 0.95 GHM for switching; planners' cpu presets (GPI 24 candidates x 16 "
                  "samples, switching 4² pairs, MPPI 64 x 3 rounds; GPI and switching re-plan every 10 steps, MPPI "
                  "every 8); Train candidates only; 2 episodes per task; 200k RND steps (the paper: 256 x 128, every step, "
