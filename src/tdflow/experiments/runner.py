@@ -135,8 +135,15 @@ def data_tag(data: Path) -> str:
 
 
 def policy_path(cache: Path, task: str, spec: PolicySpec, data: Path) -> Path:
+    """Cache file of a TD3 policy, keyed by task, preset, seed, dataset and a hash of the resolved config
+    (so that changing a preset's hyper-parameters never reuses a policy trained with the old ones)."""
+    from tdflow.policies import preset
+
+    cfg = preset(spec.preset, **({} if spec.steps is None else {"steps": spec.steps}))
+    cfg_tag = hashlib.sha256(json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode()).hexdigest()[:8]
     steps = "default" if spec.steps is None else str(spec.steps)
-    return cache / "policies" / f"{task}__{spec.preset}-{steps}__s{spec.seed}__{data_tag(data)}.safetensors"
+    return cache / "policies" / (f"{task}__{spec.preset}-{steps}-{cfg_tag}__s{spec.seed}__{data_tag(data)}"
+                                 ".safetensors")
 
 
 def ensure_policy(task: str, spec: PolicySpec, data: Path, cache: Path,
