@@ -6,8 +6,9 @@ D(W), :mod:`tdflow.planning.candidates`) is scored by the GHM's Q estimate of it
     Q̂(s, π_z(s); z) = (1 − γ)^{-1} · mean_{i=1..M} r(X_i),   X_i ~ m̃(· | s, π_z(s), z)        (eq. 2)
 
 and the agent acts with ``π_{z*}(s)``, ``z* = argmax_z Q̂``. The candidates of all ``E`` lockstep
-episodes and all their ``M`` samples go through the GHM as one batch (split into chunks of at most
-``chunk`` rows only to bound memory); there is no Python loop over candidates.
+episodes and all their ``M`` samples go through the GHM as one batch, cut into network calls of at most
+``chunk`` rows (memory on a GPU, cache on the CPU: :func:`default_chunk`); there is no Python loop over
+candidates.
 
 :class:`CandidatePlanner` holds what the GHM planner, the FB-GPI baseline
 (:mod:`tdflow.planning.baselines`) and the switching planner (:mod:`tdflow.planning.switching`) share:
@@ -52,14 +53,16 @@ class CandidateConfig:
     """Evaluation episodes of 1,000 steps (paper: 100)."""
     ode_steps: int | None = None
     """GHM sampling steps; ``None`` = the method's default (10 midpoint steps, dt = 0.1, Table 5)."""
-    chunk: int = 65_536
-    """At most this many GHM rows (conditions × samples) per network call (memory bound only)."""
+    chunk: int | None = None
+    """At most this many GHM rows (conditions × samples) per network call; ``None`` = :func:`default_chunk`."""
     reward_samples: int = 250_000
     """Reward-labelled transitions for ``w_r = E[B(S') R]`` (Table 8; capped by the dataset)."""
 
     def __post_init__(self) -> None:
-        for name in ("num_candidates", "replan_every", "episodes", "chunk", "reward_samples"):
+        for name in ("num_candidates", "replan_every", "episodes", "reward_samples"):
             _positive_int(self, name)
+        if self.chunk is not None:
+            _positive_int(self, "chunk")
         check_kind(self.candidates)
         if not float(self.local_scale) > 0.0:
             raise TdflowError(f"{type(self).__name__}.local_scale must be > 0, got {self.local_scale!r}")
@@ -108,6 +111,16 @@ GPI_PRESETS: dict[str, GPIConfig] = {
     "cpu": GPIConfig(num_candidates=24, num_samples=16, replan_every=4, episodes=5),
     "tiny": GPIConfig(num_candidates=4, num_samples=4, replan_every=1, episodes=1, reward_samples=2_000),
 }
+
+
+def default_chunk(device: Any) -> int:
+    """GHM rows per network call: 1,024 on the CPU, 65,536 on a GPU.
+
+    Measured on one core of the project machine (256 candidates × 128 samples, cpu-preset GHM): 11.3 s CPU
+    per planning step with 1,024-row calls, 12.0 s with 512, 13.6 s with 2,048, 14.7 s with 4,096 and
+    19.8 s with 65,536 (activations beyond the cache); on a GPU large batches are what is fast.
+    """
+    return 1024 if torch.device(device).type == "cpu" else 65_536
 
 
 def get_preset(table: dict[str, Any], name: str, **overrides: Any) -> Any:
@@ -363,6 +376,7 @@ class GPIPlanner(CandidatePlanner):
         super().__init__(fb, task, w_r, cfg, seed, obs_pool)
         check_ghm(ghm, fb, self.domain)
         self.ghm = ghm
+        self.chunk = cfg.chunk or default_chunk(getattr(ghm, "device", "cpu"))
         self.reward = reward if reward is not None else reward_fn(task)
         dev = getattr(ghm, "device", torch.device("cpu"))
         self._ghm_gen = torch.Generator(device=dev)
@@ -376,4 +390,4 @@ class GPIPlanner(CandidatePlanner):
 
     def score(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return ghm_values(self.ghm, self.fb.act, self.reward, obs, z, self.cfg.num_samples, self._ghm_gen,
-                          self.cfg.chunk, self.cfg.ode_steps)
+                          self.chunk, self.cfg.ode_steps)

@@ -34,6 +34,7 @@ from tdflow.planning.gpi import (
     RewardFn,
     _positive_int,
     check_ghm,
+    default_chunk,
     get_preset,
     policy_samples,
     to_torch_reward,
@@ -168,6 +169,7 @@ class SwitchingGPIPlanner(CandidatePlanner):
             raise TdflowError(f"the switch GHM's discount ({gb}) must be below the GHM's ({g}): it is γβ with β < 1")
         self.ghm_gamma, self.ghm_switch, self.gamma, self.beta = ghm_gamma, ghm_switch, g, gb / g
         self.reward = reward if reward is not None else reward_fn(task)
+        self.chunk = cfg.chunk or default_chunk(getattr(ghm_gamma, "device", "cpu"))
         self._gen_seeds = [int(np.random.SeedSequence([self.seed, 1 << 21, i]).generate_state(1)[0]) for i in (0, 1)]
         self._ghm_gens = [torch.Generator(device=getattr(m, "device", torch.device("cpu"))).manual_seed(s)
                           for m, s in zip((ghm_switch, ghm_gamma), self._gen_seeds)]
@@ -180,8 +182,8 @@ class SwitchingGPIPlanner(CandidatePlanner):
 
     def score(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         c = self.cfg
-        draw_switch = ghm_draw(self.ghm_switch, self.fb.act, c.num_outer, self._ghm_gens[0], c.chunk, c.ode_steps)
-        draw_gamma = ghm_draw(self.ghm_gamma, self.fb.act, c.num_inner, self._ghm_gens[1], c.chunk, c.ode_steps)
+        draw_switch = ghm_draw(self.ghm_switch, self.fb.act, c.num_outer, self._ghm_gens[0], self.chunk, c.ode_steps)
+        draw_gamma = ghm_draw(self.ghm_gamma, self.fb.act, c.num_inner, self._ghm_gens[1], self.chunk, c.ode_steps)
         q = switching_q(obs, z, z, draw_switch, draw_gamma, self.reward, self.gamma, self.beta)  # (E, K, K)
         best, z2 = q.max(dim=2)
         self.pairs.append(torch.stack([best.argmax(1), z2.gather(1, best.argmax(1, keepdim=True))[:, 0]], 1).numpy())
