@@ -43,3 +43,9 @@ def tiny_fb(maze_data):
     from tdflow.fb import train_fb
 
     return train_fb(maze_data, "maze", preset="tiny", steps=50, seed=0, progress=False)
+
+
+@pytest.fixture(scope="session")
+def walk():
+    """The :func:`maze_walk` generator, for tests that need another size."""
+    return maze_walk

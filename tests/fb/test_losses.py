@@ -38,8 +38,8 @@ def test_fb_loss_sums_heads_and_ignores_target_diagonal() -> None:
     M = torch.randn(2, 5, 5, generator=g)
     target = torch.randn(5, 5, generator=g)
     total = fb_loss(M, target, 0.9)[0]
-    assert total.item() == pytest.approx(fb_loss(M[:1], target, 0.9)[0].item() + fb_loss(M[1:], target, 0.9)[0].item(),
-                                         rel=1e-5)
+    per_head = fb_loss(M[:1], target, 0.9)[0].item() + fb_loss(M[1:], target, 0.9)[0].item()
+    assert total.item() == pytest.approx(per_head, rel=1e-5)
     t2 = target.clone()
     t2.diagonal().add_(100.0)  # the diagonal pairs carry the delta term only: the target's diagonal is unused
     assert fb_loss(M, t2, 0.9)[0].item() == pytest.approx(total.item(), rel=1e-6)
@@ -58,7 +58,8 @@ def test_orthonormality_loss_estimates_frobenius_distance() -> None:
     """For B ~ N(0, Sigma): E[L_orth] = tr(Sigma^2) - 2 tr(Sigma) = ||Sigma - I||_F^2 - d."""
     g = torch.Generator().manual_seed(0)
     sig = torch.tensor([0.25, 1.0, 2.0, 3.0])
-    est = torch.stack([orthonormality_loss(torch.randn(512, 4, generator=g) * sig.sqrt()) for _ in range(40)]).mean()
+    draws = [orthonormality_loss(torch.randn(512, 4, generator=g) * sig.sqrt()) for _ in range(40)]
+    est = torch.stack(draws).mean()
     exact = float(((sig - 1.0) ** 2).sum() - 4.0)
     assert est.item() == pytest.approx(exact, abs=0.15)
 

@@ -34,15 +34,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=None, help="minibatch size (overrides the preset)")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="any other FBConfig field, e.g. --set lr_f=3e-4 (repeatable)")
-    parser.add_argument("--out", default=None, help="model file (default: policies/fb-<domain>_s<seed>.safetensors)")
+    parser.add_argument("--out", default=None,
+                        help="model file (default: policies/fb-<domain>_s<seed>.safetensors)")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per task (default 10; 0 = skip)")
-    parser.add_argument("--eval-seed", type=int, default=1000, help="env seed of the first evaluation episode")
-    parser.add_argument("--tasks", default=None, help="comma-separated subset of the domain's tasks (default all)")
+    parser.add_argument("--episodes", type=int, default=10,
+                        help="evaluation episodes per task (default 10; 0 = skip)")
+    parser.add_argument("--eval-seed", type=int, default=1000,
+                        help="env seed of the first evaluation episode")
+    parser.add_argument("--tasks", default=None,
+                        help="comma-separated subset of the domain's tasks (default all)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--json", default=None, help="also write the results (returns, timings) to this JSON file")
+    parser.add_argument("--json", default=None,
+                        help="also write the results (returns, timings) to this JSON file")
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -57,7 +62,8 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
     for item in args.set:
         key, sep, value = item.partition("=")
         if not sep or key not in types:
-            raise TdflowError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(types))}")
+            raise TdflowError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of "
+                              f"{', '.join(sorted(types))}")
         t = str(types[key])
         try:
             if "tuple" in t:
@@ -101,7 +107,7 @@ def _tasks(domain: str, subset: str | None) -> list[str]:
 
 
 def zero_shot(fb: Any, data_dir: Path, task: str, episodes: int, eval_seed: int, seed: int) -> dict[str, Any]:
-    """Infer ``w_r`` for ``task`` from the relabelled dataset and evaluate ``pi_{w_r}`` and a random policy."""
+    """Infer ``w_r`` for ``task`` from the relabelled dataset; evaluate ``pi_{w_r}`` and a random policy."""
     import numpy as np
 
     from tdflow.data import load

@@ -39,7 +39,7 @@ class FBConfig:
     policy_update_freq: int = 1  # actor step every this many FB steps
     num_forward: int = 2  # forward heads in the ensemble
     actor_reduction: str = "min"  # ensemble reduction of F^T z for the actor ("min" = mean - std for 2 heads)
-    target_reduction: str = "mean"  # ensemble reduction of the target M-bar (FB-CPR line: no target pessimism)
+    target_reduction: str = "mean"  # reduction of the target M-bar (FB-CPR line: no target pessimism)
     forward_hidden: int = 1024  # F: width of the two input branches and of the trunk
     forward_feature: int = 512  # F: output width of each input branch (phi(s, a), phi(s, z))
     backward_hidden: tuple[int, ...] = (256, 256)  # B: hidden widths
@@ -62,9 +62,11 @@ class FBConfig:
         try:
             hidden = tuple(int(h) for h in self.backward_hidden)
         except (TypeError, ValueError):
-            raise TdflowError(f"FBConfig.backward_hidden must be widths, got {self.backward_hidden!r}") from None
+            raise TdflowError(f"FBConfig.backward_hidden must be widths, got {self.backward_hidden!r}") \
+                from None
         if not hidden or min(hidden) < 1:
-            raise TdflowError(f"FBConfig.backward_hidden must be positive widths, got {self.backward_hidden!r}")
+            raise TdflowError(f"FBConfig.backward_hidden must be positive widths, "
+                              f"got {self.backward_hidden!r}")
         object.__setattr__(self, "backward_hidden", hidden)
         object.__setattr__(self, "adam_betas", tuple(float(b) for b in self.adam_betas))
         for name in ("lr_f", "lr_b", "lr_actor", "tau"):
@@ -86,7 +88,8 @@ class FBConfig:
         known = {f.name for f in dataclasses.fields(self)}
         bad = sorted(set(overrides) - known)
         if bad:
-            raise TdflowError(f"FBConfig: unknown field(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
+            raise TdflowError(f"FBConfig: unknown field(s) {', '.join(bad)}; "
+                              f"known: {', '.join(sorted(known))}")
         return dataclasses.replace(self, **overrides)
 
     def to_dict(self) -> dict[str, Any]:
@@ -137,5 +140,6 @@ def get_fb_preset(domain: str, name: str = "cpu", **overrides: Any) -> FBConfig:
     if name not in PRESETS:
         raise TdflowError(f"unknown FB preset {name!r}; choose from {', '.join(PRESETS)}")
     if domain not in PRESETS[name]:
-        raise TdflowError(f"FB preset {name!r}: unknown domain {domain!r}; choose from {', '.join(PRESETS[name])}")
+        raise TdflowError(f"FB preset {name!r}: unknown domain {domain!r}; "
+                          f"choose from {', '.join(PRESETS[name])}")
     return PRESETS[name][domain].replace(**overrides)

@@ -26,7 +26,7 @@ def project(z: torch.Tensor) -> torch.Tensor:
 
 
 def sample_sphere(n: int, d: int, generator: torch.Generator) -> torch.Tensor:
-    """``n`` i.i.d. draws from the uniform distribution on the sphere of radius ``sqrt(d)`` in R^d: ``(n, d)``.
+    """``n`` i.i.d. draws, uniform on the sphere of radius ``sqrt(d)`` in R^d: ``(n, d)``.
 
     A standard Gaussian is rotation invariant, so its direction is uniform on the sphere.
     """
@@ -57,7 +57,8 @@ def sample_training_z(
     if backward is None or obs_pool is None:
         raise TdflowError(f"sample_z: goal_prob is {goal_prob} > 0, so obs_pool (dataset states) is needed")
     if obs_pool.ndim != 2 or obs_pool.shape[0] == 0:
-        raise TdflowError(f"sample_z: obs_pool must be a non-empty (P, obs_dim) array, got {tuple(obs_pool.shape)}")
+        raise TdflowError(f"sample_z: obs_pool must be a non-empty (P, obs_dim) array, "
+                          f"got {tuple(obs_pool.shape)}")
     dev = generator.device
     goal = torch.rand(n, generator=generator, device=dev) < goal_prob
     idx = torch.randint(obs_pool.shape[0], (n,), generator=generator, device=dev)
@@ -91,7 +92,9 @@ def target_action(
     return (pi_next + eps.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
 
 
-def fb_loss(M: torch.Tensor, target_M: torch.Tensor, gamma: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def fb_loss(
+    M: torch.Tensor, target_M: torch.Tensor, gamma: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The FB temporal-difference loss, summed over the forward heads.
 
     ``L = sum_k [ 1/2 * mean_{i != j} (M_k[i, j] - gamma * Mbar[i, j])^2 - mean_i M_k[i, i] ]``
@@ -128,7 +131,7 @@ def _offdiag_mean_sq(x: torch.Tensor) -> torch.Tensor:
 
 
 def orthonormality_loss(B: torch.Tensor) -> torch.Tensor:
-    """Touati et al. 2023's orthonormality regulariser on a batch ``B`` ``(b, d)`` of ``B(s_i)``, ``s_i ~ rho``:
+    """Touati et al. 2023's orthonormality regulariser on ``B`` ``(b, d)``, rows ``B(s_i)``, ``s_i ~ rho``:
 
     ``L_orth = mean_{i != j} (B_i^T B_j)^2 - 2 * mean_i B_i^T B_i``,
 
@@ -142,7 +145,9 @@ def orthonormality_loss(B: torch.Tensor) -> torch.Tensor:
     return _offdiag_mean_sq(cov) - 2.0 * torch.diagonal(cov).mean()
 
 
-def actor_loss(F_pi: torch.Tensor, z: torch.Tensor, reduction: str = "min") -> tuple[torch.Tensor, torch.Tensor]:
+def actor_loss(
+    F_pi: torch.Tensor, z: torch.Tensor, reduction: str = "min"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``-mean_i reduce_k F_k(s_i, pi(s_i, z_i), z_i)^T z_i``; F_pi ``(n, B, d)``, z ``(B, d)``.
 
     Returns ``(loss, Q)`` with ``Q`` the reduced ``(B,)`` values (detach for logging).
@@ -152,7 +157,10 @@ def actor_loss(F_pi: torch.Tensor, z: torch.Tensor, reduction: str = "min") -> t
 
 
 def reward_embedding(B_next: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
-    """``w_r = E[B(s') r(s')]`` estimated by ``mean_i B(s'_i) r_i`` (before projection): ``(b, d)``, ``(b,)`` -> ``(d,)``."""
+    """``w_r = E[B(s') r(s')]`` estimated by ``mean_i B(s'_i) r_i`` (before projection).
+
+    ``(b, d)``, ``(b,)`` -> ``(d,)``.
+    """
     if B_next.ndim != 2 or reward.ndim != 1 or reward.shape[0] != B_next.shape[0]:
         raise TdflowError(f"infer_z: expected B (N, d) and rewards (N,), got {tuple(B_next.shape)}, "
                           f"{tuple(reward.shape)}")
@@ -160,7 +168,7 @@ def reward_embedding(B_next: torch.Tensor, reward: torch.Tensor) -> torch.Tensor
 
 
 def orthonormality_error(B: torch.Tensor) -> float:
-    """``||C - I_d||_F / sqrt(d)`` with ``C = (1/N) sum_n B(s_n) B(s_n)^T`` the ``d x d`` second moment on data.
+    """``||C - I_d||_F / sqrt(d)``, ``C = (1/N) sum_n B(s_n) B(s_n)^T`` the ``d x d`` second moment on data.
 
     0 for an orthonormal ``B`` (``E[B B^T] = I``); ``sqrt(d - 1)`` for a constant ``B`` (collapse) with
     ``||B|| = sqrt(d)``; about ``sqrt(d / N)`` from sampling noise alone for an ideal ``B``. ``B`` ``(N, d)``.

@@ -33,7 +33,9 @@ VERSION = "1"
 _CHUNK = 16_384  # rows per forward pass in the batched helpers
 
 
-def build_networks(obs_dim: int, action_dim: int, config: FBConfig) -> tuple[ForwardEnsemble, BackwardNet, Actor]:
+def build_networks(
+    obs_dim: int, action_dim: int, config: FBConfig
+) -> tuple[ForwardEnsemble, BackwardNet, Actor]:
     """Fresh (F ensemble, B, pi) for ``config`` (initialised from torch's global RNG)."""
     c = config
     return (ForwardEnsemble(obs_dim, action_dim, c.z_dim, c.forward_hidden, c.forward_feature, c.num_forward),
@@ -51,7 +53,8 @@ class FBModel:
     """
 
     def __init__(self, forward: ForwardEnsemble, backward: BackwardNet, actor: Actor, obs_mean: torch.Tensor,
-                 obs_std: torch.Tensor, domain: str, config: FBConfig, meta: dict[str, Any] | None = None) -> None:
+                 obs_std: torch.Tensor, domain: str, config: FBConfig,
+                 meta: dict[str, Any] | None = None) -> None:
         self.forward_net, self.backward_net, self.actor = forward, backward, actor
         for m in (forward, backward, actor):
             m.eval()
@@ -96,7 +99,7 @@ class FBModel:
     # ------------------------------------------------------------------ representations
     @torch.no_grad()
     def act(self, obs: Any, z: Any) -> torch.Tensor:
-        """Deterministic ``pi_z(s)``: obs ``(N, obs_dim)``, z ``(N, z_dim)`` -> ``(N, action_dim)`` in (-1, 1)."""
+        """Deterministic ``pi_z(s)``: obs ``(N, obs_dim)``, z ``(N, z_dim)`` -> ``(N, action_dim)``."""
         o, zz = self._tensor(obs, "obs", self.obs_dim), self._tensor(z, "z", self.z_dim)
         self._rows(o, zz)
         return self.actor(self.normalize(o), zz)
@@ -107,7 +110,7 @@ class FBModel:
 
     @torch.no_grad()
     def forward_rep(self, obs: Any, action: Any, z: Any) -> torch.Tensor:
-        """``F(s, a, z)`` reduced over the heads as for the actor (``config.actor_reduction``): ``(N, z_dim)``.
+        """``F(s, a, z)`` reduced over the heads by ``config.actor_reduction``: ``(N, z_dim)``.
 
         With ``min`` the reduction is element-wise over the ``d`` coordinates (the actor's pessimism
         acts on ``F^T z`` instead; use :meth:`q_value` for values).
@@ -160,7 +163,7 @@ class FBModel:
 
     @torch.no_grad()
     def infer_z(self, next_obs: Any, rewards: Any) -> torch.Tensor:
-        """Zero-shot task embedding ``w_r = project(mean_i B(s'_i) r_i)``: ``(N, obs_dim)``, ``(N,)`` -> ``(z_dim,)``.
+        """Zero-shot task embedding ``w_r = project(mean_i B(s'_i) r_i)``: ``(N, ds)``, ``(N,)`` -> ``(d,)``.
 
         The estimate is projected onto the sphere of radius ``sqrt(d)`` (where the actor was trained); the
         direction, which is all ``pi_{w_r}`` and ``argmax_a F^T w_r`` depend on, is unchanged. Rewards
@@ -179,10 +182,13 @@ class FBModel:
         return project(w).float()
 
     def orthonormality_error(self, obs: Any) -> float:
-        """``||E[B B^T] - I||_F / sqrt(d)`` over the observations ``(N, obs_dim)`` (see ``losses.orthonormality_error``)."""
+        """``||E[B B^T] - I||_F / sqrt(d)`` on observations ``(N, obs_dim)`` (losses.orthonormality_error)."""
         return orthonormality_error(self.backward_rep(obs))
 
     # ------------------------------------------------------------------ io
+    def _modules(self) -> tuple[tuple[str, torch.nn.Module], ...]:
+        return (("forward", self.forward_net), ("backward", self.backward_net), ("actor", self.actor))
+
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the model file (parent folders are created). Returns the path."""
         from safetensors.torch import save_file
@@ -190,12 +196,14 @@ class FBModel:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tensors: dict[str, torch.Tensor] = {}
-        for prefix, m in (("forward", self.forward_net), ("backward", self.backward_net), ("actor", self.actor)):
-            tensors.update({f"{prefix}.{k}": v.detach().cpu().contiguous() for k, v in m.state_dict().items()})
+        for prefix, m in self._modules():
+            tensors.update({f"{prefix}.{k}": v.detach().cpu().contiguous()
+                            for k, v in m.state_dict().items()})
         tensors["obs_mean"], tensors["obs_std"] = self.obs_mean.cpu(), self.obs_std.cpu()
         meta = {**self.meta, "domain": self.domain, "obs_dim": self.obs_dim, "action_dim": self.action_dim,
                 "z_dim": self.z_dim, "gamma": self.gamma, "config": self.config.to_dict()}
-        save_file(tensors, str(path), metadata={"format": FORMAT, "version": VERSION, "meta": json.dumps(meta)})
+        header = {"format": FORMAT, "version": VERSION, "meta": json.dumps(meta)}
+        save_file(tensors, str(path), metadata=header)
         return path
 
 
@@ -226,14 +234,17 @@ class FBPolicy(Policy):
             from tdflow.envs import domain_of
 
             if domain_of(task) != self.model.domain:
-                raise TdflowError(f"{source}: FB model is for domain {self.model.domain!r}, not task {task!r}")
+                raise TdflowError(f"{source}: FB model is for domain {self.model.domain!r}, "
+                                  f"not task {task!r}")
         if obs_dim is not None and int(obs_dim) != self.obs_dim:
             raise TdflowError(f"{source}: FB obs_dim is {self.obs_dim}, env has {obs_dim}")
         if action_dim is not None and int(action_dim) != self.action_dim:
             raise TdflowError(f"{source}: FB action_dim is {self.action_dim}, env has {action_dim}")
 
 
-def load_fb(path: str | os.PathLike[str], domain: str | None = None, device: str | torch.device = "cpu") -> FBModel:
+def load_fb(
+    path: str | os.PathLike[str], domain: str | None = None, device: str | torch.device = "cpu"
+) -> FBModel:
     """Load an FB file; with ``domain``, check it (one-line TdflowError on any mismatch or bad file)."""
     from safetensors import SafetensorError, safe_open
     from safetensors.torch import load_file

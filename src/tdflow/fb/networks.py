@@ -51,7 +51,7 @@ class EnsembleLayerNorm(nn.Module):
 
 
 class Embedding(nn.Module):
-    """Input branch ``Linear -> LN -> tanh -> Linear -> ReLU`` for ``n`` members: ``(n, B, i) -> (n, B, o)``."""
+    """Input branch ``Linear -> LN -> tanh -> Linear -> ReLU``, n members: ``(n, B, i) -> (n, B, o)``."""
 
     def __init__(self, n: int, in_features: int, hidden: int, out_features: int) -> None:
         super().__init__()
@@ -76,9 +76,13 @@ class Trunk(nn.Module):
 
 
 class ForwardEnsemble(nn.Module):
-    """``F_k(s_n, a, z) in R^d`` for ``k = 1..n``: obs_n ``(B, ds)``, action ``(B, da)``, z ``(B, d)`` -> ``(n, B, d)``."""
+    """``F_k(s_n, a, z) in R^d``, ``k = 1..n``: obs_n ``(B, ds)``, action ``(B, da)``, z ``(B, d)``.
 
-    def __init__(self, obs_dim: int, action_dim: int, z_dim: int, hidden: int, feature: int, n: int = 2) -> None:
+    Returns ``(n, B, d)``.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, z_dim: int, hidden: int, feature: int,
+                 n: int = 2) -> None:
         super().__init__()
         self.n = n
         self.phi_sa = Embedding(n, obs_dim + action_dim, hidden, feature)
@@ -92,7 +96,7 @@ class ForwardEnsemble(nn.Module):
 
 
 class BackwardNet(nn.Module):
-    """``B(s_n) = sqrt(d) * b(s_n) / ||b(s_n)||``: obs_n ``(B, ds)`` -> ``(B, d)`` with ``||B|| = sqrt(d)``."""
+    """``B(s_n) = sqrt(d) * b(s_n) / ||b(s_n)||``: obs_n ``(B, ds)`` -> ``(B, d)``, ``||B|| = sqrt(d)``."""
 
     def __init__(self, obs_dim: int, z_dim: int, hidden: tuple[int, ...]) -> None:
         super().__init__()
@@ -111,7 +115,7 @@ class BackwardNet(nn.Module):
 
 
 class Actor(nn.Module):
-    """``pi(s_n, z) = tanh(trunk([phi(s_n), psi(s_n, z)]))``: ``(B, ds)``, ``(B, d)`` -> ``(B, da)`` in (-1, 1)."""
+    """``pi(s_n, z) = tanh(trunk([phi(s_n), psi(s_n, z)]))``: ``(B, ds)``, ``(B, d)`` -> ``(B, da)``."""
 
     def __init__(self, obs_dim: int, action_dim: int, z_dim: int, hidden: int, feature: int) -> None:
         super().__init__()

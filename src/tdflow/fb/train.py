@@ -41,7 +41,8 @@ STD_FLOOR = 1e-3  # keeps (near-)constant observation features from being blown 
 class FBLearner:
     """Online and target FB networks with their optimisers; all randomness comes from ``seed``."""
 
-    def __init__(self, data: Transitions, config: FBConfig, seed: int = 0, device: str | torch.device = "cpu") -> None:
+    def __init__(self, data: Transitions, config: FBConfig, seed: int = 0,
+                 device: str | torch.device = "cpu") -> None:
         self.config = c = config
         dev = torch.device(device)
         ds, da = data.state_dim, data.action_dim
@@ -75,7 +76,7 @@ class FBLearner:
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
 
     def update(self) -> dict[str, torch.Tensor]:
-        """One FB step (and an actor step every ``policy_update_freq``); detached scalar metrics, no host sync."""
+        """One FB step (and an actor step every ``policy_update_freq``); detached metrics, no host sync."""
         c, g = self.config, self.generator
         idx = torch.randint(self.obs_n.shape[0], (c.batch_size,), generator=g, device=self.device)
         s, a, s2 = self.obs_n[idx], self.action[idx], self.next_obs_n[idx]
@@ -146,9 +147,11 @@ def _check_data(data: Any, domain: str) -> None:
     spec = make(next(t for t in task_names() if t.startswith(domain + "-"))).spec
     if (data.state_dim, data.action_dim) != (spec.obs_dim, spec.action_dim):
         raise TdflowError(f"train_fb: data has obs_dim {data.state_dim}, action_dim {data.action_dim}; the "
-                          f"{domain} env has {spec.obs_dim}, {spec.action_dim} (pass env observations, not GHM states)")
+                          f"{domain} env has {spec.obs_dim}, {spec.action_dim} "
+                          "(pass env observations, not GHM states)")
     if data.action.abs().max() > 1.0 + 1e-5:
-        raise TdflowError(f"train_fb: actions must lie in [-1, 1], max |a| = {float(data.action.abs().max()):.3g}")
+        raise TdflowError(f"train_fb: actions must lie in [-1, 1], "
+                          f"max |a| = {float(data.action.abs().max()):.3g}")
 
 
 def train_fb(
@@ -167,7 +170,7 @@ def train_fb(
     Args:
         data: ``Transitions(obs (N, obs_dim), action (N, action_dim), next_obs (N, obs_dim))``.
         domain: maze, walker, cheetah or quadruped (the dims are checked against its env).
-        preset: ``"paper"``, ``"cpu"`` or ``"tiny"`` (per domain, :func:`get_fb_preset`) or an :class:`FBConfig`.
+        preset: ``"paper"``, ``"cpu"`` or ``"tiny"`` (per domain, :func:`get_fb_preset`), or an FBConfig.
         steps: overrides ``config.steps``; ``overrides``: any other :class:`FBConfig` field.
 
     Returns:
@@ -179,12 +182,16 @@ def train_fb(
     _check_data(data, domain)
     if steps is not None:
         overrides["steps"] = steps
-    config = preset.replace(**overrides) if isinstance(preset, FBConfig) else get_fb_preset(domain, preset, **overrides)
+    if isinstance(preset, FBConfig):
+        config = preset.replace(**overrides)
+    else:
+        config = get_fb_preset(domain, preset, **overrides)
     learner = FBLearner(data, config, seed=seed, device=device)
     t0, c0 = time.perf_counter(), time.process_time()
     sums: dict[str, torch.Tensor] = {}
     last: dict[str, float] = {}
-    bar = tqdm(range(config.steps), desc=f"fb {domain}", disable=not progress, file=sys.stderr, mininterval=1.0)
+    bar = tqdm(range(config.steps), desc=f"fb {domain}", disable=not progress, file=sys.stderr,
+               mininterval=1.0)
     for i in bar:
         for k, v in learner.update().items():
             sums[k] = sums[k] + v if k in sums else v
