@@ -242,6 +242,8 @@ def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: boo
             continue
         w_r, pool, n_r = infer_task(fb, data_dir, task, gcfg.reward_samples, seed)
         for name, method, cand in mine:
+            if (rows_dir / f"{row_id(task, name, cand, seed)}.json").is_file():
+                continue  # another worker on the same folder finished it meanwhile
             if name == "fb":
                 planner, cfg = FBZeroShot(fb, task, w_r), None
             elif name == "fb-gpi":
