@@ -26,10 +26,11 @@ class _FixedZPolicy(Policy):
 class StandInFB:
     def __init__(self, obs_dim: int = 4, action_dim: int = 2, z_dim: int = 8, domain: str = "maze",
                  gamma: float = 0.99, seed: int = 0) -> None:
-        self.obs_dim, self.action_dim, self.z_dim, self.domain, self.gamma = obs_dim, action_dim, z_dim, domain, gamma
+        self.obs_dim, self.action_dim, self.z_dim = obs_dim, action_dim, z_dim
+        self.domain, self.gamma = domain, gamma
         g = torch.Generator().manual_seed(seed)
         self.w_pi = torch.randn(obs_dim + z_dim, action_dim, generator=g) / math.sqrt(obs_dim + z_dim)
-        self.w_f = torch.randn(obs_dim + action_dim + z_dim, z_dim, generator=g) / math.sqrt(obs_dim + action_dim)
+        self.w_f = torch.randn(obs_dim + action_dim + z_dim, z_dim, generator=g) / math.sqrt(obs_dim + 2)
         self.w_b = torch.randn(obs_dim, z_dim, generator=g)
 
     def project(self, z: torch.Tensor) -> torch.Tensor:
@@ -51,7 +52,8 @@ class StandInFB:
     def sample_z_uniform(self, n: int, generator: torch.Generator) -> torch.Tensor:
         return self.project(torch.randn(n, self.z_dim, generator=generator))
 
-    def sample_z(self, n: int, generator: torch.Generator, obs_pool: torch.Tensor | None = None) -> torch.Tensor:
+    def sample_z(self, n: int, generator: torch.Generator, obs_pool: torch.Tensor | None = None
+                 ) -> torch.Tensor:
         z = self.sample_z_uniform(n, generator)
         if obs_pool is not None:
             goal = torch.rand(n, generator=generator) < 0.5
@@ -63,5 +65,6 @@ class StandInFB:
         b = self.backward_rep(torch.as_tensor(next_obs, dtype=torch.float32))
         return (b * torch.as_tensor(rewards, dtype=torch.float32)[:, None]).mean(0)
 
-    def q_value(self, obs: torch.Tensor, action: torch.Tensor, z: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    def q_value(self, obs: torch.Tensor, action: torch.Tensor, z: torch.Tensor, w: torch.Tensor
+                ) -> torch.Tensor:
         return (self.forward_rep(obs, action, z) * w).sum(-1)

@@ -1,4 +1,4 @@
-"""GHM-GPI (eq. 15), its candidates and the FB / FB-GPI baselines, on hand-made stand-ins and a tiny real GHM."""
+"""GHM-GPI (eq. 15), its candidates and the FB / FB-GPI baselines, on stand-ins and a tiny real GHM."""
 
 from __future__ import annotations
 
@@ -138,7 +138,7 @@ def test_w_r_wins_when_it_is_the_best():
     fb, w = _fb_and_w()
     w_r = project_w_r(fb, w)
     ghm = ShiftGHM(scale=0.0)  # every candidate gets the same value ...
-    planner = GPIPlanner(ghm, fb, "maze-loop", w, gpi_preset("tiny", num_candidates=8), reward=lambda x: x[..., 0])
+    planner = GPIPlanner(ghm, fb, "maze-loop", w, gpi_preset("tiny", num_candidates=8), reward=reward_x0)
     planner(OBS)
     assert np.all(planner.choices[0] == 0)  # ... and ties go to the first, w_r
     torch.testing.assert_close(planner.z_star, w_r.expand(3, Z))
@@ -192,7 +192,9 @@ def test_replan_every_k_holds_z_star():
 def test_noisy_gpi_is_seeded():
     fb, w = _fb_and_w()
     cfg = gpi_preset("tiny", num_candidates=8, num_samples=2, candidates="local")
-    run = lambda s: GPIPlanner(ShiftGHM(noise=1.0), fb, "maze-loop", w, cfg, seed=s, reward=reward_x0)(OBS)  # noqa: E731
+    def run(seed):
+        return GPIPlanner(ShiftGHM(noise=1.0), fb, "maze-loop", w, cfg, seed=seed, reward=reward_x0)(OBS)
+
     torch.testing.assert_close(run(1), run(1))
     assert not torch.equal(run(1), run(2))
 
@@ -206,8 +208,11 @@ def test_fb_gpi_scores_with_fb_q_value():
     planner = FBGPIPlanner(fb, "maze-loop", w, cfg, seed=3)
     a = planner(OBS)
     z, w_r = planner.last_candidates, project_w_r(fb, w)
-    ref = torch.stack([torch.stack([fb.q_value(OBS[e:e + 1], fb.act(OBS[e:e + 1], z[e, k:k + 1]), z[e, k:k + 1],
-                                                w_r[None]) for k in range(10)]).reshape(10) for e in range(3)])
+    def one(e, k):  # one candidate in one state, unbatched
+        s, zk = OBS[e:e + 1], z[e, k:k + 1]
+        return fb.q_value(s, fb.act(s, zk), zk, w_r[None])[0]
+
+    ref = torch.stack([torch.stack([one(e, k) for k in range(10)]) for e in range(3)])
     torch.testing.assert_close(planner.last_values, ref)
     torch.testing.assert_close(fb_values(fb, OBS, z, w_r), ref)
     best = ref.argmax(1)

@@ -63,8 +63,8 @@ def ghms(standin, maze_dir, tmp_path):
 
 def _plan(standin, maze_dir, tmp_path, *extra):
     js = tmp_path / "res.json"
-    rc = main(["plan", TASK, "--fb", str(standin), "--data", str(maze_dir), "--preset", "tiny", "--episodes", "1",
-               "--replan-every", "25", "--json", str(js), "--no-progress", *extra])
+    rc = main(["plan", TASK, "--fb", str(standin), "--data", str(maze_dir), "--preset", "tiny",
+               "--episodes", "1", "--replan-every", "25", "--json", str(js), "--no-progress", *extra])
     return rc, (json.loads(js.read_text()) if rc == 0 else None)
 
 
@@ -104,9 +104,10 @@ def test_plan_bad_input(ghms, standin, maze_dir, tmp_path, capsys):
     assert "quadruped" in _error(capsys, ["plan", "quadruped-run", *base, *g])
     assert "unknown task" in _error(capsys, ["plan", "maze-lop", *base, *g])
     assert "--ghm FILE is required" in _error(capsys, ["plan", TASK, *base])
-    assert "--ghm-switch FILE is required" in _error(capsys, ["plan", TASK, *base, *g, "--planner", "switching"])
+    sw = ["--planner", "switching"]
+    assert "--ghm-switch FILE is required" in _error(capsys, ["plan", TASK, *base, *g, *sw])
     assert "uses no GHM" in _error(capsys, ["plan", TASK, *base, *g, "--planner", "fb"])
-    assert "does not apply" in _error(capsys, ["plan", TASK, *base, *g, "--planner", "switching", "--num-samples", "3"])
+    assert "does not apply" in _error(capsys, ["plan", TASK, *base, *g, *sw, "--num-samples", "3"])
     assert "below" in _error(capsys, ["plan", TASK, *base, *g, "--planner", "switching", "--ghm-switch",
                                       str(ghms["0.99"])])
     assert "checkpoint" in _error(capsys, ["plan", TASK, *base, "--ghm", str(standin)])
@@ -123,13 +124,14 @@ def test_plan_bad_input(ghms, standin, maze_dir, tmp_path, capsys):
 
 
 def test_train_ghm_bad_input(standin, maze_dir, tmp_path, capsys):
-    assert "quadruped" in _error(capsys, ["train-ghm", "quadruped", "--fb", str(standin), "--data", str(maze_dir)])
-    assert "unknown domain" in _error(capsys, ["train-ghm", "mase", "--fb", str(standin), "--data", str(maze_dir)])
-    assert "gamma" in _error(capsys, ["train-ghm", "maze", "--fb", str(standin), "--data", str(maze_dir),
-                                      "--gamma", "1.0"])
+    d = ["--data", str(maze_dir)]
+    assert "quadruped" in _error(capsys, ["train-ghm", "quadruped", "--fb", str(standin), *d])
+    assert "unknown domain" in _error(capsys, ["train-ghm", "mase", "--fb", str(standin), *d])
+    assert "gamma" in _error(capsys, ["train-ghm", "maze", "--fb", str(standin), *d, "--gamma", "1.0"])
+    assert "--resume needs" in _error(capsys, ["train-ghm", "maze", "--fb", str(standin), *d, "--resume"])
     walker_fb = tmp_path / "walker_fb.safetensors"
     walker_fb.write_text("walker")
-    assert "domain 'walker'" in _error(capsys, ["train-ghm", "maze", "--fb", str(walker_fb), "--data", str(maze_dir)])
+    assert "domain 'walker'" in _error(capsys, ["train-ghm", "maze", "--fb", str(walker_fb), *d])
 
 
 def test_train_ghm_resumes_from_its_checkpoint(standin, maze_dir, tmp_path):
@@ -145,9 +147,11 @@ def test_train_ghm_resumes_from_its_checkpoint(standin, maze_dir, tmp_path):
 
 def test_plan_latency_only(ghms, standin, maze_dir, tmp_path, capsys):
     js = tmp_path / "lat.json"
-    rc = main(["plan", TASK, "--fb", str(standin), "--data", str(maze_dir), "--preset", "tiny", "--episodes", "2",
-               "--ghm", str(ghms["0.99"]), "--latency-steps", "3", "--json", str(js), "--no-progress"])
+    rc = main(["plan", TASK, "--fb", str(standin), "--data", str(maze_dir), "--preset", "tiny",
+               "--episodes", "2", "--ghm", str(ghms["0.99"]), "--latency-steps", "3", "--json", str(js),
+               "--no-progress"])
     assert rc == 0
     assert "3 env steps of 2 episode(s)" in capsys.readouterr().out
     lat = json.loads(js.read_text())["latency"]
-    assert lat["planning_steps"] == 3 and lat["episodes_per_step"] == 2 and lat["wall_max_s"] >= lat["wall_mean_s"]
+    assert lat["planning_steps"] == 3 and lat["episodes_per_step"] == 2
+    assert lat["wall_max_s"] >= lat["wall_mean_s"] > 0

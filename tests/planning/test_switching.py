@@ -2,8 +2,8 @@
 
 States are encoded as a 1-D float coordinate (the state index), an embedding ``z`` as a 1-D float
 (the policy index). The successor measures are the closed form
-``m^π_γ(·|s, a) = (1 − γ) P(·|s, a) (I − γ P_π)^{-1}``; the reference value is computed independently
-on the augmented (state × mode) Markov chain of the switching policy.
+``m^π_γ(·|s, a) = (1 − γ) P(·|s, a) (I − γ P_π)^{-1}``; the reference value is computed
+independently on the augmented (state × mode) Markov chain of the switching policy.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def _successor(p, pol, g):
 
 
 def _switching_value_chain(p, r, pol1, pol2, gamma, beta):
-    """``Q^sw(s, π1(s))`` from the augmented chain on (state, mode): mode 0 follows π1, mode 1 follows π2."""
+    """``Q^sw(s, π1(s))`` from the augmented chain on (state, mode): mode 0 follows π1, mode 1 π2."""
     p1, p2 = p[np.arange(S), pol1], p[np.arange(S), pol2]
     aug = np.zeros((2 * S, 2 * S))
     aug[:S, :S], aug[:S, S:] = beta * p1, (1 - beta) * p1  # the switch coin is tossed on arrival

@@ -70,10 +70,11 @@ class FBZeroShot(Policy):
 
     def check_compatible(self, task: str, obs_dim: int, action_dim: int, source: str = "env") -> None:
         if task != self.task:
-            raise TdflowError(f"{source}: this policy is FB's zero-shot policy for {self.task!r}, not {task!r}")
+            raise TdflowError(f"{source}: this policy is FB's zero-shot policy for {self.task!r}, "
+                              f"not {task!r}")
         if (int(obs_dim), int(action_dim)) != (self.obs_dim, self.action_dim):
-            raise TdflowError(f"{source}: obs/action dims ({obs_dim}, {action_dim}) differ from the FB model's "
-                              f"({self.obs_dim}, {self.action_dim})")
+            raise TdflowError(f"{source}: obs/action dims ({obs_dim}, {action_dim}) differ from the FB "
+                              f"model's ({self.obs_dim}, {self.action_dim})")
         self.reset()
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:

@@ -8,9 +8,9 @@ three ``D(W)`` of the paper:
 * ``random``: uniform on the sphere (``fb.sample_z_uniform``);
 * ``local``: ``w_r`` perturbed by the uniform distribution, ``project(w_r + U[−σ, σ]^d)`` with
   ``σ = local_scale`` (default 1.0). On the sphere of radius √d a coordinate has RMS 1, so σ = 1 adds
-  a perturbation of norm ``σ √(d/3)`` ≈ 0.58 ‖w_r‖: the candidates sit at a cosine similarity of about
-  ``1/√(1 + σ²/3)`` ≈ 0.87 (about 30°) from ``w_r``, whatever ``d``. σ → 0 gives copies of ``w_r``;
-  σ ≫ 1 approaches ``random``;
+  a perturbation of norm ``σ √(d/3)`` ≈ 0.58 ‖w_r‖: the candidates sit at a cosine similarity of
+  about ``1/√(1 + σ²/3)`` ≈ 0.87 (about 30°) from ``w_r``, whatever ``d``. σ → 0 gives copies of
+  ``w_r``; σ ≫ 1 approaches ``random``;
 * ``train``: FB's own training distribution (``fb.sample_z(n, generator, obs_pool)``; in the maze half of
   it are goal embeddings ``B(s)`` of dataset states, Table 8), with the dataset's observations as
   ``obs_pool``.
@@ -33,7 +33,8 @@ CANDIDATE_KINDS = ("random", "local", "train")
 def check_kind(kind: str) -> str:
     """``kind`` if it names a candidate distribution D(W), else a one-line TdflowError."""
     if kind not in CANDIDATE_KINDS:
-        raise TdflowError(f"unknown candidate distribution {kind!r}; choose from {', '.join(CANDIDATE_KINDS)}")
+        raise TdflowError(f"unknown candidate distribution {kind!r}; "
+                          f"choose from {', '.join(CANDIDATE_KINDS)}")
     return kind
 
 
@@ -41,7 +42,8 @@ def project_w_r(fb: Any, w_r: Any) -> torch.Tensor:
     """``w_r`` ``(z_dim,)`` (or ``(1, z_dim)``) as a float32 tensor on FB's sphere -> ``(z_dim,)``."""
     w = torch.as_tensor(w_r, dtype=torch.float32).reshape(-1)
     if w.shape != (int(fb.z_dim),):
-        raise TdflowError(f"w_r must have shape ({fb.z_dim},) for this FB model, got {tuple(torch.as_tensor(w_r).shape)}")
+        got = tuple(torch.as_tensor(w_r).shape)
+        raise TdflowError(f"w_r must have shape ({fb.z_dim},) for this FB model, got {got}")
     if not torch.isfinite(w).all() or float(w.norm()) == 0.0:
         raise TdflowError("w_r must be a finite, non-zero vector (did the reward inference see any reward?)")
     return fb.project(w[None])[0].float()
@@ -80,5 +82,6 @@ def draw_candidates(kind: str, fb: Any, w_r: torch.Tensor, k: int, generator: to
         draws = fb.sample_z(n, generator, obs_pool=obs_pool)
     draws = torch.as_tensor(draws, dtype=torch.float32).reshape(n, -1)
     if draws.shape[1] != w_r.shape[0]:
-        raise TdflowError(f"D(W) = {kind!r} returned embeddings of width {draws.shape[1]}, expected {w_r.shape[0]}")
+        raise TdflowError(f"D(W) = {kind!r} returned embeddings of width {draws.shape[1]}, "
+                          f"expected {w_r.shape[0]}")
     return torch.cat([w_r[None], draws.to(w_r.device)])

@@ -32,31 +32,33 @@ PLANNERS = ("gpi", "fb", "fb-gpi", "switching")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("task", help="task name, e.g. maze-loop (see `tdflow tasks`)")
     parser.add_argument("--fb", required=True, help="FB model file (`tdflow train-fb`)")
-    parser.add_argument("--ghm", default=None, help="policy-conditioned GHM at the task discount (`tdflow train-ghm`)")
-    parser.add_argument("--ghm-switch", default=None, help="switching planner: the GHM at the lower discount γβ")
+    parser.add_argument("--ghm", default=None,
+                        help="policy-conditioned GHM at the task discount (`tdflow train-ghm`)")
+    parser.add_argument("--ghm-switch", default=None,
+                        help="switching planner: the GHM at the lower discount γβ")
     parser.add_argument("--planner", default="gpi", choices=PLANNERS, help="default gpi")
     parser.add_argument("--candidates", default=None, choices=("random", "local", "train"),
                         help="candidate distribution D(W) (default: the preset's, train)")
     parser.add_argument("--preset", default="cpu", help="planner preset: cpu, paper or tiny (default cpu)")
-    parser.add_argument("--episodes", type=int, default=None, help="simulator episodes (default: the preset's)")
-    parser.add_argument("--num-candidates", type=int, default=None, help="K, w_r included (overrides the preset)")
+    parser.add_argument("--episodes", type=int, default=None, help="simulator episodes (default: preset's)")
+    parser.add_argument("--num-candidates", type=int, default=None, help="K, w_r included (overrides preset)")
     parser.add_argument("--num-samples", type=int, default=None, help="GHM samples per candidate (gpi)")
-    parser.add_argument("--num-outer", type=int, default=None, help="switching: samples of the γβ GHM per z1")
-    parser.add_argument("--num-inner", type=int, default=None, help="switching: γ-GHM samples per outer sample")
+    parser.add_argument("--num-outer", type=int, default=None, help="switching: γβ-GHM samples per z1")
+    parser.add_argument("--num-inner", type=int, default=None, help="switching: γ-GHM samples per outer one")
     parser.add_argument("--replan-every", type=int, default=None, help="plan every k env steps, holding z*")
-    parser.add_argument("--local-scale", type=float, default=None, help="σ of the local perturbation U[-σ, σ]^d")
+    parser.add_argument("--local-scale", type=float, default=None, help="σ of the local U[-σ,σ]^d")
     parser.add_argument("--no-redraw", action="store_true", help="draw the candidates once per episode")
-    parser.add_argument("--reward-samples", type=int, default=None, help="transitions for w_r (overrides the preset)")
+    parser.add_argument("--reward-samples", type=int, default=None, help="transitions for w_r (overrides)")
     parser.add_argument("--data", default=None,
                         help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
                         "datasets/<domain>/rnd)")
     parser.add_argument("--seed", type=int, default=0, help="planner seed: candidates, GHM noise, w_r subset")
-    parser.add_argument("--eval-seed", type=int, default=1000, help="env seed of the first episode (default 1000)")
+    parser.add_argument("--eval-seed", type=int, default=1000, help="env seed of the first episode (1000)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--latency-steps", type=int, default=None,
-                        help="only time this many planning steps from the episodes' start states (no returns)")
+                        help="only time this many env steps from the episodes' start states (no returns)")
     parser.add_argument("--json", default=None, help="also write the results (returns, latency, config) here")
 
 
@@ -65,11 +67,10 @@ def _config(args: argparse.Namespace) -> Any:
     from tdflow.planning.switching import switching_preset
 
     over: dict[str, Any] = {}
-    for flag, field in (("candidates", "candidates"), ("episodes", "episodes"), ("num_candidates", "num_candidates"),
-                        ("replan_every", "replan_every"), ("local_scale", "local_scale"),
-                        ("reward_samples", "reward_samples")):
-        if getattr(args, flag) is not None:
-            over[field] = getattr(args, flag)
+    fields = ("candidates", "episodes", "num_candidates", "replan_every", "local_scale", "reward_samples")
+    for field in fields:
+        if getattr(args, field) is not None:
+            over[field] = getattr(args, field)
     if args.no_redraw:
         over["redraw"] = False
     own = ("num_outer", "num_inner") if args.planner == "switching" else ("num_samples",)
@@ -137,7 +138,8 @@ def _latency_line(lat: dict[str, Any]) -> str:
         return "no planning steps"
     e = max(1, lat["episodes_per_step"])
     return (f"planning latency per step ({lat['planning_steps']} steps, {e} episodes per batched call): "
-            f"wall {lat['wall_mean_s']:.3f} s (median {lat['wall_median_s']:.3f}, max {lat['wall_max_s']:.3f}), "
+            f"wall {lat['wall_mean_s']:.3f} s (median {lat['wall_median_s']:.3f}, "
+            f"max {lat['wall_max_s']:.3f}), "
             f"CPU {lat['cpu_mean_s']:.3f} s; per episode-state {lat['cpu_mean_s'] / e * 1e3:.1f} ms CPU")
 
 
@@ -168,7 +170,8 @@ def run(args: argparse.Namespace) -> int:
     if args.latency_steps is not None:
         return _latency_only(args, cfg, planner, data_dir, n)
     t0, c0 = time.perf_counter(), time.process_time()
-    returns = evaluate_return(planner, args.task, cfg.episodes, seed=args.eval_seed, progress=not args.no_progress)
+    returns = evaluate_return(planner, args.task, cfg.episodes, seed=args.eval_seed,
+                              progress=not args.no_progress)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     lat, choice = planner.latency_summary(), planner.choice_summary()
     ci = bootstrap_ci(np.asarray(returns, np.float64))  # 95 % percentile bootstrap of the mean over episodes
@@ -178,8 +181,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         result = {"task": args.task, "planner": args.planner, "preset": args.preset,
                   "config": cfg.to_dict() if args.planner != "fb" else None, "fb": args.fb, "ghm": args.ghm,
-                  "ghm_switch": args.ghm_switch, "data": str(data_dir), "reward_samples": n, "seed": args.seed,
-                  "eval_seed": args.eval_seed, "returns": np.asarray(returns).tolist(),
+                  "ghm_switch": args.ghm_switch, "data": str(data_dir), "reward_samples": n,
+                  "seed": args.seed, "eval_seed": args.eval_seed, "returns": np.asarray(returns).tolist(),
                   "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
                   "return_ci95": [ci.lo, ci.hi],
                   "latency": lat, "choices": choice, "eval_seconds": {"wall": wall, "cpu": cpu},
@@ -225,7 +228,7 @@ def _describe(planner: str, cfg: Any) -> str:
     if planner == "fb":
         return "follow pi_{w_r}"
     if planner == "switching":
-        return (f"{cfg.num_candidates}² pairs from {cfg.candidates}, {cfg.num_outer} outer × {cfg.num_inner} "
-                f"inner samples, replan every {cfg.replan_every}")
+        return (f"{cfg.num_candidates}² pairs from {cfg.candidates}, {cfg.num_outer} outer × "
+                f"{cfg.num_inner} inner samples, replan every {cfg.replan_every}")
     extra = f" × {cfg.num_samples} samples" if planner == "gpi" else ""
     return f"{cfg.num_candidates} candidates from {cfg.candidates}{extra}, replan every {cfg.replan_every}"

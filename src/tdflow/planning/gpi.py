@@ -3,7 +3,7 @@
 At a planning step in state ``s`` every candidate embedding ``z`` (``w_r`` and ``K − 1`` draws from
 D(W), :mod:`tdflow.planning.candidates`) is scored by the GHM's Q estimate of its own first action::
 
-    Q̂(s, π_z(s); z) = (1 − γ)^{-1} · mean_{i=1..M} r(X_i),   X_i ~ m̃(· | s, π_z(s), z)        (eq. 2)
+    Q̂(s, π_z(s); z) = (1 − γ)^{-1} · mean_{i=1..M} r(X_i),   X_i ~ m̃(· | s, π_z(s), z)    (eq. 2)
 
 and the agent acts with ``π_{z*}(s)``, ``z* = argmax_z Q̂``. The candidates of all ``E`` lockstep
 episodes and all their ``M`` samples go through the GHM as one batch, cut into network calls of at most
@@ -54,7 +54,7 @@ class CandidateConfig:
     ode_steps: int | None = None
     """GHM sampling steps; ``None`` = the method's default (10 midpoint steps, dt = 0.1, Table 5)."""
     chunk: int | None = None
-    """At most this many GHM rows (conditions × samples) per network call; ``None`` = :func:`default_chunk`."""
+    """Most GHM rows (conditions × samples) per network call; ``None`` = :func:`default_chunk`."""
     reward_samples: int = 250_000
     """Reward-labelled transitions for ``w_r = E[B(S') R]`` (Table 8; capped by the dataset)."""
 
@@ -159,7 +159,8 @@ def policy_samples(ghm: Any, act: Callable[[torch.Tensor, torch.Tensor], torch.T
     """
     a = act(x, z)
     per = max(1, int(chunk) // int(n))
-    out = [ghm.sample(xc, ac, n, z=zc, generator=generator, num_steps=ode_steps, chunk=max(int(chunk), int(n)))
+    rows = max(int(chunk), int(n))
+    out = [ghm.sample(xc, ac, n, z=zc, generator=generator, num_steps=ode_steps, chunk=rows)
            for xc, ac, zc in zip(x.split(per), a.split(per), z.split(per))]
     return torch.cat(out, dim=1).to(x.device)
 
@@ -167,7 +168,7 @@ def policy_samples(ghm: Any, act: Callable[[torch.Tensor, torch.Tensor], torch.T
 def ghm_values(ghm: Any, act: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], reward: RewardFn,
                obs: torch.Tensor, z: torch.Tensor, num_samples: int, generator: torch.Generator | None = None,
                chunk: int = 65_536, ode_steps: int | None = None) -> torch.Tensor:
-    """GHM value of each candidate (eq. 15): ``(1 − γ)^{-1} mean_i r(X_i)``, ``X_i ~ m̃(·|s, π_z(s), z)``.
+    """GHM value of each candidate (eq. 15): ``(1 − γ)^{-1} mean_i r(X_i)``, ``X_i ~ m̃(·|s,π_z(s),z)``.
 
     Args:
         ghm: policy-conditioned GHM (``sample(obs, action, n, z=...)``, ``gamma``).
@@ -196,9 +197,9 @@ def task_domain(task: str) -> str:
 
     domain = domain_of(task)
     if domain == "quadruped":
-        raise TdflowError(f"{task}: GHM planning needs the GHM state to equal the observation; the quadruped's "
-                          "GHM state adds the root height and quaternion from the physics (envs.ghm_state), "
-                          "which a policy does not see")
+        raise TdflowError(f"{task}: GHM planning needs the GHM state to equal the observation; the "
+                          "quadruped's GHM state adds the root height and quaternion from the physics "
+                          "(envs.ghm_state), which a policy does not see")
     return domain
 
 
@@ -225,10 +226,11 @@ def check_ghm(ghm: Any, fb: Any, domain: str, name: str = "GHM") -> None:
     if z_dim == 0:
         raise TdflowError(f"the {name} is not policy-conditioned (train it with `tdflow train-ghm`)")
     if z_dim != int(fb.z_dim):
-        raise TdflowError(f"the {name} is conditioned on z of width {z_dim}, the FB model has z_dim {fb.z_dim}")
+        raise TdflowError(f"the {name} is conditioned on z of width {z_dim}, "
+                          f"the FB model has z_dim {fb.z_dim}")
     if (int(ghm.state_dim), int(ghm.action_dim)) != (int(fb.obs_dim), int(fb.action_dim)):
-        raise TdflowError(f"the {name} has state/action dims ({ghm.state_dim}, {ghm.action_dim}); the FB model "
-                          f"has ({fb.obs_dim}, {fb.action_dim})")
+        raise TdflowError(f"the {name} has state/action dims ({ghm.state_dim}, {ghm.action_dim}); "
+                          f"the FB model has ({fb.obs_dim}, {fb.action_dim})")
 
 
 def _episode_generator(seed: int, episode: int, stream: int) -> torch.Generator:
@@ -269,7 +271,8 @@ class CandidatePlanner(Policy):
             obs_pool = torch.as_tensor(obs_pool, dtype=torch.float32)
         self.obs_pool = obs_pool
         # a probe draw now, so that a D(W) that cannot be drawn (e.g. ``train`` without a pool) fails here
-        draw_candidates(cfg.candidates, fb, self.w_r, 2, torch.Generator().manual_seed(0), obs_pool, cfg.local_scale)
+        draw_candidates(cfg.candidates, fb, self.w_r, 2, torch.Generator().manual_seed(0), obs_pool,
+                        cfg.local_scale)
         self.reset()
 
     # ------------------------------------------------------------------ to override
@@ -294,8 +297,8 @@ class CandidatePlanner(Policy):
         if task != self.task:
             raise TdflowError(f"{source}: this planner maximises the reward of {self.task!r}, not {task!r}")
         if (int(obs_dim), int(action_dim)) != (self.obs_dim, self.action_dim):
-            raise TdflowError(f"{source}: obs/action dims ({obs_dim}, {action_dim}) differ from the planner's "
-                              f"({self.obs_dim}, {self.action_dim})")
+            raise TdflowError(f"{source}: obs/action dims ({obs_dim}, {action_dim}) differ from the "
+                              f"planner's ({self.obs_dim}, {self.action_dim})")
         self.reset()
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
@@ -304,8 +307,8 @@ class CandidatePlanner(Policy):
             self.num_envs = e
             self._gens = [_episode_generator(self.seed, i, 0) for i in range(e)]
         elif e != self.num_envs:
-            raise TdflowError(f"the planner runs {self.num_envs} episodes in lockstep but got {e} observations; "
-                              "call reset() before starting a new set of episodes")
+            raise TdflowError(f"the planner runs {self.num_envs} episodes in lockstep but got {e} "
+                              "observations; call reset() before starting a new set of episodes")
         if self.t % self.cfg.replan_every == 0:
             self._plan(obs)
         self.t += 1
@@ -314,7 +317,7 @@ class CandidatePlanner(Policy):
 
     # ------------------------------------------------------------------ internals
     def _candidates(self) -> torch.Tensor:
-        """``(E, K, dz)`` candidates for this planning step (fresh, or the episode's set if not ``redraw``)."""
+        """``(E, K, dz)`` candidates of this planning step (fresh, or the episode's if not ``redraw``)."""
         if self._z is None or self.cfg.redraw:
             self._z = torch.stack([
                 draw_candidates(self.cfg.candidates, self.fb, self.w_r, self.cfg.num_candidates, g,
@@ -326,7 +329,8 @@ class CandidatePlanner(Policy):
         z = self._candidates()
         values = self.score(obs, z)
         if values.shape != z.shape[:2]:
-            raise TdflowError(f"{type(self).__name__}.score returned {tuple(values.shape)}, expected {tuple(z.shape[:2])}")
+            raise TdflowError(f"{type(self).__name__}.score returned {tuple(values.shape)}, "
+                              f"expected {tuple(z.shape[:2])}")
         idx = values.argmax(dim=1)
         self.z_star = z[torch.arange(z.shape[0]), idx]
         self.last_values, self.last_candidates = values, z

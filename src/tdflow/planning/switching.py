@@ -2,11 +2,12 @@
 Geometric Policy Composition"), on two policy-conditioned GHMs.
 
 A switching policy ``(z1, z2)`` follows ``π_{z1}``; after every step it switches for good to ``π_{z2}``
-with probability ``1 − β``. With the switch time ``T`` (``P(T = j) = (1 − β) β^{j−1}``, ``j ≥ 1``) the
-return ``Σ_k γ^k r(S_{k+1})`` splits at ``T`` into the part collected under ``π_{z1}`` and the value of
-``π_{z2}`` from ``S_T`` (derivation in ``docs/planning.md``)::
+with probability ``1 − β``. With the switch time ``T`` (``P(T = j) = (1 − β) β^{j−1}``, ``j ≥ 1``)
+the return ``Σ_k γ^k r(S_{k+1})`` splits at ``T`` into the part collected under ``π_{z1}`` and the
+value of ``π_{z2}`` from ``S_T`` (derivation in ``docs/planning.md``)::
 
-    Q^sw(s, a) = (1 − γβ)^{-1} ( E_{X ~ m^{z1}_{γβ}(·|s,a)}[r(X)] + (1 − β) γ E_{X ~ m^{z1}_{γβ}(·|s,a)}[V^{z2}(X)] )
+    Q^sw(s, a) = (1 − γβ)^{-1} ( E_{X ~ m^{z1}_{γβ}(·|s,a)}[r(X)]
+                                 + (1 − β) γ E_{X ~ m^{z1}_{γβ}(·|s,a)}[V^{z2}(X)] )
     V^{z2}(x)  = (1 − γ)^{-1} E_{Y ~ m^{z2}_γ(·|x, π_{z2}(x))}[r(Y)]
 
 ``m_γ`` is the GHM at the task discount ``γ`` and ``m_{γβ}`` a second GHM of the same policy family
@@ -46,7 +47,7 @@ Draw = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
 
 def monte_carlo(sampler: Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor], n: int) -> Draw:
-    """A :data:`Draw` from a sampler ``(x (N, ds), z (N, dz), n) -> (n, N, ds)``: ``n`` points of weight ``1/n``."""
+    """A :data:`Draw` from a sampler ``(x (N, ds), z (N, dz), n) -> (n, N, ds)``: weights ``1/n``."""
     if n < 1:
         raise TdflowError(f"the number of samples must be >= 1, got {n}")
 
@@ -70,7 +71,8 @@ def switching_q(obs: torch.Tensor, z1: torch.Tensor, z2: torch.Tensor, draw_swit
     Args:
         obs: ``(B, ds)`` states ``s``.
         z1: ``(B, K1, dz)`` first policies; z2: ``(B, K2, dz)`` policies switched to (every pair is scored).
-        draw_switch: draws of ``m^{z1}_{γβ}(· | s, π_{z1}(s))``. draw_gamma: draws of ``m^{z2}_γ(· | x, π_{z2}(x))``.
+        draw_switch: draws of ``m^{z1}_{γβ}(· | s, π_{z1}(s))``.
+        draw_gamma: draws of ``m^{z2}_γ(· | x, π_{z2}(x))``.
         reward: state reward ``(..., ds) -> (...)``.
         gamma: the task discount ``γ``. beta: the continuation probability ``β`` (switch w.p. ``1 − β``).
 
@@ -84,8 +86,8 @@ def switching_q(obs: torch.Tensor, z1: torch.Tensor, z2: torch.Tensor, draw_swit
     b, k1, dz = z1.shape
     k2, ds = z2.shape[1], obs.shape[1]
     if z2.shape[0] != b or z2.shape[2] != dz or obs.shape[0] != b:
-        raise TdflowError(f"switching_q: obs {tuple(obs.shape)}, z1 {tuple(z1.shape)} and z2 {tuple(z2.shape)} "
-                          "do not agree on the batch or embedding size")
+        raise TdflowError(f"switching_q: obs {tuple(obs.shape)}, z1 {tuple(z1.shape)} and z2 "
+                          f"{tuple(z2.shape)} do not agree on the batch or embedding size")
     s = obs[:, None, :].expand(b, k1, ds).reshape(b * k1, ds)
     x, wx = draw_switch(s, z1.reshape(b * k1, dz))  # (N, B*K1, ds), (N, B*K1)
     n = x.shape[0]
@@ -166,11 +168,13 @@ class SwitchingGPIPlanner(CandidatePlanner):
         check_ghm(ghm_switch, fb, self.domain, "switch GHM")
         g, gb = float(ghm_gamma.gamma), float(ghm_switch.gamma)
         if not gb < g:
-            raise TdflowError(f"the switch GHM's discount ({gb}) must be below the GHM's ({g}): it is γβ with β < 1")
+            raise TdflowError(f"the switch GHM's discount ({gb}) must be below the GHM's ({g}): "
+                              "it is γβ with β < 1")
         self.ghm_gamma, self.ghm_switch, self.gamma, self.beta = ghm_gamma, ghm_switch, g, gb / g
         self.reward = reward if reward is not None else reward_fn(task)
         self.chunk = cfg.chunk or default_chunk(getattr(ghm_gamma, "device", "cpu"))
-        self._gen_seeds = [int(np.random.SeedSequence([self.seed, 1 << 21, i]).generate_state(1)[0]) for i in (0, 1)]
+        self._gen_seeds = [int(np.random.SeedSequence([self.seed, 1 << 21, i]).generate_state(1)[0])
+                           for i in (0, 1)]
         self._ghm_gens = [torch.Generator(device=getattr(m, "device", torch.device("cpu"))).manual_seed(s)
                           for m, s in zip((ghm_switch, ghm_gamma), self._gen_seeds)]
 
@@ -182,9 +186,11 @@ class SwitchingGPIPlanner(CandidatePlanner):
 
     def score(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         c = self.cfg
-        draw_switch = ghm_draw(self.ghm_switch, self.fb.act, c.num_outer, self._ghm_gens[0], self.chunk, c.ode_steps)
-        draw_gamma = ghm_draw(self.ghm_gamma, self.fb.act, c.num_inner, self._ghm_gens[1], self.chunk, c.ode_steps)
+        act, gens = self.fb.act, self._ghm_gens
+        draw_switch = ghm_draw(self.ghm_switch, act, c.num_outer, gens[0], self.chunk, c.ode_steps)
+        draw_gamma = ghm_draw(self.ghm_gamma, act, c.num_inner, gens[1], self.chunk, c.ode_steps)
         q = switching_q(obs, z, z, draw_switch, draw_gamma, self.reward, self.gamma, self.beta)  # (E, K, K)
-        best, z2 = q.max(dim=2)
-        self.pairs.append(torch.stack([best.argmax(1), z2.gather(1, best.argmax(1, keepdim=True))[:, 0]], 1).numpy())
+        best, z2 = q.max(dim=2)  # (E, K): the best partner z2 of every z1
+        z1_star = best.argmax(1, keepdim=True)
+        self.pairs.append(torch.cat([z1_star, z2.gather(1, z1_star)], 1).cpu().numpy())
         return best

@@ -27,20 +27,22 @@ from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("domain", help="maze, walker or cheetah (the quadruped's GHM state is not its observation)")
+    parser.add_argument("domain", help="maze, walker or cheetah (the quadruped's GHM state is not its "
+                        "observation)")
     parser.add_argument("--fb", required=True, help="FB model file (`tdflow train-fb`)")
     parser.add_argument("--data", default=None,
                         help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
                         "datasets/<domain>/rnd)")
-    parser.add_argument("--method", default="td2-cfm", help="GHM method (default td2-cfm; see tdflow.methods)")
+    parser.add_argument("--method", default="td2-cfm", help="GHM method (default td2-cfm)")
     parser.add_argument("--gamma", type=float, default=0.99, help="GHM discount (default 0.99)")
     parser.add_argument("--preset", default="cpu",
                         help="GHM training preset: cpu, tiny, paper or paper-multi (Table 5 multi-policy)")
     parser.add_argument("--steps", type=int, default=None, help="gradient steps (overrides the preset)")
     parser.add_argument("--out", default=None,
                         help="GHM file (default: models/ghm-<domain>_<method>_g<gamma>_s<seed>.pt)")
-    parser.add_argument("--checkpoint", default=None, help="training checkpoint file (written every --checkpoint-every steps)")
-    parser.add_argument("--checkpoint-every", type=int, default=500, help="checkpoint cadence in steps (default 500)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="training checkpoint file (written every --checkpoint-every steps)")
+    parser.add_argument("--checkpoint-every", type=int, default=500, help="checkpoint cadence (default 500)")
     parser.add_argument("--resume", action="store_true", help="continue from --checkpoint if it exists")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
@@ -84,8 +86,8 @@ def run(args: argparse.Namespace) -> int:
     if args.domain not in domains():
         raise TdflowError(f"unknown domain {args.domain!r}; choose from {', '.join(domains())}")
     if args.domain == "quadruped":
-        raise TdflowError("quadruped: the GHM state adds physics (root height, quaternion) to the observation, "
-                          "so FB's actor cannot act on GHM samples; not supported")
+        raise TdflowError("quadruped: the GHM state adds physics (root height, quaternion) to the "
+                          "observation, so FB's actor cannot act on GHM samples; not supported")
     gamma = check_gamma(args.gamma)
     if args.resume and not args.checkpoint:
         raise TdflowError("--resume needs --checkpoint FILE")
@@ -103,10 +105,11 @@ def run(args: argparse.Namespace) -> int:
     data_dir = resolve_data_dir(args.data, args.domain)
     data = load(data_dir, domain=args.domain, progress=not args.no_progress).transitions()
     if data.state_dim != fb.obs_dim or data.action_dim != fb.action_dim:
-        raise TdflowError(f"{data_dir}: state/action dims ({data.state_dim}, {data.action_dim}) differ from the FB "
-                          f"model's ({fb.obs_dim}, {fb.action_dim})")
+        raise TdflowError(f"{data_dir}: state/action dims ({data.state_dim}, {data.action_dim}) differ "
+                          f"from the FB model's ({fb.obs_dim}, {fb.action_dim})")
     pool = data.next_obs.to(device)
-    out = Path(args.out) if args.out else Path("models") / f"ghm-{args.domain}_{args.method}_g{gamma}_s{args.seed}.pt"
+    default = Path("models") / f"ghm-{args.domain}_{args.method}_g{gamma}_s{args.seed}.pt"
+    out = Path(args.out) if args.out else default
     print(f"{args.domain}: {data.obs.shape[0]} transitions from {data_dir}; FB z_dim {fb.z_dim}; "
           f"{args.method} at gamma {gamma}, preset {args.preset}")
     t0, c0 = time.perf_counter(), time.process_time()
