@@ -293,3 +293,30 @@ def test_end_to_end_tiny_ghm_in_the_simulator():
     lat = planner.latency_summary()
     assert lat["planning_steps"] == 4 and lat["cpu_mean_s"] > 0
     assert torch.isfinite(planner.last_values).all() and planner.last_values.shape == (2, 6)
+
+
+def test_real_fb_interface_end_to_end():
+    """The planners on a real (tiny, briefly trained) tdflow.fb model instead of the stand-in."""
+    import tdflow.envs
+    from tdflow.fb import train_fb
+    from tdflow.planning.switching import SwitchingGPIPlanner, switching_preset
+
+    data = _maze_transitions(300, seed=1)
+    fb = train_fb(data, "maze", preset="tiny", steps=20, progress=False)
+    reward = torch.as_tensor(tdflow.envs.reward_fn("maze-reach_top_left")(data.next_obs.numpy()))
+    w_r = fb.infer_z(data.next_obs, reward)
+    kw = dict(gamma=0.99, steps=3, preset="tiny", progress=False, device="cpu",
+              z_sampler=lambda n, g: fb.sample_z(n, g, data.next_obs))
+    g99 = tdflow.train(data, fb.act, method="td2-cfm", **kw)
+    g95 = tdflow.train(data, fb.act, method="td2-cfm", **{**kw, "gamma": 0.95})
+    task, pool = "maze-reach_top_left", data.next_obs
+    planners = [GPIPlanner(g99, fb, task, w_r, gpi_preset("tiny", candidates="train"), obs_pool=pool),
+                FBGPIPlanner(fb, task, w_r, gpi_preset("tiny", candidates="local"), obs_pool=pool),
+                SwitchingGPIPlanner(g99, g95, fb, task, w_r, switching_preset("tiny"), obs_pool=pool),
+                FBZeroShot(fb, task, w_r)]
+    obs = np.stack([tdflow.envs.make(task, seed=i).reset() for i in range(2)])
+    for p in planners:
+        a = p(obs)
+        assert a.shape == (2, 2) and np.isfinite(a).all()
+    with pytest.raises(TdflowError):  # the maze prior needs the goal pool
+        GPIPlanner(g99, fb, task, w_r, gpi_preset("tiny", candidates="train"))
