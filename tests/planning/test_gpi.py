@@ -83,7 +83,8 @@ def test_train_candidates_use_the_obs_pool():
     pool = torch.rand(5, 4) * 0.6 - 0.3
     z = draw_candidates("train", fb, project_w_r(fb, w), 200, torch.Generator().manual_seed(0), pool)
     goals = fb.backward_rep(pool)
-    is_goal = (torch.cdist(z[1:], goals).min(dim=1).values < 1e-5)
+    # exact difference, not cdist (its matmul form loses ~1e-3 to cancellation on equal vectors)
+    is_goal = (z[1:, None] - goals[None]).abs().amax(-1).amin(1) < 1e-5
     assert 0.3 < float(is_goal.float().mean()) < 0.7  # the stand-in's prior is half goals B(s)
 
 
