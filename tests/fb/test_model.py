@@ -74,6 +74,8 @@ def test_act_and_policy(tiny_fb, maze_data) -> None:
         fb.act(obs[:, :3], z.expand(5, -1))
     with pytest.raises(TdflowError):
         fb.act(obs, z.expand(4, -1))
+    with pytest.raises(TdflowError, match="cannot convert"):
+        fb.backward_rep([["a", "b", "c", "d"]])
 
 
 def test_save_load_round_trip(tiny_fb, maze_data, tmp_path) -> None:

@@ -83,7 +83,10 @@ class FBModel:
         return (obs - self.obs_mean) / self.obs_std
 
     def _tensor(self, x: Any, name: str, width: int | None, ndim: int = 2) -> torch.Tensor:
-        t = x.detach() if isinstance(x, torch.Tensor) else torch.from_numpy(np.array(x, dtype=np.float32))
+        try:
+            t = x.detach() if isinstance(x, torch.Tensor) else torch.from_numpy(np.array(x, dtype=np.float32))
+        except (TypeError, ValueError) as e:
+            raise TdflowError(f"FBModel: cannot convert {name} to a float array ({e})") from None
         t = t.to(device=self.device, dtype=torch.float32)
         if t.ndim != ndim or (width is not None and t.shape[-1] != width):
             want = f"(N, {width})" if ndim == 2 else "(N,)"
