@@ -151,6 +151,13 @@ def _timed(fn: Any) -> tuple[Any, float, float]:
     return out, time.perf_counter() - t0, time.process_time() - c0
 
 
+def ortho_error(fb: Any, data: Any, seed: int, n: int = 20_000) -> float:
+    """``||E[B B^T] - I||_F / sqrt(d)`` on ``n`` uniformly drawn next states (as ``tdflow train-fb`` reports)."""
+    idx = np.sort(np.random.default_rng(seed).choice(data.next_obs.shape[0], size=min(n, data.next_obs.shape[0]),
+                                                     replace=False))
+    return float(fb.orthonormality_error(data.next_obs[idx]))
+
+
 def ensure_fb(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool) -> tuple[Any, Path]:
     from tdflow.fb import load_fb, train_fb
 
@@ -161,7 +168,7 @@ def ensure_fb(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool
     fb, wall, cpu = _timed(lambda: train_fb(data, p.domain, preset=p.fb_preset, seed=seed, progress=progress,
                                             **dict(p.fb_overrides)))
     fb.save(path)
-    orth = fb.orthonormality_error(data.next_obs[:4096])
+    orth = ortho_error(fb, data, seed)
     _atomic_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu, "orthonormality_error": orth})
     print(f"[fb] seed {seed}: {wall:.0f} s wall, {cpu:.0f} s CPU; orthonormality error {orth:.3f}", flush=True)
     return fb, path
