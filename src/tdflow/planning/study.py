@@ -270,11 +270,12 @@ def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: boo
             (returns, wall, cpu) = _timed(lambda: evaluate_return(planner, task, p.episodes, seed=1000,
                                                                   progress=progress))
             lat = planner.latency_summary() if hasattr(planner, "latency_summary") else {}
+            choices = planner.choice_summary() if hasattr(planner, "choice_summary") else {}
             row = {"study": p.name, "domain": p.domain, "task": task, "planner": name, "method": method,
                    "candidates": cand, "seed": seed, "episodes": p.episodes, "env_seeds": [1000, 1000 + p.episodes - 1],
                    "returns": np.asarray(returns).tolist(), "return_mean": float(np.mean(returns)),
                    "return_std": float(np.std(returns)), "eval_wall_s": wall, "eval_cpu_s": cpu,
-                   "latency": lat, "reward_samples": n_r,
+                   "latency": lat, "choices": choices, "reward_samples": n_r,
                    "config": cfg.to_dict() if cfg is not None and hasattr(cfg, "to_dict") else None}
             _atomic_json(rows_dir / f"{row_id(task, name, cand, seed)}.json", row)
             print(f"[row] {task} {name}{'/' + cand if cand else ''} s{seed}: return {row['return_mean']:.1f} ± "
