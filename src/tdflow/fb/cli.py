@@ -82,15 +82,9 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _device(name: str) -> str:
-    import torch
+    from tdflow.policies.cli import parse_device
 
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
-        raise TdflowError(f"--device: expected cpu, cuda or auto, got {name!r}")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise TdflowError(f"--device {name}: CUDA is not available")
-    return name
+    return parse_device(name)
 
 
 def _tasks(domain: str, subset: str | None) -> list[str]:

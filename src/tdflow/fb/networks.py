@@ -21,21 +21,7 @@ import torch
 import torch.nn.functional as F_
 from torch import nn
 
-
-class EnsembleLinear(nn.Module):
-    """``n`` independent affine maps in one batched matmul: ``(n, B, i) -> (n, B, o)``.
-
-    Initialised as ``nn.Linear`` (weight and bias ``U(-1/sqrt(i), 1/sqrt(i))``).
-    """
-
-    def __init__(self, n: int, in_features: int, out_features: int) -> None:
-        super().__init__()
-        bound = 1.0 / math.sqrt(in_features)
-        self.weight = nn.Parameter(torch.empty(n, in_features, out_features).uniform_(-bound, bound))
-        self.bias = nn.Parameter(torch.empty(n, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.baddbmm(self.bias.to(x.dtype), x, self.weight.to(x.dtype))
+from tdflow.policies.td3 import EnsembleLinear  # noqa: F401 - shared with TD3 and the dynamics model
 
 
 class EnsembleLayerNorm(nn.Module):

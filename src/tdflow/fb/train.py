@@ -33,6 +33,7 @@ from tdflow.fb.losses import (
     target_action,
 )
 from tdflow.fb.model import FBModel, build_networks
+from tdflow.policies.td3 import _frozen_copy, _polyak  # shared target-network helpers
 from tdflow.types import Transitions
 
 STD_FLOOR = 1e-3  # keeps (near-)constant observation features from being blown up by the normalisation
@@ -123,18 +124,6 @@ class FBLearner:
         """An :class:`FBModel` with copies of the online networks (training can go on independently)."""
         nets = [copy.deepcopy(m) for m in (self.forward, self.backward, self.actor)]
         return FBModel(*nets, self.obs_mean.clone(), self.obs_std.clone(), domain, self.config, meta)
-
-
-def _frozen_copy(module: nn.Module) -> nn.Module:
-    m = copy.deepcopy(module)
-    m.requires_grad_(False)
-    return m
-
-
-@torch.no_grad()
-def _polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
-    """``theta_bar <- (1 - tau) * theta_bar + tau * theta`` for every parameter."""
-    torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
 
 
 def _check_data(data: Any, domain: str) -> None:

@@ -69,7 +69,8 @@ def _config(args: argparse.Namespace) -> Any:
     return preset(args.preset, **overrides)
 
 
-def _device(name: str) -> str:
+def parse_device(name: str) -> str:
+    """``--device`` value (cpu, cuda, cuda:N or auto) checked against what this machine has."""
     import torch
 
     if name == "auto":
@@ -92,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
 
     domain = domain_of(args.task)  # validates the task name first
     config = _config(args)
-    device = _device(args.device)
+    device = parse_device(args.device)
     torch.set_num_threads(max(1, args.threads))
     data_dir = Path(args.data) if args.data else default_data_dir(domain)
     if not data_dir.exists():
