@@ -29,6 +29,10 @@ class TrainConfig:
     """Target-network rate ``1 - zeta``. ``None`` = :func:`auto_ema` (tied to ``steps`` and ``gamma``)."""
     amp: str = "none"
     """``"none"`` or ``"bf16"`` (autocast of the forward passes; master weights stay fp32)."""
+    compile: bool = False
+    """``torch.compile`` every network's forward (online and target; ``dynamic=False``). Fuses the
+    elementwise chain of each block (LayerNorm, FiLM, mish). Costs a one-off compilation (~30 s for the
+    paper-size net on this CPU) and, on CPU, needs a C++ compiler; see docs/performance.md."""
     normalize: bool = True
     """Standardise states per dimension with the data's mean/std (§9 item 17); undone on output."""
     horizon_warmup: float = 0.0

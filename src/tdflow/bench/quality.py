@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", default=None, help="cache folder (default $TDFLOW_CACHE or runs/cache)")
     parser.add_argument("--jobs", type=int, default=None, help="parallel rows (default: available cores)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--data", action="append", default=[], metavar="DOMAIN=DIR",
+                        help="use an existing dataset (e.g. maze=DIR), as `tdflow run --data`")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     parser.add_argument("--report-only", action="store_true", help="print the table of the rows already there")
 
 
@@ -77,15 +80,19 @@ def goal_lines(recs: list[dict[str, Any]]) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tdflow.experiments.cli import _csv, default_cache
+    import torch
+
+    from tdflow.experiments.cli import _csv, default_cache, parse_data
     from tdflow.experiments.presets import get_preset
     from tdflow.experiments.runner import run_experiment
 
+    torch.set_num_threads(max(1, args.threads))
     preset = get_preset("quality", args.preset)
     out = Path(args.out) if args.out else Path("runs") / f"quality-{args.preset}"
     if not args.report_only:
         cache = Path(args.cache) if args.cache else default_cache()
-        run_experiment(preset, out, cache, args.jobs, None, _csv(args.methods), args.seeds, None, args.device)
+        run_experiment(preset, out, cache, args.jobs, None, _csv(args.methods), args.seeds, None, args.device,
+                       parse_data(args.data), 10, args.threads)
     rows = load_rows(out)
     recs = cells(rows)
     ev = rows[0]["eval"]

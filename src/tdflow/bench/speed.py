@@ -153,10 +153,15 @@ def matmul_rate(m: int, k: int, n: int, dtype: torch.dtype, device: torch.device
     return best
 
 
+def base_precisions(precisions: tuple[str, ...]) -> list[str]:
+    """``fp32``/``bf16`` of each precision, ``+compile`` dropped, in order and without repeats."""
+    return list(dict.fromkeys(p.split("+")[0] for p in precisions))
+
+
 def bench_matmul(cfg: SpeedConfig, device: torch.device) -> list[dict]:
     rows = []
     for m, k, n in cfg.matmul_shapes:
-        for prec in cfg.precisions:
+        for prec in base_precisions(cfg.precisions):
             rate = matmul_rate(m, k, n, DTYPES[prec], device, cfg.matmul_repeats)
             rows.append({"shape": f"({m}x{k})@({k}x{n})", "precision": prec, "gflops": rate / 1e9})
     return rows
@@ -179,10 +184,18 @@ def synthetic_data(n: int, state_dim: int, action_dim: int, device: torch.device
     return DeviceData(obs.to(device), act.to(device), nxt.to(device), nact.to(device))
 
 
-def train_config(preset: str, amp: str = "none", **net_overrides: Any) -> TrainConfig:
+def train_config(preset: str, amp: str = "none", compile: bool = False, **net_overrides: Any) -> TrainConfig:
     cfg = get_preset(preset)
     net = dataclasses.replace(cfg.net, **net_overrides) if net_overrides else cfg.net
-    return dataclasses.replace(cfg, amp=amp, net=net)
+    return dataclasses.replace(cfg, amp=amp, compile=compile, net=net)
+
+
+def precision_config(preset: str, precision: str) -> TrainConfig:
+    """``precision`` is ``fp32`` or ``bf16``, optionally with ``+compile`` (``TrainConfig.compile``)."""
+    base, _, extra = precision.partition("+")
+    if base not in DTYPES or extra not in ("", "compile"):
+        raise TdflowError(f"unknown precision {precision!r}; use fp32 or bf16, optionally with +compile")
+    return train_config(preset, amp="bf16" if base == "bf16" else "none", compile=extra == "compile")
 
 
 def make_trainer(method: str, cfg: TrainConfig, data: DeviceData, gamma: float, device: torch.device,
@@ -216,14 +229,15 @@ def bench_train(cfg: SpeedConfig, device: torch.device, peaks: dict[str, float],
         for method in cfg.methods:
             flops = None
             for prec in cfg.precisions:
-                tc = train_config(preset, amp="bf16" if prec == "bf16" else "none")
+                tc = precision_config(preset, prec)
                 trainer = make_trainer(method, tc, data, cfg.gamma, device, cfg.seed)
                 st = step_stats(trainer.train_step, cfg.repeats, device, flops)
                 flops = st["flops"]
                 gflops_s = flops * st["steps_per_s"] / 1e9
                 rows.append({"preset": preset, "method": method, "precision": prec, "width": tc.net.widths[0],
                              "batch": tc.batch_size, **st, "gflops_per_s": gflops_s,
-                             "fraction_of_peak": gflops_s / peaks[prec] if prec in peaks else None})
+                             "fraction_of_peak": gflops_s / peaks[prec.split("+")[0]]
+                             if prec.split("+")[0] in peaks else None})
     return rows
 
 
@@ -254,8 +268,7 @@ def bench_reference(cfg: SpeedConfig, device: torch.device, data: DeviceData) ->
                                cfg.gamma, ema=tc.ema or 1e-3, lr=tc.lr, num_steps=cfg.ode_steps, seed=cfg.seed)
         fns: dict[str, Callable[[], Any]] = {"reference": ref.train_step}
         for prec in cfg.precisions:
-            tr = make_trainer("td2-cfm", train_config(preset, amp="bf16" if prec == "bf16" else "none"), data,
-                              cfg.gamma, device, cfg.seed)
+            tr = make_trainer("td2-cfm", precision_config(preset, prec), data, cfg.gamma, device, cfg.seed)
             fns[prec] = tr.train_step
         flops = count_flops(ref.train_step)  # also the reference's warm-up
         for k, fn in fns.items():
@@ -285,7 +298,7 @@ def bench_sampling(cfg: SpeedConfig, device: torch.device, data: DeviceData) -> 
     for preset in cfg.presets:
         tc = get_preset(preset)
         ghm = _ghm(make_trainer("td2-cfm", tc, data, cfg.gamma, device, cfg.seed), data, cfg.gamma, device)
-        for prec in cfg.precisions:
+        for prec in base_precisions(cfg.precisions):
             def sample() -> torch.Tensor:
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=prec == "bf16"):
                     return ghm.sample(obs, act, ns, seed=0, num_steps=cfg.ode_steps)
@@ -349,8 +362,8 @@ def run_speed(cfg: SpeedConfig) -> dict:
         get_method(m)
     for p in cfg.presets:
         get_preset(p)
-    if unknown := set(cfg.precisions) - set(DTYPES):
-        raise TdflowError(f"unknown precision {sorted(unknown)[0]!r}; choose from fp32, bf16")
+    for prec in cfg.precisions:
+        precision_config(cfg.presets[0], prec)  # one-line error for an unknown precision
     device = resolve_device(cfg.device)
     if device.type == "cuda":
         # Let fp32 matmuls use TF32 on the GPU, as the real path would.
@@ -385,10 +398,10 @@ def format_tables(result: dict) -> str:
            "", "(a) dense matmul, best of repeats", f"{'shape':28s} {'prec':5s} {'GFLOP/s':>9s}"]
     out += [f"{r['shape']:28s} {r['precision']:5s} {r['gflops']:9.1f}" for r in result["matmul"]]
     out += ["", "(b) Trainer.train_step (matmul FLOPs from FlopCounterMode, fwd+bwd; fraction of the best (a))",
-            f"{'preset':7s} {'method':9s} {'prec':5s} {'width':>5s} {'batch':>5s} {'steps/s':>8s} {'ms/step':>9s} "
+            f"{'preset':7s} {'method':9s} {'prec':12s} {'width':>5s} {'batch':>5s} {'steps/s':>8s} {'ms/step':>9s} "
             f"{'GFLOP/step':>10s} {'GFLOP/s':>8s} {'of peak':>7s}"]
     for r in result["train"]:
-        out.append(f"{r['preset']:7s} {r['method']:9s} {r['precision']:5s} {r['width']:5d} {r['batch']:5d} "
+        out.append(f"{r['preset']:7s} {r['method']:9s} {r['precision']:12s} {r['width']:5d} {r['batch']:5d} "
                    f"{r['steps_per_s']:8.3f} {r['ms_per_step']:9.1f} {r['flops'] / 1e9:10.2f} "
                    f"{r['gflops_per_s']:8.1f} {_f(r['fraction_of_peak'], '7.1%')}")
     out += ["", "(c) sampling (10-step midpoint) and exact-divergence NLL throughput",
@@ -396,13 +409,15 @@ def format_tables(result: dict) -> str:
     out += [f"{r['preset']:7s} {r['what']:10s} {r['impl']:10s} {r['precision']:5s} {r['states_per_s']:10.0f} "
             f"{r['ms']:9.1f}" for r in result["sampling"]]
     if "reference" in result:
+        precs = result["config"]["precisions"]
         out += ["", "(d) reference TD²-CFM step (fp32, plain MLP field, torchdiffeq midpoint, no fusion), timed "
                 "interleaved with the real td2-cfm step",
-                f"{'preset':7s} {'ref ms':>9s} {'ref GFLOP':>9s} {'real fp32 ms':>12s} {'real bf16 ms':>12s} "
-                f"{'fp32/ref':>8s} {'bf16/ref':>8s}  (speed-up = ref time / real time)"]
-        out += [f"{r['preset']:7s} {r['ms_per_step']:9.1f} {r['flops'] / 1e9:9.2f} {_f(r.get('real_ms_fp32'), '12.1f')} "
-                f"{_f(r.get('real_ms_bf16'), '12.1f')} {_f(r.get('speedup_fp32'), '8.2f')} "
-                f"{_f(r.get('speedup_bf16'), '8.2f')}" for r in result["reference"]]
+                f"{'preset':7s} {'ref ms':>9s} {'ref GFLOP':>9s} "
+                + " ".join(f"{p + ' ms':>13s}" for p in precs) + " "
+                + " ".join(f"{p + '/ref':>13s}" for p in precs) + "  (speed-up = ref time / real time)"]
+        out += [f"{r['preset']:7s} {r['ms_per_step']:9.1f} {r['flops'] / 1e9:9.2f} "
+                + " ".join(_f(r.get(f"real_ms_{p}"), "13.1f") for p in precs) + " "
+                + " ".join(_f(r.get(f"speedup_{p}"), "13.2f") for p in precs) for r in result["reference"]]
     if "scaling" in result:
         out += ["", "scaling: TD²-CFM ms/step, one factor varied at a time (fp32)",
                 f"{'factor':9s} {'value':>6s} {'ds':>4s} {'width':>5s} {'batch':>5s} {'gamma':>6s} "

@@ -1,7 +1,7 @@
 """Experiment presets: every run behind every reported number is one of these frozen dataclasses.
 
 An :class:`ExperimentPreset` fixes, for one experiment (``table1``, ``horizon``, ``ode-steps``,
-``curved``, ``quality``, ``demo``) at one scale (``paper``, ``cpu``, ``cpu-long``, ``tiny``), how the
+``curved``, ``quality``, ``precision``, ``demo``) at one scale (``paper``, ``cpu``, ``cpu-long``, ``tiny``), how the
 offline data is made (:class:`DataSpec`), which TD3 policy is evaluated (:class:`PolicySpec`), how each
 GHM is trained (a GHM preset of ``tdflow.config.PRESETS`` plus overrides), the per-row variants
 (:class:`Variant`: gamma and method overrides, e.g. the ODE steps or the probability path) and the
@@ -122,6 +122,11 @@ def _curved_variants() -> tuple[Variant, ...]:
 
 CURVED_METHODS: tuple[str, ...] = ("td-cfm", "td-cfm-c", "td2-cfm")
 
+
+def _precision_variants() -> tuple[Variant, ...]:
+    # Issue 6: bf16 autocast is used only where it keeps accuracy; this pair of rows shows it on the maze.
+    return (Variant("fp32", 0.99, (("amp", "none"),)), Variant("bf16", 0.99, (("amp", "bf16"),)))
+
 _PAPER = dict(ghm_preset="paper", data=DataSpec(), policy=PolicySpec("paper"), eval=EvalSpec(), seeds=3,
               note="the paper's settings: Table 5 (3M steps, batch 1024, width 512, EMA 1e-3), "
                    "64 starts x 2048 samples, horizon 1000, 3 seeds; 10M-step RND data per domain")
@@ -155,6 +160,7 @@ def _build() -> dict[tuple[str, str], ExperimentPreset]:
         "ode-steps": dict(tasks=loop, methods=("td2-cfm",), variants=_ode_variants()),
         "curved": dict(tasks=SINGLE_POLICY_TASKS, methods=CURVED_METHODS, variants=_curved_variants()),
         "quality": dict(tasks=loop, methods=TABLE1_METHODS, variants=_default_variant()),
+        "precision": dict(tasks=loop, methods=("td2-cfm",), variants=_precision_variants()),
     }
     for exp, spec in specs.items():
         out[(exp, "paper")] = ExperimentPreset(exp, "paper", **spec, **_PAPER)  # type: ignore[arg-type]
@@ -172,6 +178,11 @@ def _build() -> dict[tuple[str, str], ExperimentPreset]:
         variants=_default_variant(), ghm_preset="cpu", ghm_overrides=(("steps", 100_000), *_CPU_NET),
         data=DataSpec(steps=300_000, preset="cpu"), policy=PolicySpec("cpu"), eval=EvalSpec(),
         note="cpu-long: maze loop, 100k GHM steps (batch 128, width 128), 300k RND steps, the paper's 64 x 2048 protocol")
+    # precision at cpu scale: the demo's 3k-step budget (6 rows of ~5 CPU-min) instead of 10k (15 CPU-min).
+    out[("precision", "cpu")] = dataclasses.replace(
+        out[("precision", "cpu")], ghm_overrides=(("steps", 3000), *_CPU_NET),
+        note="precision: TD²-CFM on maze loop in fp32 and under bf16 autocast, 3k GHM steps (batch 128, 128-wide, "
+             "auto target rate 0.05), 3 seeds, 32 starts x 1024 samples")
     # demo: what `tdflow demo` runs (maze loop, two methods, one seed, a <=15 minute budget).
     out[("demo", "cpu")] = ExperimentPreset(
         "demo", "cpu", tasks=loop, methods=("td2-cfm", "td-cfm"), seeds=1, variants=_default_variant(),

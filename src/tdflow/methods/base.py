@@ -106,6 +106,8 @@ class Method:
     group_nets: ClassVar[dict[str, tuple[str, ...]]] = {"model": ("field",)}
     # Whether training needs the TD target network (False only for the Monte-Carlo reference).
     uses_target: ClassVar[bool] = True
+    # Whether TrainConfig.compile may compile the online networks too (the target ones always can).
+    compile_online: ClassVar[bool] = True
 
     def __init__(self, cfg: Any, net: NetConfig):
         self.cfg, self.net = cfg, net

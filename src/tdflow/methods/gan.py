@@ -69,6 +69,9 @@ class GAN(Method):
     config_cls = GANConfig
     groups = ("discriminator", "generator")
     group_nets = {"discriminator": ("disc",), "generator": ("gen",)}
+    # The R1/R2 penalties differentiate through a gradient (create_graph=True): AOTAutograd, behind
+    # torch.compile, has no double backward, so only the target networks are compiled.
+    compile_online = False
 
     def build(self, state_dim: int, cond_dim: int) -> nn.ModuleDict:
         act = nn.LeakyReLU

@@ -15,6 +15,12 @@ from torch import nn
 def mish(x: torch.Tensor) -> torch.Tensor:
     """``x * tanh(softplus(x))``, computed as ``x * n / (n + 2)``, ``n = e^x (e^x + 2)``."""
     # Above 20, n/(n+2) == 1 in float32; clamping keeps exp finite (mish(x) = x there).
+    if not (x.requires_grad and torch.is_grad_enabled()):
+        # Inference (e.g. the 20 target evaluations of TD²-CFM's bootstrap): the same ops, in place on
+        # the temporaries, so each call allocates two activations instead of six.
+        e = x.clamp(max=20.0).exp_()
+        n = (e + 2.0).mul_(e)
+        return n.div_(n + 2.0).mul_(x)
     e = torch.exp(x.clamp(max=20.0))
     n = e * (e + 2.0)
     return x * (n / (n + 2.0))

@@ -45,4 +45,5 @@ class TimeEmbedding(nn.Module):
         self.out_dim = hidden[-1]
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
-        return self.net(sinusoidal_embedding(t, self.freq_dim))
+        # Features in the weights' dtype, so a bf16 copy of the net runs without autocast.
+        return self.net(sinusoidal_embedding(t, self.freq_dim).to(self.net[0].weight.dtype))

@@ -55,10 +55,11 @@ class FiLMBlock(nn.Module):
         self.out_dim = out_dim
 
     def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
-        scale, shift = film.chunk(2, dim=-1)
-        h = F.layer_norm(self.lin1(x), (self.out_dim,))
-        h = self.act(h * (1.0 + scale) + shift)
-        return self.lin2(h) + self.skip(x)
+        # ``film`` holds ``(1 + scale, shift)``: the +1 is folded into the encoded condition once per
+        # solve, so FiLM is one fused multiply-add here instead of three elementwise passes.
+        scale1, shift = film.chunk(2, dim=-1)
+        h = torch.addcmul(shift, F.layer_norm(self.lin1(x), (self.out_dim,)), scale1)
+        return self.lin2(self.act(h)) + self.skip(x)
 
 
 class VectorField(nn.Module):
@@ -83,10 +84,20 @@ class VectorField(nn.Module):
         for lin in (self.film_t, self.film_c):
             nn.init.zeros_(lin.weight)  # start every block as an un-modulated LayerNorm
         nn.init.zeros_(self.film_t.bias)
+        # 1 on every block's scale half, 0 on its shift half: encode() adds it once, so the blocks get
+        # ``1 + scale`` directly. Not a parameter and not saved (checkpoints are unchanged).
+        offset = torch.cat([torch.cat([torch.ones(n // 2), torch.zeros(n // 2)]) for n in self._film_sizes])
+        self.register_buffer("film_offset", offset, persistent=False)
 
     def encode(self, cond: torch.Tensor) -> torch.Tensor:
-        """Condition part of the FiLM parameters, ``(B, cond_dim) -> (B, total_film)``; reusable across t."""
-        return self.film_c(self.cond(cond))
+        """Everything in the FiLM parameters but the time term, ``(B, cond_dim) -> (B, total_film)``:
+        ``film_c(cond_emb) + film_t.bias + offset`` (offset = the 1 of ``1 + scale``); reusable across t.
+
+        It stays in the dtype of ``film_c``'s output (bf16 under autocast), so the per-evaluation
+        ``addmm`` in :meth:`forward` does not re-cast a ``(B, total_film)`` tensor each time.
+        """
+        enc = self.film_c(self.cond(cond))
+        return enc + (self.film_t.bias + self.film_offset).to(enc.dtype)
 
     def forward(
         self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None,
@@ -98,7 +109,13 @@ class VectorField(nn.Module):
         """
         if encoded is None:
             encoded = self.encode(cond)
-        film = (encoded + self.film_t(self.time(t))).split(self._film_sizes, dim=-1)
+        # One addmm for the time part on top of the encoded rest (no separate bias broadcast and add of
+        # a (B, total_film) tensor, which were ~20% of a paper-size bootstrap integration).
+        # Everything in encoded's dtype: no-ops in fp32 and for a bf16 copy of the net; under autocast a
+        # cast of film_t's weight (small next to the (B, total_film) tensor it saves re-casting).
+        dt = encoded.dtype
+        film = torch.addmm(encoded, self.time(t).to(dt), self.film_t.weight.t().to(dt))
+        film = film.split(self._film_sizes, dim=-1)
         h = self.inp(x)
         skips = []
         for i, blk in enumerate(self.down):

@@ -101,6 +101,15 @@ class Trainer:
         if cfg.amp == "bf16":
             self._target_eval = copy.deepcopy(self.target).to(torch.bfloat16)
             self._target_eval_params = [p for p in self._target_eval.parameters()]
+        # What the losses see. With cfg.compile these are torch.compile wrappers sharing the parameters
+        # (attribute access such as ``encode`` falls through to the module), used for training only: the
+        # nets handed back to the GHM stay plain, so sampling at new batch sizes never recompiles.
+        self._loss_nets, self._loss_target = nets, self._target_eval
+        if cfg.compile:
+            if method.compile_online:
+                self._loss_nets = nn.ModuleDict({k: torch.compile(m, dynamic=False) for k, m in nets.items()})
+            self._loss_target = nn.ModuleDict({k: torch.compile(m, dynamic=False)
+                                               for k, m in self._target_eval.items()})
 
     def gamma_at(self, step: int) -> float:
         """The training discount at ``step``: ``gamma``, or the horizon curriculum of ``cfg.horizon_warmup``."""
@@ -118,7 +127,7 @@ class Trainer:
                 for pg in opt.param_groups:
                     pg[k] = v
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.amp == "bf16"):
-                loss, m = self.method.loss(group, self.nets, self._target_eval, batch, ctx)
+                loss, m = self.method.loss(group, self._loss_nets, self._loss_target, batch, ctx)
             opt.zero_grad(set_to_none=True)
             loss.float().backward()
             opt.step()
