@@ -52,6 +52,8 @@ def test_rows_are_written_with_metrics_timings_and_versions(done: tuple[Path, Pa
     assert td["timings"]["train_s"] > 0 and td["versions"]["torch"].startswith("2.13")
     assert td["inputs"]["policy_id"].startswith("file:") and Path(td["samples_file"]).is_file()
     assert not list((out / "rows").glob(".*"))  # no temporary files left behind
+    curve = (out / "logs" / "maze-loop__td-cfm__g0.99__s0" / "metrics.csv").read_text().splitlines()
+    assert curve[0].startswith("step,train/loss_model") and curve[-1].startswith("30,")  # per-row training log
 
 
 def test_restart_skips_finished_rows_and_reevaluates_saved_models(done: tuple[Path, Path], tmp_path: Path,

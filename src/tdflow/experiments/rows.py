@@ -120,7 +120,8 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
     data = load(job.prep.data_path, task=key.task).transitions()
     overrides = {**dict(job.preset.ghm_overrides), **dict(v.overrides)}
     ghm = tdflow.train(data, ObsPolicy(policy, spec.obs_dim), method=key.method, gamma=v.gamma, seed=key.seed,
-                       device=job.device, preset=job.preset.ghm_preset, progress=job.progress, **overrides)
+                       device=job.device, preset=job.preset.ghm_preset, progress=job.progress,
+                       log_dir=out / "logs" / key.row_id, **overrides)
     train_s = time.perf_counter() - t0
     path.parent.mkdir(parents=True, exist_ok=True)
     ghm.save(path)

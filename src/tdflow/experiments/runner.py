@@ -325,6 +325,8 @@ def run_experiment(preset: ExperimentPreset, out: Path, cache: Path, jobs: int |
           f"{len(pending)} to run -> {out}", flush=True)
     if preset.note:
         print(f"[run] {preset.note}", flush=True)
+    if pending:
+        print(f"[run] training curves as they run: {out}/logs/<row>/metrics.csv (and TensorBoard)", flush=True)
     summary: dict[str, Any] = {"total": len(rows), "skipped": len(rows) - len(pending), "done": [], "failed": []}
     if not pending:
         return summary
