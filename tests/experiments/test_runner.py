@@ -147,3 +147,19 @@ def test_every_experiment_has_paper_and_cpu_presets() -> None:
     assert [v.gamma for v in PRESETS[("horizon", "paper")].variants] == [0.8, 0.9, 0.95, 0.98, 0.99]
     rows = plan_rows(PRESETS[("ode-steps", "cpu")])
     assert [dict(v.overrides)["eval_ode_steps"] for _, v in rows[::3]] == [2, 5, 10, 20]
+
+
+def test_pending_rows_run_seed_major(done: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A study stopped part-way should hold every method at seed 0 before any method's seed 1.
+    import tdflow.experiments.runner as runner
+
+    out, cache = _copy(done, tmp_path)
+    order: list[str] = []
+    monkeypatch.setattr(runner, "_dispatch", lambda jobs, n, fn: order.extend(j.key.row_id for j in jobs) or [])
+    run_experiment(dataclasses.replace(PRESET, seeds=2), out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
+    assert order == ["maze-loop__td-cfm__g0.99__s1", "maze-loop__gan__g0.99__s1"]  # seed 0 rows are done
+    order.clear()
+    run_experiment(dataclasses.replace(PRESET, seeds=2), tmp_path / "fresh", cache, jobs=1, tasks=["maze-loop"],
+                   episodes=1)
+    assert order == ["maze-loop__td-cfm__g0.99__s0", "maze-loop__gan__g0.99__s0",
+                     "maze-loop__td-cfm__g0.99__s1", "maze-loop__gan__g0.99__s1"]

@@ -320,7 +320,9 @@ def run_experiment(preset: ExperimentPreset, out: Path, cache: Path, jobs: int |
     rows = plan_rows(preset, tasks, methods, seeds, domains)
     out.mkdir(parents=True, exist_ok=True)
     check_out_dir(out, preset)
-    pending = [(k, v) for k, v in rows if read_row(row_path(out, k), k) is None]
+    # Seed-major (stable, so the method/task order holds within a seed): a study stopped part-way has
+    # every method at its first seeds rather than every seed of its first methods.
+    pending = sorted(((k, v) for k, v in rows if read_row(row_path(out, k), k) is None), key=lambda kv: kv[0].seed)
     print(f"[run] {preset.name}: {len(rows)} rows, {len(rows) - len(pending)} already done, "
           f"{len(pending)} to run -> {out}", flush=True)
     if preset.note:
