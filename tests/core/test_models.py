@@ -127,3 +127,15 @@ def test_gan_compiles_only_its_targets():
     assert isinstance(tr._loss_target["gen"], OptimizedModule)
     m = tr.train_step()
     assert torch.isfinite(m["loss_generator"])
+
+
+def test_compile_without_a_cpu_compiler_falls_back_to_eager(monkeypatch):
+    import tdflow.training.trainer as trainer_mod
+
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    with pytest.warns(RuntimeWarning, match="no C\\+\\+ compiler"):
+        tr = _trainer(True)
+    assert not tr.compiled and tr._loss_nets is tr.nets
+    with pytest.warns(RuntimeWarning):
+        assert trainer_mod.can_compile(torch.device("cpu")) is False
+    tr.train_step()

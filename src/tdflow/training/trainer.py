@@ -60,6 +60,19 @@ def horizon_schedule(gamma: float, step: int, steps: int, warmup: float, gamma_s
     return 1.0 - 1.0 / (h0 + frac * (h1 - h0))
 
 
+def can_compile(device: torch.device) -> bool:
+    """Whether ``torch.compile`` can build kernels here: on CPU Inductor needs a C++ compiler. Without one,
+    ``TrainConfig.compile`` falls back to eager training with a warning (same numbers, slower)."""
+    import shutil
+    import warnings
+
+    if device.type != "cpu" or any(shutil.which(c) for c in ("c++", "g++", "clang++")):
+        return True
+    warnings.warn("TrainConfig.compile: no C++ compiler (c++/g++/clang++) on PATH, so torch.compile cannot "
+                  "build CPU kernels; training eagerly", RuntimeWarning, stacklevel=3)
+    return False
+
+
 def group_parameters(method: Method, nets: nn.ModuleDict, group: str) -> list[nn.Parameter]:
     return [p for name in method.group_nets[group] for p in nets[name].parameters()]
 
@@ -105,7 +118,8 @@ class Trainer:
         # (attribute access such as ``encode`` falls through to the module), used for training only: the
         # nets handed back to the GHM stay plain, so sampling at new batch sizes never recompiles.
         self._loss_nets, self._loss_target = nets, self._target_eval
-        if cfg.compile:
+        self.compiled = cfg.compile and can_compile(device)
+        if self.compiled:
             if method.compile_online:
                 self._loss_nets = nn.ModuleDict({k: torch.compile(m, dynamic=False) for k, m in nets.items()})
             self._loss_target = nn.ModuleDict({k: torch.compile(m, dynamic=False)
