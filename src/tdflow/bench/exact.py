@@ -129,6 +129,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-points", type=int, default=d.eval_points)
     p.add_argument("--eval-samples", type=int, default=d.eval_samples)
     p.add_argument("--amp", default="none", choices=["none", "bf16"])
+    p.add_argument("--ema", type=float, default=None, help="target rate (default: auto_ema)")
+    p.add_argument("--horizon-warmup", type=float, default=0.0,
+                   help="horizon curriculum over this fraction of the steps (TrainConfig.horizon_warmup; 0 = off)")
+    p.add_argument("--gamma-start", type=float, default=0.9, help="the curriculum's first discount")
     p.add_argument("--jobs", type=int, default=2, help="methods trained in parallel (one thread each)")
     p.add_argument("--paper-net", action="store_true", help="use the preset's network instead of the bench's")
     p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
@@ -141,6 +145,10 @@ def run(args: argparse.Namespace) -> int:
     overrides = {} if args.paper_net else dict(BENCH_NET)
     if args.amp != "none":
         overrides["amp"] = args.amp
+    if args.ema is not None:
+        overrides["ema"] = args.ema
+    if args.horizon_warmup > 0:
+        overrides.update(horizon_warmup=args.horizon_warmup, gamma_start=args.gamma_start)
     result = run_exact(cfg, methods, jobs=args.jobs, **overrides)
     print(format_table(result))
     if args.out:
