@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Issue 6's GPU table in one prepared run (<= 10 minutes) on a lent device machine, whose image has
+# PyTorch (CUDA) but not MuJoCo/POT: nothing imported here needs them. Written before any GPU was
+# lent to this project; it has only been run here with --device cpu --quick. Usage, from the repo root:
+#     bash scripts/gpu_check.sh            # writes $OUT (device tool) or runs/gpu
+set -o pipefail
+export PYTHONPATH=src PYTHONUNBUFFERED=1
+out=${OUT:-runs/gpu}
+mkdir -p "$out"
+dev=${DEVICE:-cuda}
+extra=${QUICK:+--quick --presets tiny}
+base=paper; [ -n "$QUICK" ] && base=tiny
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null | tee "$out/gpu.txt"
+python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())" | tee -a "$out/gpu.txt"
+# (a)-(d) at the paper size and the cpu preset: fp32 (TF32), bf16 autocast, bf16 + torch.compile.
+timeout 420 python3 -m tdflow.cli bench speed --device "$dev" ${extra:---presets paper,cpu --repeats 10} \
+    --methods td2-cfm,td-cfm,td2-dd,vae --precisions fp32,bf16,bf16+compile \
+    --json "$out/speed.json" 2>&1 | grep -v Warning | tee "$out/speed.txt"
+# Scaling in state dim, width, batch and gamma.
+timeout 150 python3 -m tdflow.cli bench speed --device "$dev" --presets tiny --methods mc-cfm --precisions fp32 \
+    --no-reference --scaling --scaling-preset $base ${QUICK:+--quick} --repeats 5 \
+    --json "$out/scaling.json" 2>&1 | grep -v Warning | tee "$out/scaling.txt"
