@@ -79,6 +79,17 @@ def test_horizon_ode_and_curved_sections(tmp_path: Path) -> None:
     assert "| TD-CFM(C) | EMD (W1) ↓ | 0 [0, 0] | 14.08 (12.42) |" in md
 
 
+def test_precision_section_pairs_bf16_with_fp32_by_seed(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    rows = [_row("precision", "maze-loop", "td2-cfm", s, "fp32", emd_euclidean=0.10 + 0.01 * s) for s in range(3)]
+    rows += [_row("precision", "maze-loop", "td2-cfm", s, "bf16", emd_euclidean=0.11 + 0.01 * s) for s in range(3)]
+    _write(run, rows)
+    md = write_report(run, reps=200, figures=False)["markdown"].read_text()
+    assert "## Precision: fp32 against bf16 autocast" in md
+    assert "| maze-loop | TD²-CFM | EMD (W1) ↓ | 0.11 [0.1, 0.12] | 0.12 [0.11, 0.13] | 0.01 [0.01, 0.01] |" in md
+    assert "single-policy results" not in md  # not shown as a Table-1 layout of one variant
+
+
 def test_report_bad_input(tmp_path: Path) -> None:
     with pytest.raises(TdflowError, match="no rows/ folder"):
         cells(__import__("tdflow.experiments.report", fromlist=["load_rows"]).load_rows(tmp_path))

@@ -1,4 +1,4 @@
-"""The report's per-experiment sections: Table 1 layout, horizon sweep, ODE steps, curved path."""
+"""The report's per-experiment sections: Table 1 layout, horizon sweep, ODE steps, curved path, precision."""
 
 from __future__ import annotations
 
@@ -23,6 +23,8 @@ def experiment_sections(rows: list[dict[str, Any]], recs: list[dict[str, Any]], 
             lines += ode_section(sub, recs)
         elif exp == "curved":
             lines += curved_section(sub)
+        elif exp == "precision":
+            lines += precision_section(sub)
         else:
             lines += table1_section(exp, sub, recs, figures)
     return lines
@@ -119,10 +121,12 @@ def ode_section(rows: list[dict[str, Any]], recs: list[dict[str, Any]]) -> list[
     return lines + [""]
 
 
-def curved_section(rows: list[dict[str, Any]]) -> list[str]:
-    """Table 2/12/13: straight vs curved path and the difference curved − straight (paired by seed)."""
-    lines = ["## Curved-path ablation (Tables 2, 12, 13): Δ = curved − straight, paired by seed", "",
-             "| Task | Method | metric | straight | curved | Δ | paper Δ (Table 13 − Table 11) |", "|" + "---|" * 7]
+def paired_deltas(rows: list[dict[str, Any]], base: str, alt: str, paper: Any = None
+                  ) -> tuple[list[str], dict[tuple[str, str], list[list[float]]]]:
+    """Per (task, method, metric) table rows of variant ``base``, variant ``alt`` and Δ = alt − base paired
+    by seed (95 % bootstrap CIs), and the per-task Δ lists for an overall stratified interval.
+    ``paper(task, method, metric) -> str`` adds a last column (the curved ablation's paper Δ)."""
+    lines: list[str] = []
     vals: dict[tuple[str, str, str, str], dict[int, float]] = defaultdict(dict)
     for r in rows:
         for metric in METRICS:
@@ -131,12 +135,22 @@ def curved_section(rows: list[dict[str, Any]]) -> list[str]:
     for task in sorted({r["task"] for r in rows}):
         for m in sorted({r["method"] for r in rows}, key=_method_key):
             for metric in METRICS:
-                s, c = vals.get((task, m, "linear", metric), {}), vals.get((task, m, "cosine", metric), {})
+                s, c = vals.get((task, m, base, metric), {}), vals.get((task, m, alt, metric), {})
                 d = [c[k] - s[k] for k in sorted(set(s) & set(c))]
                 deltas[(m, metric)].append(d)
+                extra = f" {paper(task, m, metric)} |" if paper is not None else ""
                 lines.append(f"| {task} | {METHOD_NAMES.get(m, m)} | {LABELS[metric]} | "
                              f"{bootstrap_ci(list(s.values())).format()} | {bootstrap_ci(list(c.values())).format()} | "
-                             f"{bootstrap_ci(d).format()} | {_paper_delta(task, m, metric)} |")
+                             f"{bootstrap_ci(d).format()} |{extra}")
+    return lines, deltas
+
+
+def curved_section(rows: list[dict[str, Any]]) -> list[str]:
+    """Table 2/12/13: straight vs curved path and the difference curved − straight (paired by seed)."""
+    body, deltas = paired_deltas(rows, "linear", "cosine", _paper_delta)
+    lines = ["## Curved-path ablation (Tables 2, 12, 13): Δ = curved − straight, paired by seed", "",
+             "| Task | Method | metric | straight | curved | Δ | paper Δ (Table 13 − Table 11) |", "|" + "---|" * 7,
+             *body]
     lines += ["", "Overall Δ (stratified over tasks; paper: Table 2, averaged over domains):", "",
               "| Method | metric | Δ | paper Δ |", "|---|---|---|---|"]
     for (m, metric), ds in sorted(deltas.items(), key=lambda x: (_method_key(x[0][0]), METRICS.index(x[0][1]))):
@@ -145,6 +159,13 @@ def curved_section(rows: list[dict[str, Any]]) -> list[str]:
         lines.append(f"| {METHOD_NAMES.get(m, m)} | {LABELS[metric]} | {stratified_bootstrap_ci(ds).format()} | "
                      f"{'—' if p is None else f'{p[0]:g} ({p[1]:g})'} |")
     return lines + [""]
+
+
+def precision_section(rows: list[dict[str, Any]]) -> list[str]:
+    """fp32 against bf16 autocast on the same seeds (issue 6: bf16 only where accuracy holds)."""
+    body, _ = paired_deltas(rows, "fp32", "bf16")
+    return ["## Precision: fp32 against bf16 autocast, Δ = bf16 − fp32 paired by seed", "",
+            "| Task | Method | metric | fp32 | bf16 | Δ |", "|" + "---|" * 6, *body, ""]
 
 
 def _paper_delta(task: str, method: str, metric: str) -> str:
