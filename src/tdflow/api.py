@@ -197,6 +197,14 @@ def _policy_actions(policy: Policy, next_obs: torch.Tensor, action_dim: int, chu
     return torch.cat([call_policy(policy, c, action_dim) for c in next_obs.split(chunk)])
 
 
+def to_device(x: torch.Tensor, dev: torch.device) -> torch.Tensor:
+    """``x`` on ``dev``; host-to-GPU copies go through pinned memory (one copy of the whole dataset, made
+    at the start of training, so batches are then sampled on the device). A no-op on the CPU."""
+    if dev.type == "cuda" and x.device.type == "cpu":
+        return x.pin_memory().to(dev, non_blocking=True)
+    return x.to(dev)
+
+
 def _policy_family(
     policy: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], z_sampler: Callable[..., torch.Tensor],
     data: Transitions, mean: torch.Tensor, std: torch.Tensor, dev: torch.device,
@@ -294,8 +302,12 @@ def train(
     meta = {"method": method, "gamma": gamma, "state_dim": data.state_dim, "action_dim": data.action_dim,
             "z_dim": z_dim, "seed": seed, "method_config": dataclasses.asdict(mcfg),
             "train_config": dataclasses.asdict(cfg), "norm": {"mean": mean, "std": std}}
-    dd = DeviceData(((data.obs - mean) / std).to(dev), data.action.to(dev), ((data.next_obs - mean) / std).to(dev),
-                    next_action, z_sampler, next_action_fn)
+    if dev.type == "cuda":
+        # fp32 matmuls on tensor cores (TF32); bf16 runs are unaffected.
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+    dd = DeviceData(to_device((data.obs - mean) / std, dev), to_device(data.action, dev),
+                    to_device((data.next_obs - mean) / std, dev), next_action, z_sampler, next_action_fn)
     trainer = Trainer(method_obj, nets, dd, cfg, gamma, ema, generator, dev, log_dir, checkpoint, meta, progress)
     if resume and checkpoint is not None and Path(checkpoint).exists():
         payload = load_checkpoint(checkpoint, map_location=dev)
