@@ -186,11 +186,15 @@ def _build() -> dict[tuple[str, str], ExperimentPreset]:
     # demo: what `tdflow demo` runs (maze loop, two methods, one seed, a <=15 minute budget).
     out[("demo", "cpu")] = ExperimentPreset(
         "demo", "cpu", tasks=loop, methods=("td2-cfm", "td-cfm"), seeds=1, variants=_default_variant(),
+        # The horizon curriculum (effective horizon 10 -> 100 over the first half): at 3k steps it cut
+        # TD²-CFM's EMD on the exact linear-Gaussian world 3.5-3.8x (2 seeds); at 10k steps it made no
+        # difference (docs/methods.md), so only this short preset uses it.
         ghm_preset="cpu", ghm_overrides=(("steps", 3000), ("batch_size", 128), ("widths", (128, 128, 128)),
-                                          ("cond_widths", (128, 128))),
+                                          ("cond_widths", (128, 128)), ("horizon_warmup", 0.5), ("gamma_start", 0.9)),
         data=DataSpec(steps=150_000, preset="cpu"), policy=PolicySpec("cpu"),
         eval=EvalSpec(num_starts=16, num_samples=512),
-        note="demo: 3k GHM steps (batch 128, 128-wide, auto target rate 0.05), TD3 cpu preset (15k steps), "
+        note="demo: 3k GHM steps (batch 128, 128-wide, auto target rate 0.05, horizon curriculum 10 -> 100 over "
+             "the first 1.5k steps), TD3 cpu preset (15k steps), "
              "150k RND steps, 16 starts x 512 samples")
     out[("demo", "tiny")] = dataclasses.replace(out[("table1", "tiny")], experiment="demo", tasks=loop,
                                                 methods=("td2-cfm", "td-cfm"), seeds=1)
