@@ -11,3 +11,28 @@ torch.set_num_threads(1)
 @pytest.fixture
 def gen():
     return torch.Generator().manual_seed(0)
+
+
+def _write_random_exorl(folder, task: str, episodes: int, seed: int = 0) -> None:
+    """``episodes`` uniform-random maze episodes of ``task`` from the real simulator, in ExORL format."""
+    import numpy as np
+
+    from tdflow.data import make_episode, write_episode
+    from tdflow.envs import make
+
+    env = make(task, seed=seed)
+    rng = np.random.default_rng(seed)
+    for i in range(episodes):
+        obs, phys, act, rew = [env.reset()], [env.get_state()], [np.zeros(2)], [0.0]
+        last = False
+        while not last:
+            a = rng.uniform(-1, 1, 2)
+            o, r, last = env.step(a)
+            obs.append(o), phys.append(env.get_state()), act.append(a), rew.append(r)
+        write_episode(folder, i, make_episode(np.array(obs), np.array(act), np.array(rew), np.array(phys)))
+
+
+@pytest.fixture(scope="session")
+def write_random_exorl():
+    """The writer of :func:`_write_random_exorl` (a fixture, so test packages share it without imports)."""
+    return _write_random_exorl

@@ -4,27 +4,15 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 
 from tdflow.cli import main
 
 
 @pytest.fixture(scope="module")
-def exorl_dir(tmp_path_factory):
-    from tdflow.data import make_episode, write_episode
-    from tdflow.envs import make
-
+def exorl_dir(tmp_path_factory, write_random_exorl):
     folder = tmp_path_factory.mktemp("fb_exorl")
-    env, rng = make("maze-reach_top_left", seed=0), np.random.default_rng(0)
-    for i in range(2):
-        obs, phys, act, rew = [env.reset()], [env.get_state()], [np.zeros(2)], [0.0]
-        last = False
-        while not last:
-            a = rng.uniform(-1, 1, 2)
-            o, r, last = env.step(a)
-            obs.append(o), phys.append(env.get_state()), act.append(a), rew.append(r)
-        write_episode(folder, i, make_episode(np.array(obs), np.array(act), np.array(rew), np.array(phys)))
+    write_random_exorl(folder, "maze-reach_top_left", episodes=2)
     return folder
 
 

@@ -10,26 +10,10 @@ import pytest
 from tdflow.cli import main
 
 
-def _write_exorl(folder, task: str, episodes: int, seed: int = 0) -> None:
-    from tdflow.data import make_episode, write_episode
-    from tdflow.envs import make
-
-    env = make(task, seed=seed)
-    rng = np.random.default_rng(seed)
-    for i in range(episodes):
-        obs, phys, act, rew = [env.reset()], [env.get_state()], [np.zeros(2)], [0.0]
-        last = False
-        while not last:
-            a = rng.uniform(-1, 1, 2)
-            o, r, last = env.step(a)
-            obs.append(o), phys.append(env.get_state()), act.append(a), rew.append(r)
-        write_episode(folder, i, make_episode(np.array(obs), np.array(act), np.array(rew), np.array(phys)))
-
-
 @pytest.fixture(scope="module")
-def exorl_dir(tmp_path_factory):
+def exorl_dir(tmp_path_factory, write_random_exorl):
     d = tmp_path_factory.mktemp("maze_exorl")
-    _write_exorl(d, "maze-reach_top_left", episodes=2)
+    write_random_exorl(d, "maze-reach_top_left", episodes=2)
     return d
 
 
