@@ -302,10 +302,6 @@ def train(
     meta = {"method": method, "gamma": gamma, "state_dim": data.state_dim, "action_dim": data.action_dim,
             "z_dim": z_dim, "seed": seed, "method_config": dataclasses.asdict(mcfg),
             "train_config": dataclasses.asdict(cfg), "norm": {"mean": mean, "std": std}}
-    if dev.type == "cuda":
-        # fp32 matmuls on tensor cores (TF32); bf16 runs are unaffected.
-        torch.backends.cuda.matmul.allow_tf32 = True
-        torch.backends.cudnn.allow_tf32 = True
     dd = DeviceData(to_device((data.obs - mean) / std, dev), to_device(data.action, dev),
                     to_device((data.next_obs - mean) / std, dev), next_action, z_sampler, next_action_fn)
     trainer = Trainer(method_obj, nets, dd, cfg, gamma, ema, generator, dev, log_dir, checkpoint, meta, progress)

@@ -30,9 +30,10 @@ class TrainConfig:
     amp: str = "none"
     """``"none"`` or ``"bf16"`` (autocast of the forward passes; master weights stay fp32)."""
     compile: bool = False
-    """``torch.compile`` every network's forward (online and target; ``dynamic=False``). Fuses the
-    elementwise chain of each block (LayerNorm, FiLM, mish). Costs a one-off compilation (~30 s for the
-    paper-size net on this CPU) and, on CPU, needs a C++ compiler; see docs/performance.md."""
+    """``torch.compile`` the networks the training losses call (online and target, ``dynamic=False``; the
+    GAN's targets only); the GHM returned by ``tdflow.train`` stays uncompiled. Fuses each block's
+    elementwise chain (LayerNorm, FiLM, mish). A one-off compilation (~30-50 s on this CPU); on CPU it
+    needs a C++ compiler, else training falls back to eager with a warning. See docs/performance.md."""
     normalize: bool = True
     """Standardise states per dimension with the data's mean/std (§9 item 17); undone on output."""
     horizon_warmup: float = 0.0

@@ -41,7 +41,7 @@ from tdflow.config import TrainConfig, auto_ema, get_preset
 from tdflow.errors import TdflowError
 from tdflow.methods import METHODS, get_method
 from tdflow.models.vector_field import NetConfig
-from tdflow.training.trainer import DeviceData, Trainer
+from tdflow.training.trainer import DeviceData, Trainer, enable_tf32
 
 # (m, k, n): the products of the paper-size net on a batch of 1024 (target / sampling rows), 2048 (the
 # fused online pass), the U-Net decoder's concat input and the time-FiLM projection (256 -> 6 * 1024).
@@ -153,9 +153,14 @@ def matmul_rate(m: int, k: int, n: int, dtype: torch.dtype, device: torch.device
     return best
 
 
+def base_precision(precision: str) -> str:
+    """``fp32`` or ``bf16`` of a precision such as ``bf16+compile``."""
+    return precision.partition("+")[0]
+
+
 def base_precisions(precisions: tuple[str, ...]) -> list[str]:
-    """``fp32``/``bf16`` of each precision, ``+compile`` dropped, in order and without repeats."""
-    return list(dict.fromkeys(p.split("+")[0] for p in precisions))
+    """:func:`base_precision` of each, in order and without repeats."""
+    return list(dict.fromkeys(map(base_precision, precisions)))
 
 
 def bench_matmul(cfg: SpeedConfig, device: torch.device) -> list[dict]:
@@ -192,7 +197,7 @@ def train_config(preset: str, amp: str = "none", compile: bool = False, **net_ov
 
 def precision_config(preset: str, precision: str) -> TrainConfig:
     """``precision`` is ``fp32`` or ``bf16``, optionally with ``+compile`` (``TrainConfig.compile``)."""
-    base, _, extra = precision.partition("+")
+    base, extra = base_precision(precision), precision.partition("+")[2]
     if base not in DTYPES or extra not in ("", "compile"):
         raise TdflowError(f"unknown precision {precision!r}; use fp32 or bf16, optionally with +compile")
     return train_config(preset, amp="bf16" if base == "bf16" else "none", compile=extra == "compile")
@@ -236,8 +241,8 @@ def bench_train(cfg: SpeedConfig, device: torch.device, peaks: dict[str, float],
                 gflops_s = flops * st["steps_per_s"] / 1e9
                 rows.append({"preset": preset, "method": method, "precision": prec, "width": tc.net.widths[0],
                              "batch": tc.batch_size, **st, "gflops_per_s": gflops_s,
-                             "fraction_of_peak": gflops_s / peaks[prec.split("+")[0]]
-                             if prec.split("+")[0] in peaks else None})
+                             "fraction_of_peak": gflops_s / peaks[base_precision(prec)]
+                             if base_precision(prec) in peaks else None})
     return rows
 
 
@@ -365,9 +370,7 @@ def run_speed(cfg: SpeedConfig) -> dict:
     for prec in cfg.precisions:
         precision_config(cfg.presets[0], prec)  # one-line error for an unknown precision
     device = resolve_device(cfg.device)
-    if device.type == "cuda":
-        # Let fp32 matmuls use TF32 on the GPU, as the real path would.
-        torch.backends.cuda.matmul.allow_tf32 = True
+    enable_tf32(device)  # fp32 matmuls on the GPU use TF32, as the real path (the Trainer) does
     result: dict[str, Any] = {"config": asdict(cfg), "machine": machine_info(device)}
     result["matmul"] = bench_matmul(cfg, device)
     peaks = peak_rates(result["matmul"])

@@ -73,6 +73,17 @@ def can_compile(device: torch.device) -> bool:
     return False
 
 
+def enable_tf32(device: torch.device) -> None:
+    """On CUDA, let fp32 matmuls and convolutions use TF32 tensor cores (bf16 runs are unaffected)."""
+    if device.type == "cuda":
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+
+
+def _compiled(nets: nn.ModuleDict) -> nn.ModuleDict:
+    return nn.ModuleDict({k: torch.compile(m, dynamic=False) for k, m in nets.items()})
+
+
 def group_parameters(method: Method, nets: nn.ModuleDict, group: str) -> list[nn.Parameter]:
     return [p for name in method.group_nets[group] for p in nets[name].parameters()]
 
@@ -94,6 +105,7 @@ class Trainer:
                  checkpoint: str | Path | None = None, meta: dict[str, Any] | None = None, progress: bool = True):
         self.method, self.nets, self.data, self.cfg = method, nets, data, cfg
         self.gamma, self.ema, self.generator, self.device = gamma, ema, generator, device
+        enable_tf32(device)
         self.target = copy.deepcopy(nets).requires_grad_(False)
         self.optims = {
             g: torch.optim.AdamW(group_parameters(method, nets, g), lr=cfg.lr, betas=cfg.adam_betas,
@@ -121,9 +133,8 @@ class Trainer:
         self.compiled = cfg.compile and can_compile(device)
         if self.compiled:
             if method.compile_online:
-                self._loss_nets = nn.ModuleDict({k: torch.compile(m, dynamic=False) for k, m in nets.items()})
-            self._loss_target = nn.ModuleDict({k: torch.compile(m, dynamic=False)
-                                               for k, m in self._target_eval.items()})
+                self._loss_nets = _compiled(nets)
+            self._loss_target = _compiled(self._target_eval)
 
     def gamma_at(self, step: int) -> float:
         """The training discount at ``step``: ``gamma``, or the horizon curriculum of ``cfg.horizon_warmup``."""
