@@ -244,6 +244,22 @@ def _norm_stats(data: Transitions, normalize: bool) -> tuple[torch.Tensor, torch
     return both.mean(0).float(), std.float()
 
 
+# Fields a resumed run may change: how long it runs and how it logs/compiles, not what it computes.
+_RESUMABLE_CHANGES = frozenset({"steps", "checkpoint_every", "log_every", "compile"})
+
+
+def _check_resume_configs(checkpoint: str | Path, saved: dict[str, Any], meta: dict[str, Any]) -> None:
+    """One-line error when a checkpoint was trained with other settings than the run resuming it."""
+    for part in ("train_config", "method_config"):
+        old, new = saved.get(part, {}), meta[part]
+        diff = sorted(k for k in set(old) | set(new)
+                      if old.get(k) != new.get(k) and not (part == "train_config" and k in _RESUMABLE_CHANGES))
+        if diff:
+            k = diff[0]
+            raise TdflowError(f"checkpoint {checkpoint}: {k} is {old.get(k)!r}, this run has {new.get(k)!r}; "
+                              f"cannot resume (start a fresh run or use the checkpoint's settings)")
+
+
 def train(
     data: Transitions, policy: Policy, method: str = "td2-cfm", gamma: float = 0.99, steps: int | None = None,
     seed: int = 0, device: str | torch.device = "auto", *, preset: str = "cpu", log_dir: str | Path | None = None,
@@ -311,6 +327,7 @@ def train(
             if payload["meta"].get(key) != meta[key]:
                 raise TdflowError(f"checkpoint {checkpoint}: {key} is {payload['meta'].get(key)!r}, "
                                   f"this run has {meta[key]!r}; cannot resume")
+        _check_resume_configs(checkpoint, payload["meta"], meta)
         trainer.load_state(payload)
     trainer.fit()
     return GHM(method_obj, nets, {**meta, "step": trainer.step, "ema": ema}, mean, std, dev)

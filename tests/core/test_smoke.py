@@ -98,6 +98,36 @@ def test_resume_continues_from_checkpoint(tmp_path):
         torch.testing.assert_close(pa, pb)
 
 
+
+def test_resume_refuses_a_checkpoint_trained_with_other_settings(tmp_path):
+    data = _data()
+    ck = tmp_path / "run.ckpt"
+    kw = dict(method="td-cfm", gamma=0.9, preset="tiny", progress=False, device="cpu", checkpoint=ck, seed=1)
+    tdflow.train(data, policy, steps=10, **kw)
+    with pytest.raises(TdflowError, match=r"lr is 0.001, this run has 0.0003; cannot resume"):
+        tdflow.train(data, policy, steps=20, resume=True, lr=3e-4, **kw)
+    tdflow.train(data, policy, steps=20, resume=True, log_every=5, **kw)  # how long and how it logs may change
+
+
+def test_logger_drops_rows_after_the_resume_step_and_starts_fresh_at_zero(tmp_path):
+    from tdflow.training.logging import Logger
+
+    log = Logger(tmp_path, tensorboard=False)
+    for step in (10, 20, 30):
+        log.log(step, {"loss": float(step)})
+    log.close()
+    resumed = Logger(tmp_path, tensorboard=False)
+    resumed.start(20)
+    resumed.log(30, {"loss": -1.0})
+    resumed.close()
+    assert (tmp_path / "metrics.csv").read_text().splitlines() == [
+        "step,train/loss", "10,10.0", "20,20.0", "30,-1.0"]
+    fresh = Logger(tmp_path, tensorboard=False)
+    fresh.log(10, {"loss": 5.0})
+    fresh.close()
+    assert (tmp_path / "metrics.csv").read_text().splitlines() == ["step,train/loss", "10,5.0"]
+
+
 def test_every_preset_instantiates():
     for name, cfg in PRESETS.items():
         for m in METHODS.values():

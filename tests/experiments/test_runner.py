@@ -14,6 +14,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 
 import tdflow
 from tdflow.cli import main
@@ -163,3 +164,44 @@ def test_pending_rows_run_seed_major(done: tuple[Path, Path], tmp_path: Path, mo
                    episodes=1)
     assert order == ["maze-loop__td-cfm__g0.99__s0", "maze-loop__gan__g0.99__s0",
                      "maze-loop__td-cfm__g0.99__s1", "maze-loop__gan__g0.99__s1"]
+
+
+def test_interrupted_row_resumes_from_its_checkpoint_bit_for_bit(done: tuple[Path, Path], tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    # A row stopped part-way (a session's end, Ctrl-C) continues from its last training checkpoint on the
+    # next run, and ends with the very model an uninterrupted run trains; its curve has each step once.
+    from tdflow.training.trainer import Trainer
+
+    _, cache = _copy(done, tmp_path)
+    preset = dataclasses.replace(PRESET, methods=("td-cfm",), ghm_overrides=(*PRESET.ghm_overrides, ("log_every", 5)))
+    row = "maze-loop__td-cfm__g0.99__s0"
+    straight = run_experiment(preset, tmp_path / "straight", cache, jobs=1, tasks=["maze-loop"], episodes=1)
+    assert straight["done"][0]["status"] == "done"
+
+    real_step = Trainer.train_step
+
+    def stop_at_23(self: Trainer):  # type: ignore[no-untyped-def]
+        if self.step == 23:
+            raise RuntimeError("interrupted")
+        return real_step(self)
+
+    monkeypatch.setattr(Trainer, "train_step", stop_at_23)
+    out = tmp_path / "resumed"
+    with pytest.raises(TdflowError, match="1 of 1 rows failed.*interrupted"):
+        run_experiment(preset, out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
+    ckpt = out / "checkpoints" / f"{row}.ckpt"
+    assert ckpt.is_file() and not (out / "models" / f"{row}.pt").exists()
+    monkeypatch.setattr(Trainer, "train_step", real_step)
+    capsys.readouterr()
+    second = run_experiment(preset, out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
+    assert f"[resume] {row}: from its training checkpoint at step 20/30" in capsys.readouterr().out
+    assert second["done"][0]["row"]["timings"]["resumed_from_step"] == 20
+    assert not ckpt.exists()  # replaced by the saved model
+    a = tdflow.load(tmp_path / "straight" / "models" / f"{row}.pt")
+    b = tdflow.load(out / "models" / f"{row}.pt")
+    for pa, pb in zip(a.nets.parameters(), b.nets.parameters(), strict=True):
+        assert torch.equal(pa, pb)
+    steps = [int(line.split(",", 1)[0]) for line in (out / "logs" / row / "metrics.csv").read_text().splitlines()[1:]]
+    assert steps == [5, 10, 15, 20, 25, 30]
+    assert second["done"][0]["row"]["metrics"] == straight["done"][0]["row"]["metrics"]

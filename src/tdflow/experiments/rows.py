@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from tdflow.config import get_preset
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import ExperimentPreset, Variant
 from tdflow.experiments.runner import ROW_FORMAT, ObsPolicy, Prepared, RowKey, atomic_write_json, versions
@@ -91,8 +92,7 @@ def load_inputs(job: RowJob) -> tuple[Any, Any, Any]:
 
 def check_model(ghm: Any, path: Path, key: RowKey, spec: Any, gamma: float) -> None:
     """A reloaded GHM must be this row's: same task, method, dimensions and gamma (else one-line error)."""
-    sidecar = path.with_suffix(".json")
-    meta = json.loads(sidecar.read_text()) if sidecar.is_file() else {}
+    meta = _sidecar(path)
     if meta.get("key") not in (None, dataclasses.asdict(key)):
         raise TdflowError(f"{path}: checkpoint belongs to row {meta['key'].get('task')}/"
                           f"{meta['key'].get('method')}, not {key.task}/{key.method}; delete it or use another --out")
@@ -119,15 +119,45 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
     t0 = time.perf_counter()
     data = load(job.prep.data_path, task=key.task).transitions()
     overrides = {**dict(job.preset.ghm_overrides), **dict(v.overrides)}
+    # A training checkpoint every ~5 % of the run, so a row stopped part-way (Ctrl-C, a session's end, a
+    # crash) continues from it on the next `tdflow run`, bit for bit as if it had not stopped (tested).
+    ckpt = training_checkpoint(out, key)
+    base = get_preset(job.preset.ghm_preset)
+    steps = int(overrides.get("steps", base.steps))
+    log_every = int(overrides.get("log_every", base.log_every))  # saves happen at logged (checked-finite) steps
+    every = log_every * max(1, round(steps / 20 / log_every))
+    resumed_from = _checkpoint_step(ckpt)
+    if resumed_from is not None:
+        print(f"[resume] {key.row_id}: from its training checkpoint at step {resumed_from}/{steps}", flush=True)
     ghm = tdflow.train(data, ObsPolicy(policy, spec.obs_dim), method=key.method, gamma=v.gamma, seed=key.seed,
                        device=job.device, preset=job.preset.ghm_preset, progress=job.progress,
-                       log_dir=out / "logs" / key.row_id, **overrides)
+                       log_dir=out / "logs" / key.row_id, checkpoint=ckpt, resume=True,
+                       checkpoint_every=every, **overrides)
     train_s = time.perf_counter() - t0
     path.parent.mkdir(parents=True, exist_ok=True)
     ghm.save(path)
     atomic_write_json(path.with_suffix(".json"), {"key": dataclasses.asdict(key), "task": key.task,
-                                                  "state_dim": spec.state_dim, "train_s": train_s})
+                                                  "state_dim": spec.state_dim, "train_s": train_s,
+                                                  "resumed_from_step": resumed_from})
+    ckpt.unlink(missing_ok=True)  # the saved model replaces it (the checkpoint also holds optimiser state)
     return ghm, train_s, False
+
+
+def _sidecar(path: Path) -> dict[str, Any]:
+    side = path.with_suffix(".json")
+    return json.loads(side.read_text()) if side.is_file() else {}
+
+
+def training_checkpoint(out: Path, key: RowKey) -> Path:
+    return Path(out) / "checkpoints" / f"{key.row_id}.ckpt"
+
+
+def _checkpoint_step(path: Path) -> int | None:
+    if not path.is_file():
+        return None
+    from tdflow.training.checkpoint import load_checkpoint
+
+    return int(load_checkpoint(path)["meta"]["step"])
 
 
 def keep_samples(ghm: Any, gt: Any, job: RowJob, num: int) -> str | None:
@@ -176,7 +206,9 @@ def compute_row(job: RowJob) -> dict[str, Any]:
         "metrics": {k: res.get(k) for k in _SCALARS if k in res},
         "per_start": {k: np.asarray(v).tolist() for k, v in res.get("per_start", {}).items()},
         "notes": res.get("notes", []), "samples_file": samples,
-        "timings": {"train_s": train_s, "eval_s": eval_s, "model_reused": reused},
+        # train_s is this process's training time; after a resume it covers the steps since resumed_from_step.
+        "timings": {"train_s": train_s, "eval_s": eval_s, "model_reused": reused,
+                    "resumed_from_step": _sidecar(model_path(Path(job.out), job.key)).get("resumed_from_step")},
         "inputs": {"data": job.prep.data_path, "policy": job.prep.policy_path, "policy_id": job.prep.policy_id,
                    "ground_truth": job.prep.gt_path, **dict(job.extra)},
         "versions": versions(), "device": str(ghm.device), "threads": job.threads,

@@ -172,6 +172,7 @@ class Trainer:
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"{self.method.name}", disable=not self.progress,
                    dynamic_ncols=True, mininterval=0.5)
         t0, s0 = time.perf_counter(), self.step
+        self.logger.start(self.step)
         try:
             while self.step < cfg.steps:
                 metrics = self.train_step()
