@@ -124,12 +124,26 @@ class GHM:
     @torch.no_grad()
     def sample(self, obs: Any, action: Any, num_samples: int, z: Any | None = None, *, seed: int | None = None,
                generator: torch.Generator | None = None, num_steps: int | None = None,
-               chunk: int = 65_536) -> torch.Tensor:
-        """Samples of ``m(. | s, a[, z])``: ``obs (B, ds), action (B, da) -> (num_samples, B, ds)``."""
+               chunk: int = 65_536, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Samples of ``m(. | s, a[, z])``: ``obs (B, ds), action (B, da) -> (num_samples, B, ds)``.
+
+        ``noise`` ``(num_samples, B, noise_dim)`` (``noise_dim`` = ``method.noise_dim(ds)``, ``ds`` for the
+        flows, diffusion and GAN, ``2 ds`` for the VAE) fixes each sample's source noise instead of
+        drawing it: samples sharing a noise row are common-random-number draws for their conditions.
+        """
         cond = self._cond(obs, action, z)
         g = self._generator(seed, generator)
         rep = cond.repeat(num_samples, 1)  # sample-major: row i*B + b is sample i of condition b
-        out = torch.cat([self.method.sample(self.nets, c, g, num_steps) for c in rep.split(chunk)])
+        if noise is None:
+            out = torch.cat([self.method.sample(self.nets, c, g, num_steps) for c in rep.split(chunk)])
+        else:
+            d = self.method.noise_dim(self.state_dim)
+            if tuple(noise.shape) != (num_samples, cond.shape[0], d):
+                raise TdflowError(f"noise must have shape ({num_samples}, {cond.shape[0]}, {d}), "
+                                  f"got {tuple(noise.shape)}")
+            flat = noise.to(self.device, torch.float32).reshape(-1, d)
+            out = torch.cat([self.method.sample(self.nets, c, g, num_steps, noise=e)
+                             for c, e in zip(rep.split(chunk), flat.split(chunk))])
         return (out * self.std + self.mean).view(num_samples, cond.shape[0], self.state_dim)
 
     def log_prob(self, x: Any, obs: Any, action: Any, z: Any | None = None, *, divergence: str = "exact",

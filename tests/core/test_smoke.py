@@ -128,6 +128,28 @@ def test_logger_drops_rows_after_the_resume_step_and_starts_fresh_at_zero(tmp_pa
     assert (tmp_path / "metrics.csv").read_text().splitlines() == ["step,train/loss", "10,5.0"]
 
 
+
+@pytest.mark.parametrize("name", sorted(METHODS))
+def test_sample_noise_argument_reproduces_the_drawn_noise(name):
+    # GHM.sample(noise=...) is the same map from source noise to samples as the seeded draw, so common
+    # random numbers (GPIConfig.common_noise) change which noise rows are shared, not the sampler.
+    ghm = tdflow.train(_data(), policy, method=name, gamma=0.9, steps=3, preset="tiny", progress=False, device="cpu")
+    obs, act, n = torch.randn(3, 2), torch.rand(3, 1), 4
+    d = ghm.method.noise_dim(2)
+    assert d == (4 if name == "vae" else 2)
+    g = torch.Generator().manual_seed(5)
+    if name == "vae":  # drawn as the latent z for all rows, then the decoder noise
+        noise = torch.cat([torch.randn(n * 3, 2, generator=g), torch.randn(n * 3, 2, generator=g)], -1)
+    else:
+        noise = torch.randn(n * 3, d, generator=g)
+    torch.testing.assert_close(ghm.sample(obs, act, n, seed=5), ghm.sample(obs, act, n, noise=noise.view(n, 3, d)))
+    shared = torch.randn(n, 1, d).expand(n, 3, d)
+    same = ghm.sample(obs[:1].expand(3, 2), act[:1].expand(3, 1), n, noise=shared)
+    torch.testing.assert_close(same[:, 0], same[:, 2])  # one condition, one noise row: one sample
+    with pytest.raises(TdflowError, match=rf"noise must have shape \({n}, 3, {d}\)"):
+        ghm.sample(obs, act, n, noise=torch.randn(n, 3, d + 1))
+
+
 def test_every_preset_instantiates():
     for name, cfg in PRESETS.items():
         for m in METHODS.values():

@@ -27,13 +27,18 @@ class ShiftGHM:
         self.meta = {"z_dim": z_dim, "domain": domain}
         self.calls, self.rows = 0, []
 
-    def sample(self, obs, action, n, z=None, generator=None, num_steps=None, chunk=65_536):
+        self.method = self  # the noise width, as GHM.method.noise_dim gives it
+
+    def noise_dim(self, state_dim):
+        return state_dim
+
+    def sample(self, obs, action, n, z=None, generator=None, num_steps=None, chunk=65_536, noise=None):
         self.calls += 1
         self.rows.append(obs.shape[0] * n)
         x = torch.as_tensor(obs, dtype=torch.float32) + self.scale * z[:, :4]
         x = x[None].expand(n, -1, -1).clone()
         if self.noise:
-            x = x + self.noise * torch.randn(x.shape, generator=generator)
+            x = x + self.noise * (torch.randn(x.shape, generator=generator) if noise is None else noise)
         return x
 
 
@@ -120,6 +125,28 @@ def test_ghm_values_formula_and_one_batched_call():
     v2 = ghm_values(ghm2, fb.act, reward_x0, OBS, z, num_samples=7, chunk=30)  # 4 conditions per call
     torch.testing.assert_close(v2, v)
     assert ghm2.calls == 4 and max(ghm2.rows) <= 30
+
+
+def test_common_noise_shares_the_samples_noise_across_a_states_candidates():
+    fb, _ = _fb_and_w()
+    z = fb.sample_z_uniform(3 * 5, torch.Generator().manual_seed(0)).view(3, 5, Z)
+    exact = (OBS[:, None, 0] + 0.1 * z[..., 0]) / (1 - 0.99)
+
+    def values(common, chunk=65_536, seed=1):
+        return ghm_values(ShiftGHM(noise=1.0), fb.act, reward_x0, OBS, z, 6, torch.Generator().manual_seed(seed),
+                          chunk, common_noise=common)
+
+    # With common noise every candidate of a state is off by the same amount, so the ranking is exact.
+    offset = values(True) - exact
+    torch.testing.assert_close(offset, offset[:, :1].expand(3, 5))
+    assert offset.abs().min() > 0  # still noisy values, only the noise is shared
+    assert torch.equal(values(True).argsort(1), exact.argsort(1))
+    torch.testing.assert_close(values(True, chunk=12), values(True))  # chunking keeps the noise rows aligned
+    off = values(False) - exact
+    assert not torch.allclose(off, off[:, :1].expand(3, 5))
+    # Averaged over draws the values are the same estimator (unbiased either way).
+    many = torch.stack([values(True, seed=s) - exact for s in range(300)]).mean(0)
+    assert many.abs().max() < 4 * 1.0 / math.sqrt(6 * 300) / (1 - 0.99)
 
 
 def test_gpi_picks_the_argmax_candidate():

@@ -78,7 +78,7 @@ def test_train_ghm_records_domain_and_fb(ghms, standin):
 
 @pytest.mark.parametrize("planner", ["gpi", "fb", "fb-gpi", "switching"])
 def test_plan_every_planner(planner, ghms, standin, maze_dir, tmp_path, capsys):
-    extra = {"gpi": ["--ghm", str(ghms["0.99"]), "--num-samples", "2", "--candidates", "local"],
+    extra = {"gpi": ["--ghm", str(ghms["0.99"]), "--num-samples", "2", "--candidates", "local", "--common-noise"],
              "fb": [], "fb-gpi": ["--candidates", "random", "--num-candidates", "5"],
              "switching": ["--ghm", str(ghms["0.99"]), "--ghm-switch", str(ghms["0.95"])]}[planner]
     rc, res = _plan(standin, maze_dir, tmp_path, "--planner", planner, *extra)
@@ -89,6 +89,8 @@ def test_plan_every_planner(planner, ghms, standin, maze_dir, tmp_path, capsys):
     if planner != "fb":
         assert res["latency"]["planning_steps"] == 1000 // 25 and res["latency"]["cpu_mean_s"] > 0
         assert res["config"]["replan_every"] == 25
+    if planner == "gpi":
+        assert res["config"]["common_noise"] is True
 
 
 def _error(capsys, argv):
@@ -108,6 +110,7 @@ def test_plan_bad_input(ghms, standin, maze_dir, tmp_path, capsys):
     assert "--ghm-switch FILE is required" in _error(capsys, ["plan", TASK, *base, *g, *sw])
     assert "uses no GHM" in _error(capsys, ["plan", TASK, *base, *g, "--planner", "fb"])
     assert "does not apply" in _error(capsys, ["plan", TASK, *base, *g, *sw, "--num-samples", "3"])
+    assert "--common-noise does not apply" in _error(capsys, ["plan", TASK, *base, *g, *sw, "--common-noise"])
     assert "below" in _error(capsys, ["plan", TASK, *base, *g, "--planner", "switching", "--ghm-switch",
                                       str(ghms["0.99"])])
     assert "checkpoint" in _error(capsys, ["plan", TASK, *base, "--ghm", str(standin)])

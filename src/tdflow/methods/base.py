@@ -120,9 +120,27 @@ class Method:
         raise NotImplementedError
 
     def sample(self, nets: nn.ModuleDict, cond: torch.Tensor, generator: torch.Generator | None,
-               num_steps: int | None = None) -> torch.Tensor:
-        """One sample of ``m(.|cond)`` per row of ``cond`` ``(N, cond_dim)`` -> ``(N, ds)``."""
+               num_steps: int | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """One sample of ``m(.|cond)`` per row of ``cond`` ``(N, cond_dim)`` -> ``(N, ds)``.
+
+        A sample is a deterministic function of its source noise ``(N, noise_dim(ds))``; ``noise`` passes
+        that noise in (common random numbers across conditions), ``None`` draws it from ``generator``.
+        """
         raise NotImplementedError
+
+    def noise_dim(self, state_dim: int) -> int:
+        """Width of one sample's source noise (the flow's ``x_0``, DDIM's ``x_T``, the GAN's input)."""
+        return state_dim
+
+    def source_noise(self, noise: torch.Tensor | None, n: int, state_dim: int, generator: torch.Generator | None,
+                     device: torch.device) -> torch.Tensor:
+        """``noise`` (checked to be ``(n, noise_dim)``) or ``n`` fresh standard-normal rows from ``generator``."""
+        d = self.noise_dim(state_dim)
+        if noise is None:
+            return torch.randn(n, d, generator=generator, device=device)
+        if tuple(noise.shape) != (n, d):
+            raise TdflowError(f"{self.name}: noise must have shape ({n}, {d}), got {tuple(noise.shape)}")
+        return noise.to(device)
 
     def log_prob(self, nets: nn.ModuleDict, x: torch.Tensor, cond: torch.Tensor, num_steps: int | None,
                  divergence: str, num_probes: int, generator: torch.Generator | None) -> torch.Tensor:

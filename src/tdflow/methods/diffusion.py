@@ -53,9 +53,9 @@ class DiffusionMethod(Method):
     def build(self, state_dim: int, cond_dim: int) -> nn.ModuleDict:
         return nn.ModuleDict({"field": VectorField(state_dim, cond_dim, self.net)})
 
-    def sample(self, nets, cond, generator, num_steps=None):
+    def sample(self, nets, cond, generator, num_steps=None, noise=None):
         net = nets["field"]
-        x_T = torch.randn(cond.shape[0], net.state_dim, generator=generator, device=cond.device)
+        x_T = self.source_noise(noise, cond.shape[0], net.state_dim, generator, cond.device)  # DDIM is deterministic
         return ddim_sample(eps_fn(net, cond), x_T, self.schedule, num_steps or self.cfg.ddim_steps,
                            clip_x0=self.cfg.clip_x0)
 

@@ -55,9 +55,9 @@ class FlowMethod(Method):
     def build(self, state_dim: int, cond_dim: int) -> nn.ModuleDict:
         return nn.ModuleDict({"field": VectorField(state_dim, cond_dim, self.net)})
 
-    def sample(self, nets, cond, generator, num_steps=None):
+    def sample(self, nets, cond, generator, num_steps=None, noise=None):
         net = nets["field"]
-        x_0 = torch.randn(cond.shape[0], net.state_dim, generator=generator, device=cond.device)
+        x_0 = self.source_noise(noise, cond.shape[0], net.state_dim, generator, cond.device)
         return midpoint(field_fn(net, cond), x_0, 0.0, 1.0, num_steps or self.cfg.eval_ode_steps)
 
     def log_prob(self, nets, x, cond, num_steps, divergence, num_probes, generator):

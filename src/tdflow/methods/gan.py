@@ -87,9 +87,9 @@ class GAN(Method):
         penalty = _lerp(self.cfg.penalty_start, self.cfg.penalty_end, ctx.progress)
         return gan_losses(nets["gen"], nets["disc"], batch.cond, s, x_boot, noise, ctx.gamma, penalty, group)
 
-    def sample(self, nets, cond, generator, num_steps=None):
+    def sample(self, nets, cond, generator, num_steps=None, noise=None):
         gen = nets["gen"]
-        return gen(torch.randn(cond.shape[0], gen.state_dim, generator=generator, device=cond.device), cond)
+        return gen(self.source_noise(noise, cond.shape[0], gen.state_dim, generator, cond.device), cond)
 
     def optim_hparams(self, group: str, progress: float):
         return {"betas": (0.9, _lerp(self.cfg.beta2_start, self.cfg.beta2_end, progress))}

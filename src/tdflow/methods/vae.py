@@ -38,9 +38,11 @@ class Decoder(nn.Module):
     def std(self) -> torch.Tensor:
         return self.log_std.clamp_min(self.min_log_std).exp()
 
-    def sample(self, z: torch.Tensor, cond: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    def sample(self, z: torch.Tensor, cond: torch.Tensor, generator: torch.Generator | None,
+               eps: torch.Tensor | None = None) -> torch.Tensor:
         mu = self.mu(z, cond)
-        return mu + self.std() * torch.randn(mu.shape, generator=generator, device=mu.device)
+        eps = torch.randn(mu.shape, generator=generator, device=mu.device) if eps is None else eps
+        return mu + self.std() * eps
 
 
 def neg_elbo(enc: nn.Module, dec: Decoder, x: torch.Tensor, cond: torch.Tensor, eps: torch.Tensor,
@@ -78,7 +80,13 @@ class VAE(Method):
         return td_mix(l_one, l_boot, ctx.gamma), {"loss_one": l_one.mean().detach(),
                                                   "loss_boot": l_boot.mean().detach()}
 
-    def sample(self, nets, cond, generator, num_steps=None):
+    def noise_dim(self, state_dim: int) -> int:
+        return 2 * state_dim  # the latent z, then the decoder's output noise
+
+    def sample(self, nets, cond, generator, num_steps=None, noise=None):
         dec = nets["dec"]
-        z = torch.randn(cond.shape[0], dec.state_dim, generator=generator, device=cond.device)
-        return dec.sample(z, cond, generator)
+        if noise is None:  # drawn in two parts, as before the noise argument existed (same samples per seed)
+            z = torch.randn(cond.shape[0], dec.state_dim, generator=generator, device=cond.device)
+            return dec.sample(z, cond, generator)
+        z, eps = self.source_noise(noise, cond.shape[0], dec.state_dim, generator, cond.device).chunk(2, dim=-1)
+        return dec.sample(z, cond, generator, eps)

@@ -48,6 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--replan-every", type=int, default=None, help="plan every k env steps, holding z*")
     parser.add_argument("--local-scale", type=float, default=None, help="σ of the local U[-σ,σ]^d")
     parser.add_argument("--no-redraw", action="store_true", help="draw the candidates once per episode")
+    parser.add_argument("--common-noise", action="store_true",
+                        help="gpi: score a state's candidates with the same GHM noise draws (common random numbers)")
     parser.add_argument("--reward-samples", type=int, default=None, help="transitions for w_r (overrides)")
     parser.add_argument("--data", default=None,
                         help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
@@ -73,6 +75,10 @@ def _config(args: argparse.Namespace) -> Any:
             over[field] = getattr(args, field)
     if args.no_redraw:
         over["redraw"] = False
+    if args.common_noise:
+        if args.planner != "gpi":
+            raise TdflowError(f"--common-noise does not apply to --planner {args.planner}")
+        over["common_noise"] = True
     own = ("num_outer", "num_inner") if args.planner == "switching" else ("num_samples",)
     for flag in ("num_samples", "num_outer", "num_inner"):
         if getattr(args, flag) is not None:

@@ -96,10 +96,15 @@ class GPIConfig(CandidateConfig):
 
     num_samples: int = 128
     """``M``: GHM samples per candidate (paper: 128)."""
+    common_noise: bool = False
+    """Score all candidates of a state with the same ``M`` GHM source-noise draws (common random numbers;
+    beyond the paper, which does not say; see :func:`ghm_values`)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _positive_int(self, "num_samples")
+        if not isinstance(self.common_noise, bool):
+            raise TdflowError(f"GPIConfig.common_noise must be True or False, got {self.common_noise!r}")
 
 
 # ``cpu``: sized from the measured cost of the ``cpu``-preset GHM (SMALL_NET) on one core of the project
@@ -151,23 +156,26 @@ def to_torch_reward(reward: RewardFn, x: torch.Tensor) -> torch.Tensor:
 
 def policy_samples(ghm: Any, act: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x: torch.Tensor,
                    z: torch.Tensor, n: int, generator: torch.Generator | None, chunk: int = 65_536,
-                   ode_steps: int | None = None) -> torch.Tensor:
+                   ode_steps: int | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
     """Samples of ``m̃(· | x, π_z(x), z)``: ``x (N, ds), z (N, dz) -> (n, N, ds)`` on ``x``'s device.
 
     ``act`` is the policy family ``π_z`` (``fb.act``). The ``N`` conditions are cut into chunks of
     ``max(1, chunk // n)`` so that a network call sees at most ``chunk`` rows (or ``n`` when ``n > chunk``).
+    ``noise`` ``(n, N, noise_dim)`` fixes the samples' source noise (``GHM.sample``); ``None`` draws it.
     """
     a = act(x, z)
     per = max(1, int(chunk) // int(n))
     rows = max(int(chunk), int(n))
-    out = [ghm.sample(xc, ac, n, z=zc, generator=generator, num_steps=ode_steps, chunk=rows)
-           for xc, ac, zc in zip(x.split(per), a.split(per), z.split(per))]
+    parts = [None] * len(x.split(per)) if noise is None else noise.split(per, dim=1)
+    out = [ghm.sample(xc, ac, n, z=zc, generator=generator, num_steps=ode_steps, chunk=rows,
+                      **({} if ec is None else {"noise": ec}))
+           for xc, ac, zc, ec in zip(x.split(per), a.split(per), z.split(per), parts)]
     return torch.cat(out, dim=1).to(x.device)
 
 
 def ghm_values(ghm: Any, act: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], reward: RewardFn,
                obs: torch.Tensor, z: torch.Tensor, num_samples: int, generator: torch.Generator | None = None,
-               chunk: int = 65_536, ode_steps: int | None = None) -> torch.Tensor:
+               chunk: int = 65_536, ode_steps: int | None = None, common_noise: bool = False) -> torch.Tensor:
     """GHM value of each candidate (eq. 15): ``(1 − γ)^{-1} mean_i r(X_i)``, ``X_i ~ m̃(·|s,π_z(s),z)``.
 
     Args:
@@ -176,13 +184,22 @@ def ghm_values(ghm: Any, act: Callable[[torch.Tensor, torch.Tensor], torch.Tenso
         reward: batched state reward ``(..., ds) -> (...)`` (torch in, torch or numpy out).
         obs: ``(E, ds)`` states, one per episode. z: ``(E, K, dz)`` candidates per state.
         num_samples: ``M`` GHM samples per candidate.
+        common_noise: give the ``K`` candidates of a state the same ``M`` source-noise draws (common random
+            numbers). Each value keeps its distribution; the noise shared by all candidates no longer moves
+            their ranking, so the argmax is less driven by sampling noise at a small ``M`` (beyond the paper).
 
     Returns:
         ``(E, K)`` float32 values on ``obs``'s device.
     """
     e, k, dz = z.shape
     s = obs[:, None, :].expand(e, k, obs.shape[1]).reshape(e * k, obs.shape[1])
-    x = policy_samples(ghm, act, s, z.reshape(e * k, dz), num_samples, generator, chunk, ode_steps)
+    noise = None
+    if common_noise:
+        d = ghm.method.noise_dim(ghm.state_dim)
+        dev = generator.device if generator is not None else obs.device
+        xi = torch.randn(num_samples, e, 1, d, generator=generator, device=dev)
+        noise = xi.expand(num_samples, e, k, d).reshape(num_samples, e * k, d)
+    x = policy_samples(ghm, act, s, z.reshape(e * k, dz), num_samples, generator, chunk, ode_steps, noise)
     r = to_torch_reward(reward, x)  # (M, E*K)
     return (r.mean(0) / (1.0 - float(ghm.gamma))).view(e, k).to(device=obs.device, dtype=torch.float32)
 
@@ -394,4 +411,4 @@ class GPIPlanner(CandidatePlanner):
 
     def score(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return ghm_values(self.ghm, self.fb.act, self.reward, obs, z, self.cfg.num_samples, self._ghm_gen,
-                          self.chunk, self.cfg.ode_steps)
+                          self.chunk, self.cfg.ode_steps, self.cfg.common_noise)
