@@ -10,20 +10,23 @@ from tdflow.planning import study
 
 
 def test_study_rows_resume_and_report(tmp_path):
-    p = dataclasses.replace(study.get_study_preset("maze", "tiny"), planners=("fb", "gpi", "mppi"))
+    p = dataclasses.replace(study.get_study_preset("maze", "tiny"), planners=("fb", "gpi", "gpi-crn", "mppi"))
     out, cache = tmp_path / "run", tmp_path / "cache"
     n = study.run_study(p, out, cache, progress=False)
-    assert n == 3
+    assert n == 4
     rows = sorted((out / "rows").glob("*.json"))
     assert [r.name for r in rows] == ["maze-reach_top_left__fb__none__s0.json",
+                                      "maze-reach_top_left__gpi-crn-td2-cfm__train__s0.json",
                                       "maze-reach_top_left__gpi-td2-cfm__train__s0.json",
                                       "maze-reach_top_left__mppi__none__s0.json"]
-    row = json.loads(rows[1].read_text())
+    row = json.loads(rows[2].read_text())
     assert len(row["returns"]) == p.episodes and row["latency"]["planning_steps"] > 0
+    assert row["config"]["common_noise"] is False and json.loads(rows[1].read_text())["config"]["common_noise"]
     assert (out / "models" / "fb_s0.safetensors").is_file() and (out / "models" / "ghm_td2-cfm_g0.99_s0.pt").is_file()
     assert study.run_study(p, out, cache, progress=False) == 0  # finished rows are skipped
     report = study.write_report(out).read_text()
     assert "| maze-reach_top_left |" in report and "% over FB" in report
+    assert report.index("gpi-td2-cfm (train)") < report.index("gpi-crn-td2-cfm (train)") < report.index("| mppi")
     with pytest.raises(TdflowError, match="holds the study"):
         study.run_study(study.get_study_preset("walker", "tiny"), out, cache, progress=False)
 
@@ -32,8 +35,20 @@ def test_study_presets_and_bad_input():
     paper = study.get_study_preset("maze", "paper")
     assert paper.episodes == 100 and paper.candidates == ("random", "local", "train")
     assert paper.ghm_methods == study.TD_METHODS and paper.ghm_preset == "paper-multi"
-    assert len(study.planner_rows(paper)) == 1 + 3 + 5 * 3 + 3 + 1
+    assert len(study.planner_rows(paper)) == 1 + 3 + 5 * 3 + 5 * 3 + 3 + 1
     with pytest.raises(TdflowError, match="quadruped"):
         study.get_study_preset("quadruped", "cpu")
     with pytest.raises(TdflowError, match="no planning-study preset"):
         study.get_study_preset("maze", "huge")
+
+
+def test_gpi_study_cli_runs_a_subset_of_planners(tmp_path, capsys):
+    from tdflow.cli import main
+
+    base = ["gpi-study", "maze", "--preset", "tiny", "--out", str(tmp_path / "run"), "--cache", str(tmp_path / "c")]
+    assert main([*base, "--planners", "fb,gpy"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "unknown planner 'gpy'" in err and "\n" not in err
+    assert main([*base, "--planners", "fb"]) == 0
+    assert [f.name for f in (tmp_path / "run" / "rows").glob("*.json")] == ["maze-reach_top_left__fb__none__s0.json"]
+    assert json.loads((tmp_path / "run" / "preset.json").read_text())["planners"] == ["fb"]

@@ -39,7 +39,9 @@ GPI_TASKS = {
                 "cheetah-walk_backward"),
 }
 TD_METHODS = ("td-dd", "td2-dd", "td-cfm", "td-cfm-c", "td2-cfm")
-PLANNER_KINDS = ("fb", "fb-gpi", "gpi", "switching", "mppi")
+# gpi-crn: GHM-GPI scoring a state's candidates with common random numbers (GPIConfig.common_noise; beyond
+# the paper, which does not say how the GHM noise is drawn across candidates).
+PLANNER_KINDS = ("fb", "fb-gpi", "gpi", "gpi-crn", "switching", "mppi")
 
 
 @dataclass(frozen=True)
@@ -126,8 +128,8 @@ def planner_rows(p: StudyPreset) -> list[tuple[str, str | None, str | None]]:
             rows.append((kind, None, None))
         elif kind == "fb-gpi":
             rows += [("fb-gpi", None, c) for c in p.candidates]
-        elif kind == "gpi":
-            rows += [(f"gpi-{m}", m, c) for m in p.ghm_methods for c in p.candidates]
+        elif kind in ("gpi", "gpi-crn"):
+            rows += [(f"{kind}-{m}", m, c) for m in p.ghm_methods for c in p.candidates]
         elif kind == "switching" and p.switch_gamma is not None:
             rows += [(f"switching-{p.ghm_methods[0]}", p.ghm_methods[0], c) for c in p.candidates]
     return rows
@@ -257,7 +259,7 @@ def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: boo
                 cfg = gcfg.replace(candidates=cand)
                 planner = FBGPIPlanner(fb, task, w_r, cfg, seed, pool)
             elif name.startswith("gpi-"):
-                cfg = gcfg.replace(candidates=cand)
+                cfg = gcfg.replace(candidates=cand, common_noise=name.startswith("gpi-crn-"))
                 planner = GPIPlanner(ghms[method], fb, task, w_r, cfg, seed, pool)
             elif name.startswith("switching-"):
                 cfg = scfg.replace(candidates=cand)
@@ -304,6 +306,8 @@ def run_study(p: StudyPreset, out: Path, cache: Path, seeds: int | None = None, 
         old = json.loads(preset_file.read_text())
         if old.get("name") != p.name or old.get("tasks") != list(p.tasks):
             raise TdflowError(f"{out}: holds the study {old.get('name')}, not {p.name}; use another --out")
+        # a run of some planners (--planners) adds to the folder's rows: record every planner run there
+        mine["planners"] = [k for k in PLANNER_KINDS if k in set(old.get("planners", ())) | set(p.planners)]
     _atomic_json(preset_file, mine)
     data_dir, _ = ensure_data(p.domain, p.data, cache, data_path)
     print(f"[study] {p.name}: {len(p.tasks)} tasks x {len(planner_rows(p))} planners x {n} seeds -> {out}\n"
@@ -330,9 +334,10 @@ def _label(r: dict[str, Any]) -> str:
 
 
 def _order(label: str) -> tuple[int, str]:
-    """Table column order: fb, fb-gpi, gpi-*, switching-*, mppi."""
+    """Table column order: fb, fb-gpi, gpi-*, gpi-crn-*, switching-*, mppi."""
     name = label.split(" ")[0]
-    kind = name if name in ("fb", "fb-gpi", "mppi") else name.split("-")[0]
+    kind = (name if name in ("fb", "fb-gpi", "mppi") else "gpi-crn" if name.startswith("gpi-crn-")
+            else name.split("-")[0])
     return PLANNER_KINDS.index(kind), label
 
 
@@ -415,6 +420,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="study folder (default runs/gpi-<domain>-<preset>)")
     parser.add_argument("--cache", default=None, help="data cache (default $TDFLOW_CACHE or runs/cache)")
     parser.add_argument("--data", default=None, help="use this dataset folder instead of collecting one")
+    parser.add_argument("--planners", default=None,
+                        help=f"comma list of planners to run (default all: {','.join(PLANNER_KINDS)})")
     parser.add_argument("--jobs", type=int, default=1, help="seeds run in parallel (default 1)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per job (default 1)")
     parser.add_argument("--report-only", action="store_true", help="only write report.md/report.csv from the rows")
@@ -427,6 +434,13 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(max(1, args.threads))
     p = get_study_preset(args.domain, args.preset)
+    if args.planners:
+        kinds = tuple(k.strip() for k in args.planners.split(",") if k.strip())
+        bad = [k for k in kinds if k not in PLANNER_KINDS]
+        if bad or not kinds:
+            raise TdflowError(f"--planners: unknown planner {bad[0] if bad else args.planners!r}; "
+                              f"choose from {', '.join(PLANNER_KINDS)}")
+        p = dataclasses.replace(p, planners=kinds)
     out = Path(args.out) if args.out else Path("runs") / f"gpi-{args.domain}-{args.preset}"
     if not args.report_only:
         if args.data is not None and not Path(args.data).is_dir():
