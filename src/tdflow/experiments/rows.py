@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from tdflow.config import get_preset
+from tdflow.training.checkpoint import resume_cadence
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import ExperimentPreset, Variant
 from tdflow.experiments.runner import ROW_FORMAT, ObsPolicy, Prepared, RowKey, atomic_write_json, versions
@@ -122,17 +123,14 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
     # A training checkpoint every ~5 % of the run, so a row stopped part-way (Ctrl-C, a session's end, a
     # crash) continues from it on the next `tdflow run`, bit for bit as if it had not stopped (tested).
     ckpt = training_checkpoint(out, key)
-    base = get_preset(job.preset.ghm_preset)
-    steps = int(overrides.get("steps", base.steps))
-    log_every = int(overrides.get("log_every", base.log_every))  # saves happen at logged (checked-finite) steps
-    every = log_every * max(1, round(steps / 20 / log_every))
+    steps = int(overrides.get("steps", get_preset(job.preset.ghm_preset).steps))
     resumed_from = _checkpoint_step(ckpt)
     if resumed_from is not None:
         print(f"[resume] {key.row_id}: from its training checkpoint at step {resumed_from}/{steps}", flush=True)
     ghm = tdflow.train(data, ObsPolicy(policy, spec.obs_dim), method=key.method, gamma=v.gamma, seed=key.seed,
                        device=job.device, preset=job.preset.ghm_preset, progress=job.progress,
                        log_dir=out / "logs" / key.row_id, checkpoint=ckpt, resume=True,
-                       checkpoint_every=every, **overrides)
+                       **resume_cadence(job.preset.ghm_preset, overrides), **overrides)
     train_s = time.perf_counter() - t0
     path.parent.mkdir(parents=True, exist_ok=True)
     ghm.save(path)

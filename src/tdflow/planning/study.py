@@ -182,21 +182,40 @@ def ensure_ghm(p: StudyPreset, data: Any, fb: Any, fb_path: Path, method: str, g
     import tdflow
     from tdflow.planning.train_ghm import file_sha256
 
+    from tdflow.training.checkpoint import resume_cadence
+
     path = models / f"ghm_{method}_g{gamma}_s{seed}.pt"
-    if path.is_file():
-        return tdflow.load(path)
-    pool = data.next_obs
     over = dict(p.ghm_overrides)
     over.update(overrides)
+    if path.is_file():
+        ghm = tdflow.load(path)
+        _check_cached_ghm(ghm, path, over)
+        return ghm
+    pool = data.next_obs
     print(f"[ghm] seed {seed}: {method} at gamma {gamma} ({p.ghm_preset}, {over})", flush=True)
+    # checkpointed every ~5 % of the run: a study stopped while a GHM trains continues it on the next run
+    ckpt = path.with_suffix(".ckpt")
     ghm, wall, cpu = _timed(lambda: tdflow.train(
         data, fb.act, method=method, gamma=gamma, seed=seed, preset=p.ghm_preset, progress=progress,
-        z_sampler=lambda n, g: fb.sample_z(n, g, obs_pool=pool), **over))
+        z_sampler=lambda n, g: fb.sample_z(n, g, obs_pool=pool), checkpoint=ckpt, resume=True,
+        **resume_cadence(p.ghm_preset, over), **over))
     ghm.meta.update(domain=p.domain, fb={"path": str(fb_path), "sha256": file_sha256(fb_path), "z_dim": int(fb.z_dim)},
                     train_seconds={"wall": wall, "cpu": cpu})
     ghm.save(path)
+    ckpt.unlink(missing_ok=True)
     print(f"[ghm] seed {seed}: {method} g{gamma}: {wall:.0f} s wall, {cpu:.0f} s CPU", flush=True)
     return ghm
+
+
+def _check_cached_ghm(ghm: Any, path: Path, over: dict[str, Any]) -> None:
+    """A GHM found in ``models/`` must have been trained with the preset's settings (one-line error if not)."""
+    got = ghm.meta.get("train_config", {})
+    for k, v in over.items():
+        have = got.get(k, ghm.meta.get("method_config", {}).get(k, got.get("net", {}).get(k)))
+        if have is not None and (list(have) if isinstance(have, (list, tuple)) else have) != (
+                list(v) if isinstance(v, (list, tuple)) else v):
+            raise TdflowError(f"{path}: trained with {k}={have!r}, this study's preset says {v!r}; "
+                              f"delete it or use another --out")
 
 
 def ensure_dynamics(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool) -> Any:

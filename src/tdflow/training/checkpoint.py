@@ -20,6 +20,19 @@ from tdflow.errors import TdflowError
 FORMAT_VERSION = 1
 
 
+def resume_cadence(preset: str, overrides: dict[str, Any], parts: int = 20) -> dict[str, int]:
+    """``checkpoint_every`` for a run of ``preset`` + ``overrides`` to checkpoint about ``parts`` times.
+
+    The Trainer saves only on logged steps (where it has checked the losses are finite), so the cadence
+    is a multiple of the run's ``log_every``. Returns ``{"checkpoint_every": n}`` to pass to ``tdflow.train``.
+    """
+    from tdflow.config import get_preset
+
+    base = get_preset(preset)
+    steps, log_every = int(overrides.get("steps", base.steps)), int(overrides.get("log_every", base.log_every))
+    return {"checkpoint_every": log_every * max(1, round(steps / parts / log_every))}
+
+
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
     """Atomically write ``payload`` (plain data and tensors only) to ``path``."""
     path = Path(path)
