@@ -134,16 +134,15 @@ class GHM:
         cond = self._cond(obs, action, z)
         g = self._generator(seed, generator)
         rep = cond.repeat(num_samples, 1)  # sample-major: row i*B + b is sample i of condition b
-        if noise is None:
-            out = torch.cat([self.method.sample(self.nets, c, g, num_steps) for c in rep.split(chunk)])
-        else:
+        conds = rep.split(chunk)
+        noises: Any = [None] * len(conds)
+        if noise is not None:
             d = self.method.noise_dim(self.state_dim)
             if tuple(noise.shape) != (num_samples, cond.shape[0], d):
                 raise TdflowError(f"noise must have shape ({num_samples}, {cond.shape[0]}, {d}), "
                                   f"got {tuple(noise.shape)}")
-            flat = noise.to(self.device, torch.float32).reshape(-1, d)
-            out = torch.cat([self.method.sample(self.nets, c, g, num_steps, noise=e)
-                             for c, e in zip(rep.split(chunk), flat.split(chunk))])
+            noises = noise.to(self.device, torch.float32).reshape(-1, d).split(chunk)
+        out = torch.cat([self.method.sample(self.nets, c, g, num_steps, noise=e) for c, e in zip(conds, noises)])
         return (out * self.std + self.mean).view(num_samples, cond.shape[0], self.state_dim)
 
     def log_prob(self, x: Any, obs: Any, action: Any, z: Any | None = None, *, divergence: str = "exact",
@@ -258,20 +257,40 @@ def _norm_stats(data: Transitions, normalize: bool) -> tuple[torch.Tensor, torch
     return both.mean(0).float(), std.float()
 
 
-# Fields a resumed run may change: how long it runs and how it logs/compiles, not what it computes.
-_RESUMABLE_CHANGES = frozenset({"steps", "checkpoint_every", "log_every", "compile"})
+# Training settings that change how a run is carried out, not what it computes.
+HOW_FIELDS = frozenset({"checkpoint_every", "log_every", "compile"})
+# ... and what a resumed run may change besides: how long it runs.
+_RESUMABLE_CHANGES = HOW_FIELDS | {"steps"}
+
+
+def config_difference(saved: dict[str, Any], train_config: dict[str, Any], method_config: dict[str, Any],
+                      ignore: frozenset[str] = HOW_FIELDS) -> tuple[str, Any, Any] | None:
+    """The first ``(field, saved value, new value)`` in which a model's saved ``meta`` (its ``train_config`` and
+    ``method_config``) differs from the given configs (``dataclasses.asdict``), ``ignore``'d train fields
+    aside; ``None`` if they agree."""
+    for part, new in (("train_config", train_config), ("method_config", method_config)):
+        old = saved.get(part, {})
+        diff = sorted(k for k in set(old) | set(new)
+                      if old.get(k) != new.get(k) and not (part == "train_config" and k in ignore))
+        if diff:
+            return diff[0], old.get(diff[0]), new.get(diff[0])
+    return None
+
+
+def expected_configs(preset: str, method: str, overrides: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``train_config`` and ``method_config`` (as saved in a GHM's meta) of ``tdflow.train(preset=, method=,
+    **overrides)``."""
+    cfg, mcfg = apply_overrides(get_preset(preset), get_method(method).config_cls(), dict(overrides))
+    return dataclasses.asdict(cfg), dataclasses.asdict(mcfg)
 
 
 def _check_resume_configs(checkpoint: str | Path, saved: dict[str, Any], meta: dict[str, Any]) -> None:
     """One-line error when a checkpoint was trained with other settings than the run resuming it."""
-    for part in ("train_config", "method_config"):
-        old, new = saved.get(part, {}), meta[part]
-        diff = sorted(k for k in set(old) | set(new)
-                      if old.get(k) != new.get(k) and not (part == "train_config" and k in _RESUMABLE_CHANGES))
-        if diff:
-            k = diff[0]
-            raise TdflowError(f"checkpoint {checkpoint}: {k} is {old.get(k)!r}, this run has {new.get(k)!r}; "
-                              f"cannot resume (start a fresh run or use the checkpoint's settings)")
+    diff = config_difference(saved, meta["train_config"], meta["method_config"], _RESUMABLE_CHANGES)
+    if diff:
+        k, old, new = diff
+        raise TdflowError(f"checkpoint {checkpoint}: {k} is {old!r}, this run has {new!r}; "
+                          f"cannot resume (start a fresh run or use the checkpoint's settings)")
 
 
 def train(

@@ -145,7 +145,7 @@ class _ShiftGHM:
         self.meta = {"z_dim": z_dim, "domain": "maze"}
         self.calls = 0
 
-    def sample(self, obs, action, n, z=None, generator=None, num_steps=None, chunk=65_536):
+    def sample(self, obs, action, n, z=None, generator=None, num_steps=None, chunk=65_536, noise=None):
         self.calls += 1
         x = torch.as_tensor(obs, dtype=torch.float32) + self.scale * z[:, :4]
         return x[None].expand(n, -1, -1).clone()

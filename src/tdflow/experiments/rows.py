@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 
 from tdflow.config import get_preset
-from tdflow.training.checkpoint import resume_cadence
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import ExperimentPreset, Variant
 from tdflow.experiments.runner import ROW_FORMAT, ObsPolicy, Prepared, RowKey, atomic_write_json, versions
+from tdflow.training.checkpoint import checkpoint_step, resume_cadence
 
 
 @dataclass(frozen=True)
@@ -124,7 +124,7 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
     # crash) continues from it on the next `tdflow run`, bit for bit as if it had not stopped (tested).
     ckpt = training_checkpoint(out, key)
     steps = int(overrides.get("steps", get_preset(job.preset.ghm_preset).steps))
-    resumed_from = _checkpoint_step(ckpt)
+    resumed_from = checkpoint_step(ckpt)
     if resumed_from is not None:
         print(f"[resume] {key.row_id}: from its training checkpoint at step {resumed_from}/{steps}", flush=True)
     ghm = tdflow.train(data, ObsPolicy(policy, spec.obs_dim), method=key.method, gamma=v.gamma, seed=key.seed,
@@ -148,14 +148,6 @@ def _sidecar(path: Path) -> dict[str, Any]:
 
 def training_checkpoint(out: Path, key: RowKey) -> Path:
     return Path(out) / "checkpoints" / f"{key.row_id}.ckpt"
-
-
-def _checkpoint_step(path: Path) -> int | None:
-    if not path.is_file():
-        return None
-    from tdflow.training.checkpoint import load_checkpoint
-
-    return int(load_checkpoint(path)["meta"]["step"])
 
 
 def keep_samples(ghm: Any, gt: Any, job: RowJob, num: int) -> str | None:

@@ -166,10 +166,10 @@ def policy_samples(ghm: Any, act: Callable[[torch.Tensor, torch.Tensor], torch.T
     a = act(x, z)
     per = max(1, int(chunk) // int(n))
     rows = max(int(chunk), int(n))
-    parts = [None] * len(x.split(per)) if noise is None else noise.split(per, dim=1)
-    out = [ghm.sample(xc, ac, n, z=zc, generator=generator, num_steps=ode_steps, chunk=rows,
-                      **({} if ec is None else {"noise": ec}))
-           for xc, ac, zc, ec in zip(x.split(per), a.split(per), z.split(per), parts)]
+    xs = x.split(per)
+    noises: Any = [None] * len(xs) if noise is None else noise.split(per, dim=1)
+    out = [ghm.sample(xc, ac, n, z=zc, generator=generator, num_steps=ode_steps, chunk=rows, noise=ec)
+           for xc, ac, zc, ec in zip(xs, a.split(per), z.split(per), noises)]
     return torch.cat(out, dim=1).to(x.device)
 
 

@@ -185,20 +185,21 @@ def ensure_ghm(p: StudyPreset, data: Any, fb: Any, fb_path: Path, method: str, g
     """A policy-conditioned GHM of FB's family (the same recipe as ``tdflow train-ghm``), cached."""
     import tdflow
     from tdflow.planning.train_ghm import file_sha256
-
-    from tdflow.training.checkpoint import resume_cadence
+    from tdflow.training.checkpoint import checkpoint_step, resume_cadence
 
     path = models / f"ghm_{method}_g{gamma}_s{seed}.pt"
     over = dict(p.ghm_overrides)
     over.update(overrides)
     if path.is_file():
         ghm = tdflow.load(path)
-        _check_cached_ghm(ghm, path, over)
+        _check_cached_ghm(ghm, path, p.ghm_preset, method, over)
         return ghm
     pool = data.next_obs
     print(f"[ghm] seed {seed}: {method} at gamma {gamma} ({p.ghm_preset}, {over})", flush=True)
     # checkpointed every ~5 % of the run: a study stopped while a GHM trains continues it on the next run
     ckpt = path.with_suffix(".ckpt")
+    if (step := checkpoint_step(ckpt)) is not None:
+        print(f"[resume] seed {seed}: {method} g{gamma} from its training checkpoint at step {step}", flush=True)
     ghm, wall, cpu = _timed(lambda: tdflow.train(
         data, fb.act, method=method, gamma=gamma, seed=seed, preset=p.ghm_preset, progress=progress,
         z_sampler=lambda n, g: fb.sample_z(n, g, obs_pool=pool), checkpoint=ckpt, resume=True,
@@ -211,15 +212,15 @@ def ensure_ghm(p: StudyPreset, data: Any, fb: Any, fb_path: Path, method: str, g
     return ghm
 
 
-def _check_cached_ghm(ghm: Any, path: Path, over: dict[str, Any]) -> None:
+def _check_cached_ghm(ghm: Any, path: Path, preset: str, method: str, over: dict[str, Any]) -> None:
     """A GHM found in ``models/`` must have been trained with the preset's settings (one-line error if not)."""
-    got = ghm.meta.get("train_config", {})
-    for k, v in over.items():
-        have = got.get(k, ghm.meta.get("method_config", {}).get(k, got.get("net", {}).get(k)))
-        if have is not None and (list(have) if isinstance(have, (list, tuple)) else have) != (
-                list(v) if isinstance(v, (list, tuple)) else v):
-            raise TdflowError(f"{path}: trained with {k}={have!r}, this study's preset says {v!r}; "
-                              f"delete it or use another --out")
+    from tdflow.api import config_difference, expected_configs
+
+    diff = config_difference(ghm.meta, *expected_configs(preset, method, over))
+    if diff:
+        k, have, want = diff
+        raise TdflowError(f"{path}: trained with {k}={have!r}, this study's preset says {want!r}; "
+                          f"delete it or use another --out")
 
 
 def ensure_dynamics(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool) -> Any:

@@ -33,6 +33,11 @@ def resume_cadence(preset: str, overrides: dict[str, Any], parts: int = 20) -> d
     return {"checkpoint_every": log_every * max(1, round(steps / parts / log_every))}
 
 
+def checkpoint_step(path: str | os.PathLike) -> int | None:
+    """The training step a checkpoint at ``path`` was saved at, or ``None`` when there is none."""
+    return int(load_checkpoint(path)["meta"]["step"]) if Path(path).is_file() else None
+
+
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
     """Atomically write ``payload`` (plain data and tensors only) to ``path``."""
     path = Path(path)
