@@ -153,12 +153,17 @@ def test_warm_start_shift_and_replanning_cadence():
     p.plan = spy
     acts = run(p, starts(2), 7)
     assert len(seen) == 3 and p.stats["plans"] == 3  # steps 0, 3, 6
+    lat = p.latency_summary()  # one record per planning call, in the GPI planners' format
+    assert lat["planning_steps"] == 3 and lat["episodes_per_step"] == 2
+    assert 0 <= lat["cpu_median_s"] <= lat["cpu_max_s"] and lat["wall_mean_s"] > 0
+    assert abs(lat["cpu_mean_s"] * 3 - p.stats["plan_cpu_s"]) < 1e-9
     assert torch.equal(seen[0], torch.zeros(2, 8, 2))
     assert torch.equal(seen[1][:, :5], plans[0][:, 3:]) and torch.equal(seen[1][:, 5:], torch.zeros(2, 3, 2))
     np.testing.assert_array_equal(acts[:, :3], plans[0][:, :3].numpy())  # executes the planned means
     p.reset()
     run(p, starts(2), 1)
     assert torch.equal(seen[-1], torch.zeros(2, 8, 2))  # reset cleared the warm start
+    assert p.latency_summary()["planning_steps"] == 1  # and the latency record
 
 
 def test_mppi_with_an_exact_model_reaches_the_goal():

@@ -30,6 +30,7 @@ import torch
 
 from tdflow.errors import TdflowError
 from tdflow.planning.candidates import check_kind, draw_candidates, project_w_r
+from tdflow.planning.latency import latency_summary
 from tdflow.policies.base import Policy
 
 RewardFn = Callable[[torch.Tensor], Any]
@@ -356,13 +357,7 @@ class CandidatePlanner(Policy):
 
     def latency_summary(self) -> dict[str, float]:
         """Per planning step (all ``E`` episodes together): mean / median / max wall and CPU seconds."""
-        if not self.latency:
-            return {"planning_steps": 0}
-        lat = np.asarray(self.latency)
-        return {"planning_steps": int(lat.shape[0]), "episodes_per_step": int(self.num_envs or 0),
-                "wall_mean_s": float(lat[:, 0].mean()), "wall_median_s": float(np.median(lat[:, 0])),
-                "wall_max_s": float(lat[:, 0].max()), "cpu_mean_s": float(lat[:, 1].mean()),
-                "cpu_median_s": float(np.median(lat[:, 1])), "cpu_max_s": float(lat[:, 1].max())}
+        return latency_summary(self.latency, self.num_envs or 0)
 
     def choice_summary(self) -> dict[str, float]:
         """How often ``w_r`` itself (candidate 0) won, over all planning steps and episodes."""

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from tdflow.errors import TdflowError, check_gamma
+from tdflow.planning.latency import latency_summary
 from tdflow.policies.base import Policy
 
 DEFAULT_HORIZON = {"maze": 128}  # paper §6.4: 128 for the maze, 32 for locomotion
@@ -214,6 +215,7 @@ class MPPIPlanner(Policy):
     Attributes:
         stats: ``plans`` (planning calls), ``plan_wall_s`` / ``plan_cpu_s`` (their total wall and
             process CPU seconds) since the last reset.
+        latency: ``(wall_s, cpu_s)`` per planning call since the last reset (:meth:`latency_summary`).
     """
 
     def __init__(self, model: Any, task: str, cfg: MPPIConfig | str = "cpu", seed: int = 0) -> None:
@@ -247,6 +249,8 @@ class MPPIPlanner(Policy):
         self._offset = 0  # env steps executed from the current plan
         self._gens: list[torch.Generator] = []
         self.stats = {"plans": 0, "plan_wall_s": 0.0, "plan_cpu_s": 0.0}
+        self.latency: list[tuple[float, float]] = []  # (wall, CPU) seconds per planning call
+        self._episodes = 0
 
     def check_compatible(self, task: str | None = None, obs_dim: int | None = None,
                          action_dim: int | None = None, source: str = "MPPI planner") -> None:
@@ -273,13 +277,21 @@ class MPPIPlanner(Policy):
                 warm = torch.cat([self._mean[:, k:], torch.zeros_like(self._mean[:, :k])], dim=1)
             t0, c0 = time.perf_counter(), time.process_time()
             self._mean = self.plan(obs, warm)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             self.stats["plans"] += 1
-            self.stats["plan_wall_s"] += time.perf_counter() - t0
-            self.stats["plan_cpu_s"] += time.process_time() - c0
+            self.stats["plan_wall_s"] += wall
+            self.stats["plan_cpu_s"] += cpu
+            self.latency.append((wall, cpu))
+            self._episodes = e
             self._offset = 0
         action = self._mean[:, self._offset]
         self._offset += 1
         return action
+
+    def latency_summary(self) -> dict[str, float]:
+        """Per planning call (all ``E`` episodes together): mean / median / max wall and CPU seconds, as
+        the GPI planners report it (:func:`~tdflow.planning.latency.latency_summary`)."""
+        return latency_summary(self.latency, self._episodes)
 
     def plan(self, obs: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
         """Refine ``mean`` ``(E, H, da)`` from states ``obs`` ``(E, ds)``; returns the new ``(E, H, da)``."""
