@@ -4,9 +4,17 @@ import dataclasses
 import json
 
 import pytest
+import torch
 
+import tdflow
+from tdflow.bench.plan_latency import PlanLatencyConfig, build_untrained
 from tdflow.errors import TdflowError
+from tdflow.fb.model import load_fb
 from tdflow.planning import study
+
+
+def _shapes(module):
+    return {k: tuple(v.shape) for k, v in module.state_dict().items()}
 
 
 def test_study_rows_resume_and_report(tmp_path):
@@ -23,6 +31,15 @@ def test_study_rows_resume_and_report(tmp_path):
     assert len(row["returns"]) == p.episodes and row["latency"]["planning_steps"] > 0
     assert row["config"]["common_noise"] is False and json.loads(rows[1].read_text())["config"]["common_noise"]
     assert (out / "models" / "fb_s0.safetensors").is_file() and (out / "models" / "ghm_td2-cfm_g0.99_s0.pt").is_file()
+    mppi_lat = json.loads(rows[3].read_text())["latency"]  # MPPI reports latency like the GPI planners
+    assert mppi_lat["planning_steps"] > 0 and mppi_lat["episodes_per_step"] == p.episodes
+    # `tdflow bench plan-latency` times untrained networks of exactly the study's trained sizes
+    ghm_u, fb_u, gp = build_untrained(PlanLatencyConfig(domain="maze", study="tiny"), torch.device("cpu"))
+    ghm_t = tdflow.load(out / "models" / "ghm_td2-cfm_g0.99_s0.pt")
+    fb_t = load_fb(out / "models" / "fb_s0.safetensors")
+    assert _shapes(ghm_u.nets) == _shapes(ghm_t.nets) and ghm_u.meta["z_dim"] == ghm_t.meta["z_dim"]
+    assert _shapes(fb_u.actor) == _shapes(fb_t.actor) and _shapes(fb_u.forward_net) == _shapes(fb_t.forward_net)
+    assert (gp.num_candidates, gp.num_samples) == (row["config"]["num_candidates"], row["config"]["num_samples"])
     assert study.run_study(p, out, cache, progress=False) == 0  # finished rows are skipped
     report = study.write_report(out).read_text()
     assert "| maze-reach_top_left |" in report and "% over FB" in report

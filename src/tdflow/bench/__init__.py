@@ -11,6 +11,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "speed": ("tdflow.bench.speed", "matmul rate, train-step throughput and FLOP utilisation, sampling/NLL"),
     "horizon": ("tdflow.bench.horizon", "time and error of V at horizon 100: GHM (10 ODE steps) vs one-step rollouts"),
     "gradvar": ("tdflow.bench.gradvar", "per-step gradient variance of the TD losses against gamma"),
+    "plan-latency": ("tdflow.bench.plan_latency", "one GHM-GPI / FB-GPI planning step at a planner preset, no simulator"),
     "quality": ("tdflow.bench.quality", "maze loop, gamma 0.99, all 7 methods: EMD, NLL, MSE(V) with CIs and ratios"),
 }
 
