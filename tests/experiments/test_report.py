@@ -73,6 +73,7 @@ def test_horizon_ode_and_curved_sections(tmp_path: Path) -> None:
     paths = write_report(run, reps=200)
     md = paths["markdown"].read_text()
     assert "| TD²-CFM | 1 [1, 1] | 2.5 [2.5, 2.5] |" in md and "grows 2.5× from H=5 to H=100" in md
+    assert "MSE(V)·(1−γ)²" in md and "it changes 0.00625×" in md  # 2.5·0.01² / (1·0.2²)
     assert paths["horizon"].stat().st_size > 1000
     assert "| maze-loop | TD²-CFM | 2 |" in md and "| -0.48 (0.21) | 0.076 (0.003) | 379.52 (81.75) |" in md
     assert "| maze-loop | TD-CFM(C) | MSE(V) ↓ | 10 [10, 10] | 11.5 [11, 12] | 1.5 [1, 2] | +1.34e+03 |" in md

@@ -95,8 +95,13 @@ def _growth(by: dict[Any, Any], task: str, gammas: list[tuple[str, float]]) -> s
     a, b = by.get((task, lo, "td2-cfm", "mse_v")), by.get((task, hi, "td2-cfm", "mse_v"))
     if a is None or b is None or a.n == 0 or b.n == 0 or a.point == 0:
         return ""
-    return (f"TD²-CFM MSE(V) grows {b.point / a.point:.3g}× from H={1 / (1 - gammas[0][1]):.0f} to "
-            f"H={1 / (1 - gammas[-1][1]):.0f} (issue goal: ≤ 3×).")
+    g_lo, g_hi = gammas[0][1], gammas[-1][1]
+    # V = (1-γ)^-1 × (mean discounted reward), so a model with the same *relative* accuracy at every γ has an
+    # MSE(V) that grows as H²; MSE(V)·(1-γ)² is the squared error of the mean reward, free of that scale.
+    scaled = (b.point * (1 - g_hi) ** 2) / (a.point * (1 - g_lo) ** 2)
+    return (f"TD²-CFM MSE(V) grows {b.point / a.point:.3g}× from H={1 / (1 - g_lo):.0f} to "
+            f"H={1 / (1 - g_hi):.0f} (issue goal: ≤ 3×); in reward units, MSE(V)·(1−γ)² (the squared error "
+            f"of the predicted mean reward, which does not grow with H by construction), it changes {scaled:.3g}×.")
 
 
 def ode_section(rows: list[dict[str, Any]], recs: list[dict[str, Any]]) -> list[str]:
