@@ -64,8 +64,8 @@ def test_table1_layout_csv_and_ratios(tmp_path: Path) -> None:
 def test_horizon_ode_and_curved_sections(tmp_path: Path) -> None:
     run = tmp_path / "run"
     rows = []
-    for g, v in [(0.8, 1.0), (0.99, 2.5)]:
-        rows += [_row("horizon", "maze-loop", "td2-cfm", s, f"g{g}", g, mse_v=v) for s in range(2)]
+    for g, v, vmc in [(0.8, 1.0, 2.0), (0.99, 2.5, 50.0)]:
+        rows += [_row("horizon", "maze-loop", "td2-cfm", s, f"g{g}", g, mse_v=v, v_mc_mean=vmc) for s in range(2)]
     rows += [_row("ode-steps", "maze-loop", "td2-cfm", 0, f"ode{k}", emd_euclidean=0.1 / k) for k in (2, 5)]
     for var, d in [("linear", 0.0), ("cosine", 1.0)]:
         rows += [_row("curved", "maze-loop", "td-cfm-c", s, var, mse_v=10.0 + d * (s + 1)) for s in range(2)]
@@ -74,6 +74,7 @@ def test_horizon_ode_and_curved_sections(tmp_path: Path) -> None:
     md = paths["markdown"].read_text()
     assert "| TD²-CFM | 1 [1, 1] | 2.5 [2.5, 2.5] |" in md and "grows 2.5× from H=5 to H=100" in md
     assert "MSE(V)·(1−γ)²" in md and "it changes 0.00625×" in md  # 2.5·0.01² / (1·0.2²)
+    assert "relative value error" in md and "| TD²-CFM | 0.5 | 0.0316 |" in md  # √1/2, √2.5/50
     assert paths["horizon"].stat().st_size > 1000
     assert "| maze-loop | TD²-CFM | 2 |" in md and "| -0.48 (0.21) | 0.076 (0.003) | 379.52 (81.75) |" in md
     assert "| maze-loop | TD-CFM(C) | MSE(V) ↓ | 10 [10, 10] | 11.5 [11, 12] | 1.5 [1, 2] | +1.34e+03 |" in md

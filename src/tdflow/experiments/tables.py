@@ -85,6 +85,7 @@ def horizon_section(rows: list[dict[str, Any]], recs: list[dict[str, Any]], figu
         growth = _growth(by, task, gammas)
         if growth:
             lines += [growth, ""]
+        lines += _relative_error(rows, task, gammas)
     if "horizon" in figures:
         lines += [f"![horizon sweep]({figures['horizon']})", ""]
     return lines
@@ -102,6 +103,26 @@ def _growth(by: dict[Any, Any], task: str, gammas: list[tuple[str, float]]) -> s
     return (f"TD²-CFM MSE(V) grows {b.point / a.point:.3g}× from H={1 / (1 - g_lo):.0f} to "
             f"H={1 / (1 - g_hi):.0f} (issue goal: ≤ 3×); in reward units, MSE(V)·(1−γ)² (the squared error "
             f"of the predicted mean reward, which does not grow with H by construction), it changes {scaled:.3g}×.")
+
+
+def _relative_error(rows: list[dict[str, Any]], task: str, gammas: list[tuple[str, float]]) -> list[str]:
+    """Relative value error sqrt(MSE(V)) / |V| per horizon and method (mean over seeds), where rows hold the
+    Monte-Carlo mean ``v_mc_mean``: V itself grows with H (on maze loop 0.08 at H = 5, 42 at H = 100), so
+    the absolute MSE(V) mostly measures V's scale; this says how good the value is for its size."""
+    sel = [r for r in rows if r["task"] == task and r["metrics"].get("v_mc_mean")]
+    if not sel:
+        return []
+    head = ["Method", *[f"H={1 / (1 - g):.0f}" for _, g in gammas]]
+    out = [f"{task}, relative value error √MSE(V) / |V| (mean over seeds; V the Monte-Carlo mean):", "",
+           "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in sorted({r["method"] for r in sel}, key=_method_key):
+        cells = []
+        for v, _ in gammas:
+            vals = [np.sqrt(r["metrics"]["mse_v"]) / abs(r["metrics"]["v_mc_mean"]) for r in sel
+                    if r["method"] == m and r["variant"] == v and r["metrics"].get("mse_v") is not None]
+            cells.append(f"{np.mean(vals):.3g}" if vals else "—")
+        out.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cells) + " |")
+    return out + [""]
 
 
 def ode_section(rows: list[dict[str, Any]], recs: list[dict[str, Any]]) -> list[str]:
