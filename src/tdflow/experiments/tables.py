@@ -102,7 +102,7 @@ def _growth(by: dict[Any, Any], task: str, gammas: list[tuple[str, float]]) -> s
     scaled = (b.point * (1 - g_hi) ** 2) / (a.point * (1 - g_lo) ** 2)
     return (f"TD²-CFM MSE(V) grows {b.point / a.point:.3g}× from H={1 / (1 - g_lo):.0f} to "
             f"H={1 / (1 - g_hi):.0f} (issue goal: ≤ 3×); in reward units, MSE(V)·(1−γ)² (the squared error "
-            f"of the predicted mean reward, which does not grow with H by construction), it changes {scaled:.3g}×.")
+            f"of the predicted mean discounted reward, free of V's growth with H), it changes {scaled:.3g}×.")
 
 
 def _relative_error(rows: list[dict[str, Any]], task: str, gammas: list[tuple[str, float]]) -> list[str]:
