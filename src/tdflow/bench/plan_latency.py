@@ -15,7 +15,6 @@ the real reward.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -25,7 +24,8 @@ from typing import Any
 import torch
 
 from tdflow.api import GHM
-from tdflow.config import NetConfig, get_preset
+from tdflow.bench.speed import _sync
+from tdflow.config import apply_overrides, get_preset
 from tdflow.errors import TdflowError
 from tdflow.fb.config import get_fb_preset
 from tdflow.fb.model import FBModel, build_networks
@@ -63,20 +63,14 @@ def build_untrained(cfg: PlanLatencyConfig, device: torch.device) -> tuple[GHM, 
     torch.manual_seed(cfg.seed)
     fwd, bwd, actor = build_networks(ds, da, fb_cfg)
     fb = FBModel(fwd, bwd, actor, torch.zeros(ds), torch.ones(ds), cfg.domain, fb_cfg).to(device)
-    net_fields = {f.name for f in dataclasses.fields(NetConfig)}
-    tcfg = get_preset(sp.ghm_preset)
-    net = dataclasses.replace(tcfg.net, **{k: v for k, v in sp.ghm_overrides if k in net_fields})
     cls = get_method(cfg.method)
-    method = cls(cls.config_cls(), net)
+    # the study's own routing of its GHM overrides (as `tdflow.train` does), so net and method sizes match
+    tcfg, mcfg = apply_overrides(get_preset(sp.ghm_preset), cls.config_cls(), dict(sp.ghm_overrides))
+    method = cls(mcfg, tcfg.net)
     nets = method.build(ds, ds + da + fb.z_dim).to(device)
     meta = {"method": cfg.method, "gamma": sp.gamma, "state_dim": ds, "action_dim": da, "z_dim": fb.z_dim}
     gp = gpi_preset(sp.planner_preset, **dict(sp.planner_overrides))
     return GHM(method, nets, meta, torch.zeros(ds), torch.ones(ds), device), fb, gp
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def run_plan_latency(cfg: PlanLatencyConfig) -> dict[str, Any]:
