@@ -205,3 +205,54 @@ def test_interrupted_row_resumes_from_its_checkpoint_bit_for_bit(done: tuple[Pat
     steps = [int(line.split(",", 1)[0]) for line in (out / "logs" / row / "metrics.csv").read_text().splitlines()[1:]]
     assert steps == [5, 10, 15, 20, 25, 30]
     assert second["done"][0]["row"]["metrics"] == straight["done"][0]["row"]["metrics"]
+
+
+def test_reuse_models_copies_an_identically_trained_model(done: tuple[Path, Path], tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    # The quality bench's seed-0 TD-CFM row trains exactly what table1's does (same task, method, seed, gamma,
+    # GHM preset and overrides, dataset and policy): with --reuse-models it copies that model and only
+    # evaluates, and gets the very same metrics. Its seed 1 has no twin and is trained. The run folder and
+    # cache are copies, so the match goes by content (dataset tag, policy hash), not by paths.
+    from tdflow.experiments.rows import row_fingerprint
+
+    table1_out, cache = _copy(done, tmp_path)
+    out = tmp_path / "quality"
+    preset = dataclasses.replace(get_preset("quality", "tiny"), methods=("td-cfm",), seeds=2)
+    capsys.readouterr()
+    run_experiment(preset, out, cache, jobs=1, episodes=1, reuse_models=[str(table1_out)])
+    row0, row1 = (json.loads((out / "rows" / f"maze-loop__td-cfm__g0.99__s{s}.json").read_text()) for s in (0, 1))
+    twin = json.loads((table1_out / "rows" / "maze-loop__td-cfm__g0.99__s0.json").read_text())
+    source = str(table1_out / "models" / "maze-loop__td-cfm__g0.99__s0.pt")
+    assert f"[reuse] maze-loop__td-cfm__g0.99__s0: the model of {source}" in capsys.readouterr().out
+    assert row0["timings"]["model_reused"] is True and row0["timings"]["reused_from"] == source
+    assert not (out / "logs" / "maze-loop__td-cfm__g0.99__s0").exists()  # no training happened
+    assert row0["metrics"] == twin["metrics"]
+    assert row0["train_fingerprint"] == row_fingerprint(twin) != row1["train_fingerprint"]
+    assert row1["timings"]["model_reused"] is False and row1["timings"]["reused_from"] is None
+    # A run folder of a differently trained model (other GHM steps) is not a match.
+    other = dataclasses.replace(preset, ghm_overrides=(("steps", 31),), seeds=1)
+    capsys.readouterr()
+    run_experiment(other, tmp_path / "other", cache, jobs=1, episodes=1, reuse_models=[str(table1_out)])
+    assert "[reuse]" not in capsys.readouterr().out
+
+
+def test_training_fingerprint_sees_every_input_and_nothing_else() -> None:
+    from tdflow.experiments.rows import training_fingerprint
+
+    base = dict(task="maze-loop", method="td2-cfm", seed=0, gamma=0.99, ghm_preset="cpu",
+                overrides={"steps": 10, "widths": (128, 128)}, data="/nonexistent/data", policy_id="abc")
+    ref = training_fingerprint(**base)
+    # tuples (presets) and lists (read back from a row JSON), and key order, do not matter
+    assert training_fingerprint(**{**base, "overrides": {"widths": [128, 128], "steps": 10}}) == ref
+    for k, v in [("task", "maze-square"), ("method", "td-cfm"), ("seed", 1), ("gamma", 0.98), ("ghm_preset", "paper"),
+                 ("overrides", {"steps": 11, "widths": (128, 128)}), ("data", "/other"), ("policy_id", "abd")]:
+        assert training_fingerprint(**{**base, k: v}) != ref, k
+
+
+def test_reuse_models_of_a_folder_that_is_not_a_run_is_a_one_line_error(done: tuple[Path, Path],
+                                                                         tmp_path: Path) -> None:
+    out, cache = _copy(done, tmp_path)
+    with pytest.raises(TdflowError, match="not a run folder"):
+        run_experiment(PRESET, out, cache, jobs=1, tasks=["maze-loop"], episodes=1, reuse_models=[str(tmp_path)])
+    with pytest.raises(TdflowError, match="the run folder itself"):
+        run_experiment(PRESET, out, cache, jobs=1, tasks=["maze-loop"], episodes=1, reuse_models=[str(out)])

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from tdflow.experiments.cli import add_reuse_argument
 from tdflow.experiments.report import LABELS, METHOD_NAMES, METRICS, _method_key, cells, load_rows
 
 REF = "td2-cfm"
@@ -32,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="use an existing dataset (e.g. maze=DIR), as `tdflow run --data`")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     parser.add_argument("--report-only", action="store_true", help="print the table of the rows already there")
+    add_reuse_argument(parser)
 
 
 def quality_table(recs: list[dict[str, Any]]) -> list[str]:
@@ -92,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.report_only:
         cache = Path(args.cache) if args.cache else default_cache()
         run_experiment(preset, out, cache, args.jobs, None, _csv(args.methods), args.seeds, None, args.device,
-                       parse_data(args.data), 10, args.threads)
+                       parse_data(args.data), 10, args.threads, args.reuse_models)
     rows = load_rows(out)
     recs = cells(rows)
     ev = rows[0]["eval"]

@@ -37,6 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (rows spread over the GPUs)")
     parser.add_argument("--episodes", type=int, default=10, help="episodes for the TD3 policy's return")
     parser.add_argument("--list", action="store_true", help="print the planned rows and exit")
+    add_reuse_argument(parser)
+
+
+def add_reuse_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--reuse-models", action="append", default=[], metavar="RUN_DIR",
+                        help="another run folder: rows trained there exactly as here (same training fingerprint) "
+                             "copy its model instead of training; repeatable")
 
 
 def parse_data(items: list[str]) -> dict[str, Path]:
@@ -70,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"{args.experiment}-{args.preset}"
     cache = Path(args.cache) if args.cache else default_cache()
     summary = run_experiment(preset, out, cache, args.jobs, tasks, methods, args.seeds, domains, args.device,
-                             parse_data(args.data), args.episodes, args.threads)
+                             parse_data(args.data), args.episodes, args.threads, args.reuse_models)
     print(f"[run] {len(summary['done'])} rows computed, {summary['skipped']} skipped (already done); "
           f"`tdflow report {out}` writes the tables")
     return 0

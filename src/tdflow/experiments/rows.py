@@ -8,7 +8,9 @@ one-line error naming it.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -20,7 +22,7 @@ import numpy as np
 from tdflow.config import get_preset
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import ExperimentPreset, Variant
-from tdflow.experiments.runner import ROW_FORMAT, ObsPolicy, Prepared, RowKey, atomic_write_json, versions
+from tdflow.experiments.runner import ROW_FORMAT, ObsPolicy, Prepared, RowKey, atomic_write_json, data_tag, versions
 from tdflow.training.checkpoint import checkpoint_step, resume_cadence
 
 
@@ -37,6 +39,7 @@ class RowJob:
     device: str = "cpu"
     progress: bool = False
     extra: tuple[tuple[str, Any], ...] = ()  # task-level facts copied into the row (policy returns, ...)
+    reuse_models: tuple[str, ...] = ()  # other run folders whose identically trained GHMs this row may reuse
 
 
 def row_path(out: Path, key: RowKey) -> Path:
@@ -106,6 +109,65 @@ def check_model(ghm: Any, path: Path, key: RowKey, spec: Any, gamma: float) -> N
                           f"expected {key.method} gamma={gamma}")
 
 
+def training_fingerprint(task: str, method: str, seed: int, gamma: float, ghm_preset: str,
+                         overrides: dict[str, Any], data: str, policy_id: str) -> str:
+    """A hash of everything that decides a row's trained GHM, and of nothing else.
+
+    Two rows of different experiments with the same fingerprint train the same network bit for bit
+    (training is deterministic under a seed, and checkpoint/log cadences do not change it: tested), e.g.
+    the horizon sweep's gamma = 0.99 row and the quality bench's TD²-CFM row. The dataset enters by
+    :func:`~tdflow.experiments.runner.data_tag` (folder name + metadata hash), so a copied or moved cache
+    still matches; the policy by its file's SHA-256. The device is not part of it (a GHM trained on a GPU
+    may be reused in a CPU run, and the row records where its model came from).
+    """
+    payload = {"task": task, "method": method, "seed": int(seed), "gamma": float(gamma), "ghm_preset": ghm_preset,
+               # through JSON so tuples (a preset's widths) and the lists read back from a row JSON agree
+               "overrides": json.loads(json.dumps(dict(sorted(overrides.items())))),
+               "data": data_tag(Path(data)) if Path(data).is_dir() else str(data), "policy_id": policy_id}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def job_fingerprint(job: RowJob) -> str:
+    return training_fingerprint(job.key.task, job.key.method, job.key.seed, job.variant.gamma, job.preset.ghm_preset,
+                                {**dict(job.preset.ghm_overrides), **dict(job.variant.overrides)},
+                                job.prep.data_path, job.prep.policy_id)
+
+
+def row_fingerprint(row: dict[str, Any]) -> str | None:
+    """The fingerprint of a finished row JSON (rows written before fingerprints existed included)."""
+    try:
+        return training_fingerprint(row["task"], row["method"], row["seed"], row["gamma"], row["ghm_preset"],
+                                    {**row["ghm_overrides"], **row["variant_overrides"]},
+                                    row["inputs"]["data"], row["inputs"]["policy_id"])
+    except (KeyError, TypeError):
+        return None
+
+
+def find_reusable_model(dirs: tuple[str, ...], fingerprint: str) -> Path | None:
+    """A saved GHM in one of the run folders ``dirs`` trained exactly as ``fingerprint`` says, or None.
+
+    Looks at the model sidecars (which carry the fingerprint since it exists) and at finished row JSONs
+    (older runs), in the order given.
+    """
+    for d in map(Path, dirs):
+        for side in sorted((d / "models").glob("*.json")):
+            try:
+                meta = json.loads(side.read_text())
+            except ValueError:
+                continue
+            if meta.get("fingerprint") == fingerprint and side.with_suffix(".pt").is_file():
+                return side.with_suffix(".pt")
+        for row_file in sorted((d / "rows").glob("*.json")):
+            try:
+                row = json.loads(row_file.read_text())
+            except ValueError:
+                continue
+            model = d / "models" / f"{row_file.stem}.pt"
+            if model.is_file() and row_fingerprint(row) == fingerprint:
+                return model
+    return None
+
+
 def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool]:
     """The row's GHM: reloaded from ``models/`` when present (checked), else trained and saved first."""
     import tdflow
@@ -113,6 +175,18 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
 
     out, key, v = Path(job.out), job.key, job.variant
     path = model_path(out, key)
+    fingerprint = job_fingerprint(job)
+    source = None if path.is_file() else find_reusable_model(job.reuse_models, fingerprint)
+    if source is not None:
+        # The same training, already done in another run folder: copy its model (never move or link it, so
+        # neither folder depends on the other) and evaluate it here under this experiment's protocol.
+        path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(source, path)
+        atomic_write_json(path.with_suffix(".json"), {"key": dataclasses.asdict(key), "task": key.task,
+                                                      "state_dim": spec.state_dim, "train_s": 0.0,
+                                                      "fingerprint": fingerprint, "reused_from": str(source)})
+        print(f"[reuse] {key.row_id}: the model of {source} (same training fingerprint {fingerprint})", flush=True)
+        training_checkpoint(out, key).unlink(missing_ok=True)  # a part-trained copy of the same run, now moot
     if path.is_file():
         ghm = tdflow.load(path, device=job.device)
         check_model(ghm, path, key, spec, v.gamma)
@@ -136,7 +210,7 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
     ghm.save(path)
     atomic_write_json(path.with_suffix(".json"), {"key": dataclasses.asdict(key), "task": key.task,
                                                   "state_dim": spec.state_dim, "train_s": train_s,
-                                                  "resumed_from_step": resumed_from})
+                                                  "resumed_from_step": resumed_from, "fingerprint": fingerprint})
     ckpt.unlink(missing_ok=True)  # the saved model replaces it (the checkpoint also holds optimiser state)
     return ghm, train_s, False
 
@@ -185,6 +259,7 @@ def compute_row(job: RowJob) -> dict[str, Any]:
     res = evaluate(ghm, gt, num_samples=ev.num_samples, metrics=ev.metrics, generator=gen, progress=job.progress)
     eval_s = time.perf_counter() - t0
     samples = keep_samples(ghm, gt, job, ev.keep_samples)
+    side = _sidecar(model_path(Path(job.out), job.key))
     row = {
         "format": ROW_FORMAT, "key": dataclasses.asdict(job.key), **dataclasses.asdict(job.key),
         "domain": job.key.task.split("-", 1)[0], "gamma": job.variant.gamma,
@@ -198,7 +273,8 @@ def compute_row(job: RowJob) -> dict[str, Any]:
         "notes": res.get("notes", []), "samples_file": samples,
         # train_s is this process's training time; after a resume it covers the steps since resumed_from_step.
         "timings": {"train_s": train_s, "eval_s": eval_s, "model_reused": reused,
-                    "resumed_from_step": _sidecar(model_path(Path(job.out), job.key)).get("resumed_from_step")},
+                    "resumed_from_step": side.get("resumed_from_step"), "reused_from": side.get("reused_from")},
+        "train_fingerprint": job_fingerprint(job),
         "inputs": {"data": job.prep.data_path, "policy": job.prep.policy_path, "policy_id": job.prep.policy_id,
                    "ground_truth": job.prep.gt_path, **dict(job.extra)},
         "versions": versions(), "device": str(ghm.device), "threads": job.threads,

@@ -307,8 +307,12 @@ def run_experiment(preset: ExperimentPreset, out: Path, cache: Path, jobs: int |
                    tasks: list[str] | None = None, methods: list[str] | None = None, seeds: int | None = None,
                    domains: list[str] | None = None, device: str = "cpu",
                    data_paths: dict[str, Path] | None = None, episodes: int = 10,
-                   threads: int | None = None) -> dict[str, Any]:
+                   threads: int | None = None, reuse_models: tuple[str, ...] | list[str] = ()) -> dict[str, Any]:
     """Run every unfinished row of ``preset`` into ``out/rows``; returns counts and the rows' ids.
+
+    ``reuse_models``: other run folders; a row whose training fingerprint (task, method, seed, gamma, GHM
+    preset and overrides, dataset, policy) matches a saved model there copies that model instead of
+    training, and is evaluated here (e.g. the horizon sweep's gamma = 0.99 row from the quality bench).
 
     Raises:
         TdflowError: bad input (unknown task/method, a foreign ``out``, a mismatched checkpoint or
@@ -317,6 +321,11 @@ def run_experiment(preset: ExperimentPreset, out: Path, cache: Path, jobs: int |
     from tdflow.experiments.rows import RowJob, read_row, row_path, run_row
 
     out, cache = Path(out), Path(cache)
+    for d in reuse_models:
+        if not (Path(d) / "models").is_dir():
+            raise TdflowError(f"--reuse-models {d}: not a run folder (it has no models/ folder)")
+        if Path(d).resolve() == out.resolve():
+            raise TdflowError(f"--reuse-models {d} is the run folder itself")
     rows = plan_rows(preset, tasks, methods, seeds, domains)
     out.mkdir(parents=True, exist_ok=True)
     check_out_dir(out, preset)
@@ -340,7 +349,8 @@ def run_experiment(preset: ExperimentPreset, out: Path, cache: Path, jobs: int |
     threads = max(1, threads or 1)
     job_list = [RowJob(k, v, preset, prepared[(k.task, v.gamma)], str(out), threads,
                        _device_for(device, i), progress=n_jobs == 1 and sys.stderr.isatty(),
-                       extra=(("policy_returns", task_info[k.task]["policy"]),))
+                       extra=(("policy_returns", task_info[k.task]["policy"]),),
+                       reuse_models=tuple(str(d) for d in reuse_models))
                 for i, (k, v) in enumerate(pending)]
     results = _dispatch(job_list, n_jobs, run_row)
     for r in results:
