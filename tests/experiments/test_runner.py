@@ -237,15 +237,24 @@ def test_reuse_models_copies_an_identically_trained_model(done: tuple[Path, Path
 
 
 def test_training_fingerprint_sees_every_input_and_nothing_else() -> None:
+    from tdflow.api import expected_configs
     from tdflow.experiments.rows import training_fingerprint
 
-    base = dict(task="maze-loop", method="td2-cfm", seed=0, gamma=0.99, ghm_preset="cpu",
-                overrides={"steps": 10, "widths": (128, 128)}, data="/nonexistent/data", policy_id="abc")
+    train, method = expected_configs("cpu", "td2-cfm", {"steps": 10})
+    base = dict(task="maze-loop", method="td2-cfm", seed=0, gamma=0.99, train_config=train, method_config=method,
+                data="/nonexistent/data", policy_id="abc")
     ref = training_fingerprint(**base)
-    # tuples (presets) and lists (read back from a row JSON), and key order, do not matter
-    assert training_fingerprint(**{**base, "overrides": {"widths": [128, 128], "steps": 10}}) == ref
-    for k, v in [("task", "maze-square"), ("method", "td-cfm"), ("seed", 1), ("gamma", 0.98), ("ghm_preset", "paper"),
-                 ("overrides", {"steps": 11, "widths": (128, 128)}), ("data", "/other"), ("policy_id", "abd")]:
+    # the configs are resolved: naming a default explicitly (the ODE-steps ablation's 10-step row) or a
+    # JSON round trip (tuples read back as lists) is the same training; log/checkpoint cadences are not part
+    assert training_fingerprint(**{**base, "train_config": json.loads(json.dumps(train))}) == ref
+    assert training_fingerprint(**{**base, "train_config": {**train, "log_every": 7, "checkpoint_every": 9}}) == ref
+    t10, m10 = expected_configs("cpu", "td2-cfm", {"steps": 10, "train_ode_steps": 10, "eval_ode_steps": 10})
+    assert training_fingerprint(**{**base, "train_config": t10, "method_config": m10}) == ref
+    t2, m2 = expected_configs("cpu", "td2-cfm", {"steps": 10, "train_ode_steps": 2, "eval_ode_steps": 2})
+    changed = [("task", "maze-square"), ("method", "td-cfm"), ("seed", 1), ("gamma", 0.98),
+               ("train_config", {**train, "steps": 11}), ("train_config", {**train, "amp": "bf16"}),
+               ("method_config", m2), ("data", "/other"), ("policy_id", "abd")]
+    for k, v in changed:
         assert training_fingerprint(**{**base, k: v}) != ref, k
 
 

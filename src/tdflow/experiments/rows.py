@@ -109,36 +109,55 @@ def check_model(ghm: Any, path: Path, key: RowKey, spec: Any, gamma: float) -> N
                           f"expected {key.method} gamma={gamma}")
 
 
-def training_fingerprint(task: str, method: str, seed: int, gamma: float, ghm_preset: str,
-                         overrides: dict[str, Any], data: str, policy_id: str) -> str:
+# Settings that change how a run is logged and checkpointed, never what it trains (resume is bit for bit).
+_CADENCE_FIELDS = ("log_every", "checkpoint_every")
+
+
+def training_fingerprint(task: str, method: str, seed: int, gamma: float, train_config: dict[str, Any],
+                         method_config: dict[str, Any], data: str, policy_id: str) -> str:
     """A hash of everything that decides a row's trained GHM, and of nothing else.
 
-    Two rows of different experiments with the same fingerprint train the same network bit for bit
-    (training is deterministic under a seed, and checkpoint/log cadences do not change it: tested), e.g.
-    the horizon sweep's gamma = 0.99 row and the quality bench's TD²-CFM row. The dataset enters by
-    :func:`~tdflow.experiments.runner.data_tag` (folder name + metadata hash), so a copied or moved cache
-    still matches; the policy by its file's SHA-256. The device is not part of it (a GHM trained on a GPU
-    may be reused in a CPU run, and the row records where its model came from).
+    Two rows of different experiments with the same fingerprint train the same network (training is
+    deterministic under a seed, and the log/checkpoint cadences do not change it: tested), e.g. the horizon
+    sweep's gamma = 0.99 row and the quality bench's TD²-CFM row, or the ODE-steps ablation's 10-step row
+    and either. The configs are the *resolved* ``train_config``/``method_config`` (as a GHM's meta saves
+    them), so a preset whose defaults changed since a model was trained never matches it. The dataset
+    enters by :func:`~tdflow.experiments.runner.data_tag` (folder name + metadata hash), so a copied or
+    moved cache still matches; the policy by its file's SHA-256. The device is not part of it (a GHM
+    trained on a GPU may be reused in a CPU run; the row records where its model came from).
     """
-    payload = {"task": task, "method": method, "seed": int(seed), "gamma": float(gamma), "ghm_preset": ghm_preset,
-               # through JSON so tuples (a preset's widths) and the lists read back from a row JSON agree
-               "overrides": json.loads(json.dumps(dict(sorted(overrides.items())))),
+    train = {k: v for k, v in train_config.items() if k not in _CADENCE_FIELDS}
+    payload = {"task": task, "method": method, "seed": int(seed), "gamma": float(gamma),
+               "train_config": train, "method_config": method_config,
                "data": data_tag(Path(data)) if Path(data).is_dir() else str(data), "policy_id": policy_id}
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+    # through JSON first, so tuples (a fresh config) and lists (read back from a JSON file) agree
+    blob = json.dumps(json.loads(json.dumps(payload)), sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def job_fingerprint(job: RowJob) -> str:
-    return training_fingerprint(job.key.task, job.key.method, job.key.seed, job.variant.gamma, job.preset.ghm_preset,
-                                {**dict(job.preset.ghm_overrides), **dict(job.variant.overrides)},
-                                job.prep.data_path, job.prep.policy_id)
+    """The fingerprint of the GHM that ``job`` would train (its configs resolved, nothing trained)."""
+    from tdflow.api import expected_configs
+
+    overrides = {**dict(job.preset.ghm_overrides), **dict(job.variant.overrides)}
+    train_config, method_config = expected_configs(job.preset.ghm_preset, job.key.method, overrides)
+    return training_fingerprint(job.key.task, job.key.method, job.key.seed, job.variant.gamma, train_config,
+                                method_config, job.prep.data_path, job.prep.policy_id)
+
+
+def _model_fingerprint(ghm: Any, job: RowJob) -> str:
+    """The fingerprint of a GHM as trained (from its saved configs)."""
+    return training_fingerprint(job.key.task, job.key.method, job.key.seed, ghm.gamma, ghm.meta["train_config"],
+                                ghm.meta["method_config"], job.prep.data_path, job.prep.policy_id)
 
 
 def row_fingerprint(row: dict[str, Any]) -> str | None:
-    """The fingerprint of a finished row JSON (rows written before fingerprints existed included)."""
+    """The fingerprint of a finished row JSON, from the configs its model was actually trained with
+    (rows written before fingerprints existed included); None for a row without them."""
     try:
-        return training_fingerprint(row["task"], row["method"], row["seed"], row["gamma"], row["ghm_preset"],
-                                    {**row["ghm_overrides"], **row["variant_overrides"]},
-                                    row["inputs"]["data"], row["inputs"]["policy_id"])
+        meta = row["ghm_meta"]
+        return training_fingerprint(row["task"], row["method"], row["seed"], row["gamma"], meta["train_config"],
+                                    meta["method_config"], row["inputs"]["data"], row["inputs"]["policy_id"])
     except (KeyError, TypeError):
         return None
 
@@ -210,7 +229,8 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
     ghm.save(path)
     atomic_write_json(path.with_suffix(".json"), {"key": dataclasses.asdict(key), "task": key.task,
                                                   "state_dim": spec.state_dim, "train_s": train_s,
-                                                  "resumed_from_step": resumed_from, "fingerprint": fingerprint})
+                                                  "resumed_from_step": resumed_from,
+                                                  "fingerprint": _model_fingerprint(ghm, job)})
     ckpt.unlink(missing_ok=True)  # the saved model replaces it (the checkpoint also holds optimiser state)
     return ghm, train_s, False
 
@@ -274,7 +294,7 @@ def compute_row(job: RowJob) -> dict[str, Any]:
         # train_s is this process's training time; after a resume it covers the steps since resumed_from_step.
         "timings": {"train_s": train_s, "eval_s": eval_s, "model_reused": reused,
                     "resumed_from_step": side.get("resumed_from_step"), "reused_from": side.get("reused_from")},
-        "train_fingerprint": job_fingerprint(job),
+        "train_fingerprint": _model_fingerprint(ghm, job),
         "inputs": {"data": job.prep.data_path, "policy": job.prep.policy_path, "policy_id": job.prep.policy_id,
                    "ground_truth": job.prep.gt_path, **dict(job.extra)},
         "versions": versions(), "device": str(ghm.device), "threads": job.threads,
