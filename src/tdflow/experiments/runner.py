@@ -310,9 +310,10 @@ def run_experiment(preset: ExperimentPreset, out: Path, cache: Path, jobs: int |
                    threads: int | None = None, reuse_models: tuple[str, ...] | list[str] = ()) -> dict[str, Any]:
     """Run every unfinished row of ``preset`` into ``out/rows``; returns counts and the rows' ids.
 
-    ``reuse_models``: other run folders; a row whose training fingerprint (task, method, seed, gamma, GHM
-    preset and overrides, dataset, policy) matches a saved model there copies that model instead of
-    training, and is evaluated here (e.g. the horizon sweep's gamma = 0.99 row from the quality bench).
+    ``reuse_models``: other run folders; a row whose training fingerprint (task, method, seed, gamma, the
+    resolved train/method configs, dataset, policy: ``rows.training_fingerprint``) matches a saved model
+    there copies that model instead of training, and is evaluated here (e.g. the horizon sweep's
+    gamma = 0.99 row from the quality bench).
 
     Raises:
         TdflowError: bad input (unknown task/method, a foreign ``out``, a mismatched checkpoint or
