@@ -194,8 +194,9 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
 
     out, key, v = Path(job.out), job.key, job.variant
     path = model_path(out, key)
-    fingerprint = job_fingerprint(job)
-    source = None if path.is_file() else find_reusable_model(job.reuse_models, fingerprint)
+    # Only a row with nothing of its own and somewhere to look resolves its configs and scans other folders.
+    fingerprint = job_fingerprint(job) if job.reuse_models and not path.is_file() else None
+    source = find_reusable_model(job.reuse_models, fingerprint) if fingerprint else None
     if source is not None:
         # The same training, already done in another run folder: copy its model (never move or link it, so
         # neither folder depends on the other) and evaluate it here under this experiment's protocol.
