@@ -11,7 +11,7 @@ import torch
 from tdflow.errors import TdflowError
 from tdflow.eval.emd import emd
 from tdflow.eval.metrics import evaluate
-from tdflow.eval.nll import normalized_nll
+from tdflow.eval.nll import normalized_nll, standardized_nll, state_log_scale
 from tdflow.eval.value import mse, value_from_samples
 
 from .standins import GaussianGHM, gaussian_ground_truth
@@ -30,6 +30,40 @@ def test_nll_of_exact_model_is_entropy_per_dim() -> None:
     # A wrong scale is detected: the cross-entropy exceeds the entropy by far more than 4 se.
     worse, _ = normalized_nll(GaussianGHM(0.9, 2 * sigma), gt.samples, gt.start_states, gt.start_actions)
     assert worse - entropy_per_dim > 50 * se  # KL per dim = ln 2 + 1/8 − 1/2 = 0.318
+
+
+def test_standardized_nll_is_the_nll_of_the_standardised_samples() -> None:
+    # The same Gaussian model written in z = (x − μ)/σ_norm coordinates has density N((s − μ)/σ_norm,
+    # diag(σ²/σ_norm²)); the NLL of the standardised samples under it, computed directly, must equal
+    # standardized_nll(raw NLL, mean log σ_norm) for a per-dimension (non-isotropic) σ_norm.
+    sigma, ds, S, N = 0.3, 3, 4, 500
+    gt = gaussian_ground_truth(S, N, ds, sigma, 0.9)
+    mu, s_norm = np.array([0.1, -2.0, 5.0]), np.array([0.05, 0.1, 7.0])
+    raw, _ = normalized_nll(GaussianGHM(0.9, sigma), gt.samples, gt.start_states, gt.start_actions)
+    z = (gt.samples - mu) / s_norm
+    z_mean = ((gt.start_states - mu) / s_norm)[:, None]
+    z_std = sigma / s_norm
+    log_p = (-0.5 * ((z - z_mean) / z_std) ** 2 - np.log(z_std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    direct = float(-log_p.mean() / ds)
+    scale = state_log_scale(torch.as_tensor(s_norm))
+    assert scale == pytest.approx(np.log(s_norm).mean())
+    assert standardized_nll(raw, scale) == pytest.approx(direct, rel=1e-6, abs=1e-6)
+    assert direct - raw > 1.0  # the two units differ here by −mean log σ_norm = 1.12
+    with pytest.raises(TdflowError, match="positive"):
+        state_log_scale(torch.tensor([1.0, 0.0]))
+
+
+def test_evaluate_reports_standardized_nll_only_with_a_normaliser() -> None:
+    gt = gaussian_ground_truth(2, 40, 2, 0.5, 0.9)
+    plain = evaluate(GaussianGHM(0.9, 0.5), gt, lambda s: s[:, 0], num_samples=40, metrics=("nll",),
+                     progress=False)
+    assert "nll_standardized" not in plain and "state_log_scale" not in plain
+    model = GaussianGHM(0.9, 0.5)
+    model.std = torch.tensor([0.1, 0.2])  # type: ignore[attr-defined]
+    res = evaluate(model, gt, lambda s: s[:, 0], num_samples=40, metrics=("nll",), progress=False)
+    assert res["nll"] == pytest.approx(plain["nll"])
+    assert res["state_log_scale"] == pytest.approx(math.log(0.1 * 0.2) / 2)
+    assert res["nll_standardized"] == pytest.approx(plain["nll"] - math.log(0.1 * 0.2) / 2)
 
 
 def test_value_estimator_and_mse() -> None:

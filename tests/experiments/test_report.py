@@ -40,16 +40,18 @@ def test_paper_numbers_are_typed_in() -> None:
 
 def test_table1_layout_csv_and_ratios(tmp_path: Path) -> None:
     run = tmp_path / "run"
-    rows = [_row("table1", "maze-loop", "td2-cfm", s, mse_v=v) for s, v in enumerate([1.0, 2.0, 3.0])]
-    rows += [_row("table1", "maze-loop", "td-cfm", s, mse_v=v) for s, v in enumerate([20.0, 20.0, 20.0])]
+    rows = [_row("table1", "maze-loop", "td2-cfm", s, mse_v=v, nll_standardized=1.8)
+            for s, v in enumerate([1.0, 2.0, 3.0])]
+    rows += [_row("table1", "maze-loop", "td-cfm", s, mse_v=20.0, nll_standardized=1.8) for s in range(3)]
     rows += [_row("table1", "maze-loop", "gan", s, nll=None) for s in range(3)]
     _write(run, rows)
     paths = write_report(run, reps=4000)  # P(all three resamples = 1) = 1/27 > 2.5 %: the bound is exactly 1
     md = paths["markdown"].read_text()
     # Table 1 layout: the domain is printed once, methods in the paper's order, the paper next to ours
-    assert "| maze | TD-CFM | 0.03 [0.03, 0.03] | 0.001 [0.001, 0.001] | -0.5 [-0.5, -0.5] | 20 [20, 20] |" in md
-    assert ("|  | TD²-CFM | 0.03 [0.03, 0.03] | 0.001 [0.001, 0.001] | -0.5 [-0.5, -0.5] | 2 [1, 3] | "
-            "0.021 (0) | -0.843 (0.027) | 8.74 (2.09) |") in md
+    assert ("| maze | TD-CFM | 0.03 [0.03, 0.03] | 0.001 [0.001, 0.001] | -0.5 [-0.5, -0.5] | 1.8 [1.8, 1.8] | "
+            "20 [20, 20] |") in md
+    assert ("|  | TD²-CFM | 0.03 [0.03, 0.03] | 0.001 [0.001, 0.001] | -0.5 [-0.5, -0.5] | 1.8 [1.8, 1.8] | "
+            "2 [1, 3] | 0.021 (0) | -0.843 (0.027) | 8.74 (2.09) |") in md
     assert "|  | TD²-CFM |" in md and "| 2 [1, 3] | 0.02 (0.001) | -0.674 (0.072) | 1.75 (0.13) |" in md
     assert "| maze-loop | TD-CFM | 1× | 1× | +0.000 | 10× |" in md  # ratio to TD²-CFM
     assert "| GAN |" in md and "1 of the paper's 5 tasks" in md and "fewer than the paper's" in md
@@ -90,6 +92,30 @@ def test_precision_section_pairs_bf16_with_fp32_by_seed(tmp_path: Path) -> None:
     assert "## Precision: fp32 against bf16 autocast" in md
     assert "| maze-loop | TD²-CFM | EMD (W1) ↓ | 0.11 [0.1, 0.12] | 0.12 [0.11, 0.13] | 0.01 [0.01, 0.01] |" in md
     assert "single-policy results" not in md  # not shown as a Table-1 layout of one variant
+
+
+def test_older_rows_get_the_standardized_nll_from_their_model_file(tmp_path: Path) -> None:
+    import math
+
+    import torch
+
+    from tdflow.experiments.report import load_rows
+    from tdflow.training.checkpoint import save_checkpoint
+
+    run = tmp_path / "run"
+    _write(run, [_row("table1", "maze-loop", "td2-cfm", 0), _row("table1", "maze-loop", "td2-cfm", 1),
+                 _row("table1", "maze-loop", "gan", 0, nll=None)])
+    (run / "models").mkdir()
+    std = torch.tensor([0.1, 0.1, 0.5, 0.5])
+    for i in (0, 2):  # r1 has no model file: it stays as it was
+        save_checkpoint(run / "models" / f"r{i}.pt", {"norm": {"mean": torch.zeros(4), "std": std}})
+    rows = load_rows(run)
+    scale = (2 * math.log(0.1) + 2 * math.log(0.5)) / 4
+    assert rows[0]["metrics"]["state_log_scale"] == pytest.approx(scale)
+    assert rows[0]["metrics"]["nll_standardized"] == pytest.approx(-0.5 - scale)  # −0.5 + 1.50
+    assert "nll_standardized" not in rows[1]["metrics"]
+    assert "nll_standardized" not in rows[2]["metrics"]  # no NLL (a GAN), nothing to convert
+    assert json.loads((run / "rows" / "r0.json").read_text())["metrics"].get("nll_standardized") is None
 
 
 def test_report_bad_input(tmp_path: Path) -> None:

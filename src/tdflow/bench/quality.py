@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 
 from tdflow.experiments.cli import add_reuse_argument
-from tdflow.experiments.report import LABELS, METHOD_NAMES, METRICS, _method_key, cells, load_rows
+from tdflow.experiments.report import (COMPARED_METRICS, LABELS, METHOD_NAMES, METRICS, NLL_METRICS,
+                                       _method_key, cells, load_rows)
 
 REF = "td2-cfm"
 
@@ -41,11 +42,12 @@ def quality_table(recs: list[dict[str, Any]]) -> list[str]:
     sel = {(r["method"], r["metric"]): r for r in recs if r["task"] == "maze-loop"}
     methods = sorted({m for m, _ in sel}, key=_method_key)
     short = {"emd_euclidean": "W1", "emd_sqeuclidean": "EMD sq.", "nll": "NLL", "mse_v": "MSE(V)"}
-    head = ["method", *[LABELS[m] for m in METRICS], *[f"{short[m]} / TD²-CFM" for m in METRICS]]
+    compared = COMPARED_METRICS
+    head = ["method", *[LABELS[m] for m in METRICS], *[f"{short[m]} / TD²-CFM" for m in compared]]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in methods:
         cis = [sel[(m, x)]["ci"].format() for x in METRICS]
-        ratios = [_ratio(sel.get((m, x)), sel.get((REF, x)), x) for x in METRICS]
+        ratios = [_ratio(sel.get((m, x)), sel.get((REF, x)), x) for x in compared]
         lines.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cis + ratios) + " |")
     return lines
 
@@ -53,7 +55,7 @@ def quality_table(recs: list[dict[str, Any]]) -> list[str]:
 def _ratio(a: dict[str, Any] | None, b: dict[str, Any] | None, metric: str) -> str:
     if a is None or b is None or not (np.isfinite(a["mean"]) and np.isfinite(b["mean"])):
         return "—"
-    if metric == "nll":
+    if metric in NLL_METRICS:
         return f"{a['mean'] - b['mean']:+.3f} (diff)"
     return f"{a['mean'] / b['mean']:.3g}×" if b["mean"] != 0 else "—"
 

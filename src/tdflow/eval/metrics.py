@@ -3,7 +3,8 @@
 * ``emd_sqeuclidean`` / ``emd_euclidean``: per start, exact EMD between the ``N`` ground-truth and
   ``N`` model samples, averaged over starts.
 * ``nll``: dimension-normalised NLL of the ground-truth samples under the model (models with a
-  density only).
+  density only), in raw units; ``nll_standardized`` is the same in the model's standardised
+  coordinates (models with a state normaliser ``std``), with ``state_log_scale = mean_d log σ_d``.
 * ``mse_v``: ``mean_i (Ṽ_GHM(s_0^i) − Ṽ_MC(s_0^i))²``; ``mse_v_gt_samples`` is the same with the
   estimator applied to the ground-truth samples (a check of the estimator, not of the model).
 """
@@ -18,7 +19,7 @@ import torch
 from tdflow.errors import TdflowError
 from tdflow.eval.emd import COSTS, batched_emd
 from tdflow.eval.ground_truth import GroundTruth
-from tdflow.eval.nll import NoDensityError, model_device, normalized_nll
+from tdflow.eval.nll import NoDensityError, model_device, normalized_nll, standardized_nll, state_log_scale
 from tdflow.eval.value import RewardFn, mse, value_from_samples
 
 METRICS: tuple[str, ...] = ("emd", "nll", "mse_v")
@@ -99,7 +100,8 @@ def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_s
 
     Returns:
         Flat dict of floats (``emd_sqeuclidean``, ``emd_euclidean``, ``nll``, ``mse_v``,
-        ``mse_v_gt_samples``, ``v_ghm_mean``, ``v_mc_mean``), ``notes`` (list of str) and
+        ``mse_v_gt_samples``, ``v_ghm_mean``, ``v_mc_mean``; with a normaliser also ``nll_standardized``
+        and ``state_log_scale``), ``notes`` (list of str) and
         ``per_start`` (dict of ``(S,)`` arrays). A model without a density gets ``nll = None`` and a note.
     """
     unknown = [m for m in metrics if m not in METRICS]
@@ -130,6 +132,10 @@ def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_s
                                             log_prob_kwargs=extra)
             result["nll"] = nll
             result["per_start"]["nll"] = per_start
+            if getattr(ghm, "std", None) is not None:
+                log_scale = state_log_scale(ghm.std)
+                result["state_log_scale"] = log_scale
+                result["nll_standardized"] = standardized_nll(nll, log_scale)
         except NoDensityError as e:
             result["nll"] = None
             result["notes"].append(f"nll skipped: the model has no density ({e})")

@@ -3,6 +3,11 @@
 ``NLL = −(1 / (S·N·ds)) Σ_{i,j} log m̃(X_{ij} | s_0^i, π(s_0^i))`` over the ``S`` start states and the
 ``N`` Monte-Carlo samples of each, divided by the state dimension ``ds``. The GHM's ``log_prob`` does
 the change-of-variables ODE (exact divergence); here we only chunk the calls to bound memory.
+
+The NLL is in raw simulator units (docs/evaluation.md §5). :func:`standardized_nll` gives the same
+quantity in the coordinates the GHM is trained in, ``z = (x − μ)/σ`` with the dataset's per-dimension
+mean and std: the paper does not say which it reports, and its Tables 10 and 11 differ by about the
+offset between the two (docs/evaluation.md §5).
 """
 
 from __future__ import annotations
@@ -76,3 +81,21 @@ def normalized_nll(ghm: Any, samples: np.ndarray, states: np.ndarray, actions: n
     lp = log_prob_per_start(ghm, samples, states, actions, **kwargs)
     per_start = -lp.mean(axis=1) / ds
     return float(per_start.mean()), per_start
+
+
+def state_log_scale(std: Any) -> float:
+    """``mean_d log σ_d`` of a state normaliser's per-dimension std ``(ds,)`` (a GHM's ``std``)."""
+    std = torch.as_tensor(std, dtype=torch.float64).cpu()
+    if std.ndim != 1 or not bool((std > 0).all()):
+        raise TdflowError(f"ghm.std must be a positive (ds,) vector, got shape {tuple(std.shape)}")
+    return float(std.log().mean())
+
+
+def standardized_nll(nll: float, log_scale: float) -> float:
+    """The dimension-normalised NLL in standardised coordinates ``z = (x − μ)/σ``.
+
+    ``log p_z(z) = log p_x(x) + Σ_d log σ_d``, so per dimension ``NLL_z = NLL_x − mean_d log σ_d``
+    (``log_scale`` from :func:`state_log_scale`). It changes every model of one dataset by the same amount,
+    so it moves no comparison between them; it only matters next to numbers reported in the other units.
+    """
+    return float(nll) - float(log_scale)

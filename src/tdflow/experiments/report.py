@@ -6,7 +6,10 @@ the paper's own numbers, plus the figures.
   per-task means — compared with Table 1 (only a like-for-like comparison when every paper task of
   the domain is in the run; the table says how many are);
 * the paper's EMD column is compared with our ``emd_euclidean`` (docs/evaluation.md §3 argues it is
-  the paper's cost); ``emd_sqeuclidean`` is reported next to it.
+  the paper's cost); ``emd_sqeuclidean`` is reported next to it;
+* ``nll`` is in raw units and ``nll_standardized`` in the GHM's standardised coordinates
+  (docs/evaluation.md §5 compares both with the paper). Rows written before the second existed get it
+  from their model file's normaliser, which is what evaluation uses.
 """
 
 from __future__ import annotations
@@ -25,9 +28,15 @@ from tdflow.experiments.paper_numbers import SOURCE, lookup
 from tdflow.experiments.presets import SINGLE_POLICY_TASKS
 from tdflow.experiments.stats import CI, bootstrap_ci, stratified_bootstrap_ci
 
-METRICS: tuple[str, ...] = ("emd_euclidean", "emd_sqeuclidean", "nll", "mse_v")
+METRICS: tuple[str, ...] = ("emd_euclidean", "emd_sqeuclidean", "nll", "nll_standardized", "mse_v")
+# Metrics compared by difference, not ratio: NLLs can be negative. The two NLLs of one dataset differ by
+# the same constant for every model, so their differences are equal and tables show one of them.
+NLL_METRICS = ("nll", "nll_standardized")
+# What comparisons between models (ratios, paired deltas) show.
+COMPARED_METRICS = tuple(m for m in METRICS if m != "nll_standardized")
 PAPER_METRIC = {"emd_euclidean": "emd", "nll": "nll", "mse_v": "mse_v"}
-LABELS = {"emd_euclidean": "EMD (W1) ↓", "emd_sqeuclidean": "EMD (sq.) ↓", "nll": "Norm NLL ↓", "mse_v": "MSE(V) ↓"}
+LABELS = {"emd_euclidean": "EMD (W1) ↓", "emd_sqeuclidean": "EMD (sq.) ↓", "nll": "Norm NLL ↓",
+          "nll_standardized": "NLL (std.) ↓", "mse_v": "MSE(V) ↓"}
 METHOD_NAMES = {"td-dd": "TD-DD", "td2-dd": "TD²-DD", "td-cfm": "TD-CFM", "td-cfm-c": "TD-CFM(C)",
                 "td2-cfm": "TD²-CFM", "gan": "GAN", "vae": "VAE", "mc-cfm": "MC-CFM"}
 METHOD_ORDER = list(METHOD_NAMES)
@@ -43,12 +52,31 @@ def load_rows(run_dir: str | Path) -> list[dict[str, Any]]:
     rows = []
     for p in sorted(folder.glob("*.json")):
         try:
-            rows.append(json.loads(p.read_text()))
+            row = json.loads(p.read_text())
         except ValueError as e:
             raise TdflowError(f"{p}: corrupt row file ({e}); delete it and rerun the experiment") from None
+        backfill_standardized_nll(row, Path(run_dir) / "models" / f"{p.stem}.pt")
+        rows.append(row)
     if not rows:
         raise TdflowError(f"{folder}: holds no rows yet")
     return rows
+
+
+def backfill_standardized_nll(row: dict[str, Any], model_path: Path) -> None:
+    """Add ``nll_standardized`` to a row evaluated before it existed, from the normaliser saved in the
+    row's model file (in place; a row without an NLL, or without its model file, is left as it is)."""
+    m = row.get("metrics", {})
+    if m.get("nll") is None or m.get("nll_standardized") is not None or not model_path.is_file():
+        return
+    from tdflow.eval.nll import standardized_nll, state_log_scale
+    from tdflow.training.checkpoint import load_checkpoint
+
+    norm = load_checkpoint(model_path, map_location="cpu").get("norm")
+    if norm is None:
+        return
+    scale = state_log_scale(norm["std"])
+    m["state_log_scale"] = scale
+    m["nll_standardized"] = standardized_nll(m["nll"], scale)
 
 
 def _value(row: dict[str, Any], metric: str) -> float:
@@ -132,7 +160,7 @@ def results_table(recs: list[dict[str, Any]], exp: str, var: str, per_task: bool
     for dom, task, meth in keys:
         where = task if per_task else dom
         ours = [idx[(dom, task, meth, m)]["ci"].format() for m in METRICS]
-        paper = [_paper_str(idx[(dom, task, meth, m)]) for m in ("emd_euclidean", "nll", "mse_v")]
+        paper = [_paper_str(idx[(dom, task, meth, m)]) for m in PAPER_METRIC]
         lines.append("| " + " | ".join([where if where != last else "", METHOD_NAMES.get(meth, meth), *ours, *paper]) + " |")
         last = where
     return lines

@@ -262,7 +262,8 @@ def keep_samples(ghm: Any, gt: Any, job: RowJob, num: int) -> str | None:
     return str(path)
 
 
-_SCALARS = ("emd_sqeuclidean", "emd_euclidean", "nll", "mse_v", "mse_v_gt_samples", "v_ghm_mean", "v_mc_mean")
+_SCALARS = ("emd_sqeuclidean", "emd_euclidean", "nll", "nll_standardized", "state_log_scale", "mse_v",
+            "mse_v_gt_samples", "v_ghm_mean", "v_mc_mean")
 
 
 def compute_row(job: RowJob) -> dict[str, Any]:

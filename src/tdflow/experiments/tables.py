@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 
 from tdflow.experiments.paper_numbers import lookup
-from tdflow.experiments.report import (LABELS, METHOD_NAMES, METRICS, _method_key, _value, domain_coverage,
-                                       results_table)
+from tdflow.experiments.report import (COMPARED_METRICS, LABELS, METHOD_NAMES, NLL_METRICS,
+                                       _method_key, _value, domain_coverage, results_table)
 from tdflow.experiments.stats import bootstrap_ci, stratified_bootstrap_ci
 
 
@@ -51,16 +51,17 @@ def ratio_lines(recs: list[dict[str, Any]], exp: str, var: str, ref: str = "td2-
     tasks = sorted({r["task"] for r in sel})
     if not any((t, ref, "mse_v") in idx for t in tasks):
         return []
+    shown = COMPARED_METRICS
     lines = ["", f"Ratio of each method's mean to {METHOD_NAMES[ref]}'s (NLL: difference instead, it can be negative):",
-             "", "| Task | Method | " + " | ".join(LABELS[m] for m in METRICS) + " |", "|" + "---|" * (2 + len(METRICS))]
+             "", "| Task | Method | " + " | ".join(LABELS[m] for m in shown) + " |", "|" + "---|" * (2 + len(shown))]
     for t in tasks:
         for m in sorted({r["method"] for r in sel if r["task"] == t}, key=_method_key):
             cells = []
-            for metric in METRICS:
+            for metric in shown:
                 a, b = idx.get((t, m, metric)), idx.get((t, ref, metric))
                 if a is None or b is None or not (np.isfinite(a) and np.isfinite(b)):
                     cells.append("—")
-                elif metric == "nll":
+                elif metric in NLL_METRICS:
                     cells.append(f"{a - b:+.3f}")
                 else:
                     cells.append(f"{a / b:.3g}×" if b != 0 else "—")
@@ -130,15 +131,15 @@ def ode_section(rows: list[dict[str, Any]], recs: list[dict[str, Any]]) -> list[
     by = {(r["task"], r["variant"], r["method"], r["metric"]): r["ci"] for r in recs
           if r["experiment"] == "ode-steps" and r["task"]}
     lines = ["## ODE-steps ablation (Table 10; train and eval midpoint steps = k)", "",
-             "| Task | Method | k | Norm NLL ↓ | EMD (W1) ↓ | EMD (sq.) ↓ | MSE(V) ↓ | paper NLL | paper EMD | paper MSE(V) |",
-             "|" + "---|" * 10]
+             "| Task | Method | k | Norm NLL ↓ | NLL (std.) ↓ | EMD (W1) ↓ | EMD (sq.) ↓ | MSE(V) ↓ | paper NLL | paper EMD "
+             "| paper MSE(V) |", "|" + "---|" * 11]
     variants = sorted({r["variant"] for r in rows}, key=lambda v: int(v.replace("ode", "")))
     for task in sorted({r["task"] for r in rows}):
         for m in sorted({r["method"] for r in rows}, key=_method_key):
             for v in variants:
                 k = v.replace("ode", "")
                 ours = [by[(task, v, m, x)].format() if (task, v, m, x) in by else "—"
-                        for x in ("nll", "emd_euclidean", "emd_sqeuclidean", "mse_v")]
+                        for x in ("nll", "nll_standardized", "emd_euclidean", "emd_sqeuclidean", "mse_v")]
                 paper = []
                 for x in ("nll", "emd", "mse_v"):
                     p = lookup("table10", "maze", "loop", "td2-cfm", f"{x}@ode{k}") if task == "maze-loop" else None
@@ -155,12 +156,12 @@ def paired_deltas(rows: list[dict[str, Any]], base: str, alt: str, paper: Any = 
     lines: list[str] = []
     vals: dict[tuple[str, str, str, str], dict[int, float]] = defaultdict(dict)
     for r in rows:
-        for metric in METRICS:
+        for metric in COMPARED_METRICS:
             vals[(r["task"], r["method"], r["variant"], metric)][r["seed"]] = _value(r, metric)
     deltas: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
     for task in sorted({r["task"] for r in rows}):
         for m in sorted({r["method"] for r in rows}, key=_method_key):
-            for metric in METRICS:
+            for metric in COMPARED_METRICS:
                 s, c = vals.get((task, m, base, metric), {}), vals.get((task, m, alt, metric), {})
                 d = [c[k] - s[k] for k in sorted(set(s) & set(c))]
                 deltas[(m, metric)].append(d)
@@ -179,7 +180,8 @@ def curved_section(rows: list[dict[str, Any]]) -> list[str]:
              *body]
     lines += ["", "Overall Δ (stratified over tasks; paper: Table 2, averaged over domains):", "",
               "| Method | metric | Δ | paper Δ |", "|---|---|---|---|"]
-    for (m, metric), ds in sorted(deltas.items(), key=lambda x: (_method_key(x[0][0]), METRICS.index(x[0][1]))):
+    for (m, metric), ds in sorted(deltas.items(),
+                                  key=lambda x: (_method_key(x[0][0]), COMPARED_METRICS.index(x[0][1]))):
         pm = {"emd_euclidean": "emd", "nll": "nll", "mse_v": "mse_v"}.get(metric)
         p = lookup("table2", "all", "", m, f"delta_{pm}") if pm else None
         lines.append(f"| {METHOD_NAMES.get(m, m)} | {LABELS[metric]} | {stratified_bootstrap_ci(ds).format()} | "
