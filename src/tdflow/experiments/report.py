@@ -35,8 +35,8 @@ NLL_METRICS = ("nll", "nll_standardized")
 # What comparisons between models (ratios, paired deltas) show.
 COMPARED_METRICS = tuple(m for m in METRICS if m != "nll_standardized")
 PAPER_METRIC = {"emd_euclidean": "emd", "nll": "nll", "mse_v": "mse_v"}
-LABELS = {"emd_euclidean": "EMD (W1) ↓", "emd_sqeuclidean": "EMD (sq.) ↓", "nll": "Norm NLL ↓",
-          "nll_standardized": "NLL (std.) ↓", "mse_v": "MSE(V) ↓"}
+LABELS = {"emd_euclidean": "EMD (W1) ↓", "emd_sqeuclidean": "EMD (sq.) ↓", "nll": "Norm NLL (raw) ↓",
+          "nll_standardized": "Norm NLL (std.) ↓", "mse_v": "MSE(V) ↓"}
 METHOD_NAMES = {"td-dd": "TD-DD", "td2-dd": "TD²-DD", "td-cfm": "TD-CFM", "td-cfm-c": "TD-CFM(C)",
                 "td2-cfm": "TD²-CFM", "gan": "GAN", "vae": "VAE", "mc-cfm": "MC-CFM"}
 METHOD_ORDER = list(METHOD_NAMES)

@@ -131,8 +131,8 @@ def ode_section(rows: list[dict[str, Any]], recs: list[dict[str, Any]]) -> list[
     by = {(r["task"], r["variant"], r["method"], r["metric"]): r["ci"] for r in recs
           if r["experiment"] == "ode-steps" and r["task"]}
     lines = ["## ODE-steps ablation (Table 10; train and eval midpoint steps = k)", "",
-             "| Task | Method | k | Norm NLL ↓ | NLL (std.) ↓ | EMD (W1) ↓ | EMD (sq.) ↓ | MSE(V) ↓ | paper NLL | paper EMD "
-             "| paper MSE(V) |", "|" + "---|" * 11]
+             "| Task | Method | k | Norm NLL (raw) ↓ | Norm NLL (std.) ↓ | EMD (W1) ↓ | EMD (sq.) ↓ | MSE(V) ↓ "
+             "| paper NLL | paper EMD | paper MSE(V) |", "|" + "---|" * 11]
     variants = sorted({r["variant"] for r in rows}, key=lambda v: int(v.replace("ode", "")))
     for task in sorted({r["task"] for r in rows}):
         for m in sorted({r["method"] for r in rows}, key=_method_key):
