@@ -50,6 +50,11 @@ def test_rows_are_written_with_metrics_timings_and_versions(done: tuple[Path, Pa
     assert td["preset"] == "table1/tiny" and td["gamma"] == 0.99 and td["eval"]["num_starts"] == 2
     assert np.isfinite(td["metrics"]["emd_euclidean"]) and np.isfinite(td["metrics"]["nll"])
     assert rows["maze-loop__gan__g0.99__s0"]["metrics"]["nll"] is None  # no density
+    # The standardised NLL uses the normaliser saved with the real model (docs/evaluation.md §5).
+    std = tdflow.load(out / "models" / "maze-loop__td-cfm__g0.99__s0.pt").std
+    assert td["metrics"]["state_log_scale"] == pytest.approx(float(torch.log(std.double()).mean()))
+    assert td["metrics"]["nll_standardized"] == pytest.approx(td["metrics"]["nll"] - td["metrics"]["state_log_scale"])
+    assert "nll_standardized" not in rows["maze-loop__gan__g0.99__s0"]["metrics"]
     assert td["timings"]["train_s"] > 0 and td["versions"]["torch"].startswith("2.13")
     assert td["inputs"]["policy_id"].startswith("file:") and Path(td["samples_file"]).is_file()
     assert not list((out / "rows").glob(".*"))  # no temporary files left behind

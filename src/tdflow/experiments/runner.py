@@ -403,6 +403,8 @@ def _print_result(r: dict[str, Any], i: int, n: int) -> None:
         return
     m, t = r["row"]["metrics"], r["row"]["timings"]
     nll = "n/a" if m.get("nll") is None else f"{m['nll']:.3f}"
+    if m.get("nll_standardized") is not None:
+        nll += f" (std. {m['nll_standardized']:.3f})"
     emd = m.get("emd_euclidean")
     print(f"[{i}/{n}] {r['row_id']}: EMD(euclid) {emd if emd is None else f'{emd:.4f}'} NLL {nll} "
           f"MSE(V) {m.get('mse_v', float('nan')):.3g} (train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s)",
