@@ -42,12 +42,11 @@ def quality_table(recs: list[dict[str, Any]]) -> list[str]:
     sel = {(r["method"], r["metric"]): r for r in recs if r["task"] == "maze-loop"}
     methods = sorted({m for m, _ in sel}, key=_method_key)
     short = {"emd_euclidean": "W1", "emd_sqeuclidean": "EMD sq.", "nll": "NLL", "mse_v": "MSE(V)"}
-    compared = COMPARED_METRICS
-    head = ["method", *[LABELS[m] for m in METRICS], *[f"{short[m]} / TD²-CFM" for m in compared]]
+    head = ["method", *[LABELS[m] for m in METRICS], *[f"{short[m]} / TD²-CFM" for m in COMPARED_METRICS]]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in methods:
         cis = [sel[(m, x)]["ci"].format() for x in METRICS]
-        ratios = [_ratio(sel.get((m, x)), sel.get((REF, x)), x) for x in compared]
+        ratios = [_ratio(sel.get((m, x)), sel.get((REF, x)), x) for x in COMPARED_METRICS]
         lines.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cis + ratios) + " |")
     return lines
 

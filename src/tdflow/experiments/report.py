@@ -71,7 +71,8 @@ def backfill_standardized_nll(row: dict[str, Any], model_path: Path) -> None:
     from tdflow.eval.nll import standardized_nll, state_log_scale
     from tdflow.training.checkpoint import load_checkpoint
 
-    norm = load_checkpoint(model_path, map_location="cpu").get("norm")
+    payload = load_checkpoint(model_path, map_location="cpu")
+    norm = payload.get("norm") or payload.get("meta", {}).get("norm")  # as tdflow.load reads it
     if norm is None:
         return
     scale = state_log_scale(norm["std"])

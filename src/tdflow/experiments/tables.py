@@ -51,13 +51,12 @@ def ratio_lines(recs: list[dict[str, Any]], exp: str, var: str, ref: str = "td2-
     tasks = sorted({r["task"] for r in sel})
     if not any((t, ref, "mse_v") in idx for t in tasks):
         return []
-    shown = COMPARED_METRICS
     lines = ["", f"Ratio of each method's mean to {METHOD_NAMES[ref]}'s (NLL: difference instead, it can be negative):",
-             "", "| Task | Method | " + " | ".join(LABELS[m] for m in shown) + " |", "|" + "---|" * (2 + len(shown))]
+             "", "| Task | Method | " + " | ".join(LABELS[m] for m in COMPARED_METRICS) + " |", "|" + "---|" * (2 + len(COMPARED_METRICS))]
     for t in tasks:
         for m in sorted({r["method"] for r in sel if r["task"] == t}, key=_method_key):
             cells = []
-            for metric in shown:
+            for metric in COMPARED_METRICS:
                 a, b = idx.get((t, m, metric)), idx.get((t, ref, metric))
                 if a is None or b is None or not (np.isfinite(a) and np.isfinite(b)):
                     cells.append("—")
