@@ -52,7 +52,8 @@ def ratio_lines(recs: list[dict[str, Any]], exp: str, var: str, ref: str = "td2-
     if not any((t, ref, "mse_v") in idx for t in tasks):
         return []
     lines = ["", f"Ratio of each method's mean to {METHOD_NAMES[ref]}'s (NLL: difference instead, it can be negative):",
-             "", "| Task | Method | " + " | ".join(LABELS[m] for m in COMPARED_METRICS) + " |", "|" + "---|" * (2 + len(COMPARED_METRICS))]
+             "", "| Task | Method | " + " | ".join(LABELS[m] for m in COMPARED_METRICS) + " |",
+             "|" + "---|" * (2 + len(COMPARED_METRICS))]
     for t in tasks:
         for m in sorted({r["method"] for r in sel if r["task"] == t}, key=_method_key):
             cells = []
