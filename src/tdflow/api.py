@@ -194,6 +194,12 @@ def _tuples(d: dict[str, Any]) -> dict[str, Any]:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
 
+def saved_norm(payload: dict[str, Any]) -> dict[str, Any]:
+    """The state normaliser ``{"mean", "std"}`` of a saved GHM or training checkpoint payload: a saved
+    GHM holds it at the top level, a training checkpoint in its ``meta``."""
+    return payload.get("norm") or payload["meta"]["norm"]
+
+
 def load(path: str | Path, device: str | torch.device = "cpu") -> GHM:
     """Load a GHM saved by :meth:`GHM.save` or a training checkpoint (``weights_only``, no code runs)."""
     dev = resolve_device(device)
@@ -201,7 +207,7 @@ def load(path: str | Path, device: str | torch.device = "cpu") -> GHM:
     meta = payload["meta"]
     method, nets = _build(meta)
     nets.load_state_dict(payload["nets"])
-    norm = payload.get("norm") or meta["norm"]
+    norm = saved_norm(payload)
     return GHM(method, nets.to(dev), meta, torch.as_tensor(norm["mean"]), torch.as_tensor(norm["std"]), dev)
 
 

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from tdflow.experiments.cli import add_reuse_argument
-from tdflow.experiments.report import (COMPARED_METRICS, LABELS, METHOD_NAMES, METRICS, NLL_METRICS,
+from tdflow.experiments.report import (COMPARED_METRICS, LABELS, METHOD_NAMES, METRICS,
                                        _method_key, cells, load_rows)
 
 REF = "td2-cfm"
@@ -54,7 +54,7 @@ def quality_table(recs: list[dict[str, Any]]) -> list[str]:
 def _ratio(a: dict[str, Any] | None, b: dict[str, Any] | None, metric: str) -> str:
     if a is None or b is None or not (np.isfinite(a["mean"]) and np.isfinite(b["mean"])):
         return "—"
-    if metric in NLL_METRICS:
+    if metric == "nll":
         return f"{a['mean'] - b['mean']:+.3f} (diff)"
     return f"{a['mean'] / b['mean']:.3g}×" if b["mean"] != 0 else "—"
 

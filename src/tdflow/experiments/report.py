@@ -29,10 +29,8 @@ from tdflow.experiments.presets import SINGLE_POLICY_TASKS
 from tdflow.experiments.stats import CI, bootstrap_ci, stratified_bootstrap_ci
 
 METRICS: tuple[str, ...] = ("emd_euclidean", "emd_sqeuclidean", "nll", "nll_standardized", "mse_v")
-# Metrics compared by difference, not ratio: NLLs can be negative. The two NLLs of one dataset differ by
-# the same constant for every model, so their differences are equal and tables show one of them.
-NLL_METRICS = ("nll", "nll_standardized")
-# What comparisons between models (ratios, paired deltas) show.
+# What comparisons between models (ratios, paired deltas) show: the two NLLs of one dataset differ by the
+# same constant for every model, so their differences are equal and only the raw one is shown.
 COMPARED_METRICS = tuple(m for m in METRICS if m != "nll_standardized")
 PAPER_METRIC = {"emd_euclidean": "emd", "nll": "nll", "mse_v": "mse_v"}
 LABELS = {"emd_euclidean": "EMD (W1) ↓", "emd_sqeuclidean": "EMD (sq.) ↓", "nll": "Norm NLL (raw) ↓",
@@ -68,14 +66,11 @@ def backfill_standardized_nll(row: dict[str, Any], model_path: Path) -> None:
     m = row.get("metrics", {})
     if m.get("nll") is None or m.get("nll_standardized") is not None or not model_path.is_file():
         return
+    from tdflow.api import saved_norm
     from tdflow.eval.nll import standardized_nll, state_log_scale
     from tdflow.training.checkpoint import load_checkpoint
 
-    payload = load_checkpoint(model_path, map_location="cpu")
-    norm = payload.get("norm") or payload.get("meta", {}).get("norm")  # as tdflow.load reads it
-    if norm is None:
-        return
-    scale = state_log_scale(norm["std"])
+    scale = state_log_scale(saved_norm(load_checkpoint(model_path, map_location="cpu"))["std"])
     m["state_log_scale"] = scale
     m["nll_standardized"] = standardized_nll(m["nll"], scale)
 

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from tdflow.experiments.paper_numbers import lookup
-from tdflow.experiments.report import (COMPARED_METRICS, LABELS, METHOD_NAMES, NLL_METRICS,
+from tdflow.experiments.report import (COMPARED_METRICS, LABELS, METHOD_NAMES,
                                        _method_key, _value, domain_coverage, results_table)
 from tdflow.experiments.stats import bootstrap_ci, stratified_bootstrap_ci
 
@@ -61,7 +61,7 @@ def ratio_lines(recs: list[dict[str, Any]], exp: str, var: str, ref: str = "td2-
                 a, b = idx.get((t, m, metric)), idx.get((t, ref, metric))
                 if a is None or b is None or not (np.isfinite(a) and np.isfinite(b)):
                     cells.append("—")
-                elif metric in NLL_METRICS:
+                elif metric == "nll":
                     cells.append(f"{a - b:+.3f}")
                 else:
                     cells.append(f"{a / b:.3g}×" if b != 0 else "—")
