@@ -140,3 +140,29 @@ def test_quality_bench_table_ratios_and_goals(tmp_path: Path) -> None:
     assert "goal MSE(V) TD-CFM / TD²-CFM = 15 (≥ 10: met)" in goals
     assert "goal MSE(V) VAE / TD²-CFM = 5 (≥ 10: NOT met)" in goals
     assert "goal lowest EMD (W1): TD²-CFM 0.0200 (met)" in goals
+
+
+def test_value_bias_table_renders_rows_with_and_without_the_effective_discount(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    eff = dict(effective_gamma=0.98, effective_horizon=50.0, effective_horizon_ratio=0.5,
+               effective_gamma_at_edge=False)
+    rows = [_row("table1", "maze-loop", "td2-cfm", s, v_ghm_mean=30.0, v_mc_mean=40.0, **eff) for s in range(2)]
+    # rows written before the diagnostic existed: no such fields at all
+    rows += [_row("table1", "maze-loop", "td-cfm", s, v_ghm_mean=20.0, v_mc_mean=40.0) for s in range(2)]
+    # a ground truth without trajectories: the fields are there but None
+    rows += [_row("table1", "maze-loop", "gan", 0, nll=None, v_ghm_mean=10.0, v_mc_mean=40.0,
+                  **dict.fromkeys(eff))]
+    rows += [_row("table1", "maze-loop", "vae", 0, nll=None, v_ghm_mean=36.0, v_mc_mean=40.0,
+                  **{**eff, "effective_gamma": 0.9975, "effective_horizon_ratio": 4.0, "effective_gamma_at_edge": True})]
+    _write(run, rows)
+    md = write_report(run, reps=200, figures=False)["markdown"].read_text()
+    assert "### table1: value bias and effective discount" in md
+    assert "| maze-loop | g0.99 | 0.99 | TD²-CFM | 2 | 30 | 40 | 0.75 | 0.98 | 0.5 |" in md
+    assert "| maze-loop | g0.99 | 0.99 | TD-CFM | 2 | 20 | 40 | 0.5 | — | — |" in md
+    assert "| maze-loop | g0.99 | 0.99 | GAN | 1 | 10 | 40 | 0.25 | — | — |" in md
+    assert "| maze-loop | g0.99 | 0.99 | VAE | 1 | 36 | 40 | 0.9 | 0.9975 | 4 (edge) |" in md
+    # the oldest rows, without V̂ either, render with dashes (and the Table 1 layout is unchanged)
+    old = tmp_path / "old"
+    _write(old, [_row("table1", "maze-loop", "td2-cfm", 0)])
+    md_old = write_report(old, reps=200, figures=False)["markdown"].read_text()
+    assert "value bias" not in md_old and "| maze | TD²-CFM |" in md_old

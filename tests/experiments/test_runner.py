@@ -55,6 +55,11 @@ def test_rows_are_written_with_metrics_timings_and_versions(done: tuple[Path, Pa
     assert td["metrics"]["state_log_scale"] == pytest.approx(float(torch.log(std.double()).mean()))
     assert td["metrics"]["nll_standardized"] == pytest.approx(td["metrics"]["nll"] - td["metrics"]["state_log_scale"])
     assert "nll_standardized" not in rows["maze-loop__gan__g0.99__s0"]["metrics"]
+    # The effective discount: the runner's ground truth keeps its rollouts, so every row has one.
+    for r in rows.values():
+        assert 0.0 < r["metrics"]["effective_gamma"] < 1.0 and r["metrics"]["effective_horizon_ratio"] > 0
+        assert isinstance(r["metrics"]["effective_gamma_at_edge"], bool)
+        assert len(r["effective_discount"]["grid_emd"]) == len(r["effective_discount"]["grid_gamma"]) == 14
     assert td["timings"]["train_s"] > 0 and td["versions"]["torch"].startswith("2.13")
     assert td["inputs"]["policy_id"].startswith("file:") and Path(td["samples_file"]).is_file()
     assert not list((out / "rows").glob(".*"))  # no temporary files left behind

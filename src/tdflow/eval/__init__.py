@@ -1,4 +1,4 @@
-"""tdflow.eval: Monte-Carlo ground truth and the paper's metrics (EMD, NLL, MSE(V)).
+"""tdflow.eval: Monte-Carlo ground truth, the paper's metrics (EMD, NLL, MSE(V)) and the effective discount.
 
 See ``docs/evaluation.md`` for the exact definitions and conventions::
 
@@ -8,6 +8,7 @@ See ``docs/evaluation.md`` for the exact definitions and conventions::
 
 from __future__ import annotations
 
+from tdflow.eval.effective_discount import effective_discount
 from tdflow.eval.emd import batched_emd, emd
 from tdflow.eval.geometric import resample_trajectories, sample_offsets, truncated_geometric_pmf
 from tdflow.eval.ground_truth import GroundTruth, GroundTruthKey, ground_truth
@@ -16,7 +17,7 @@ from tdflow.eval.nll import normalized_nll
 from tdflow.eval.value import mse, value_from_samples
 
 __all__ = [
-    "GroundTruth", "GroundTruthKey", "batched_emd", "emd", "evaluate", "ground_truth", "mse",
-    "normalized_nll", "resample_trajectories", "sample_model", "sample_offsets", "truncated_geometric_pmf",
+    "GroundTruth", "GroundTruthKey", "batched_emd", "effective_discount", "emd", "evaluate", "ground_truth",
+    "mse", "normalized_nll", "resample_trajectories", "sample_model", "sample_offsets", "truncated_geometric_pmf",
     "value_from_samples",
 ]

@@ -7,6 +7,10 @@
   coordinates (models with a state normaliser ``std``), with ``state_log_scale = mean_d log σ_d``.
 * ``mse_v``: ``mean_i (Ṽ_GHM(s_0^i) − Ṽ_MC(s_0^i))²``; ``mse_v_gt_samples`` is the same with the
   estimator applied to the ground-truth samples (a check of the estimator, not of the model).
+* ``effective_gamma`` / ``effective_horizon`` / ``effective_horizon_ratio`` / ``effective_gamma_at_edge``:
+  the discount whose Monte-Carlo ground truth (the same rollouts, resampled) is nearest in W1 to the
+  model's samples (:mod:`tdflow.eval.effective_discount`); a diagnostic of the value bias, not a metric
+  of the paper.
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ import numpy as np
 import torch
 
 from tdflow.errors import TdflowError
+from tdflow.eval.effective_discount import SCALARS as EFFECTIVE_SCALARS
+from tdflow.eval.effective_discount import effective_discount
 from tdflow.eval.emd import COSTS, batched_emd
 from tdflow.eval.ground_truth import GroundTruth
 from tdflow.eval.nll import NoDensityError, model_device, normalized_nll, standardized_nll, state_log_scale
@@ -82,7 +88,8 @@ def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_s
              metrics: Sequence[str] = METRICS, generator: torch.Generator | None = None,
              emd_costs: Sequence[str] = COSTS, z: Any | None = None,
              nll_kwargs: dict[str, Any] | None = None, emd_workers: int = 1,
-             progress: bool = True) -> dict[str, Any]:
+             progress: bool = True, discount_diagnostic: bool = True,
+             discount_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
     """All requested metrics of ``ghm`` against ``gt``.
 
     Args:
@@ -97,11 +104,19 @@ def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_s
         nll_kwargs: extra keyword arguments for ``ghm.log_prob`` (e.g. ``num_steps``, ``divergence``).
         emd_workers: processes for the per-start EMDs (64 × 2 costs × ~1.5 s serially).
         progress: show a progress bar over the start states of each EMD.
+        discount_diagnostic: also compute the effective discount
+            (:func:`tdflow.eval.effective_discount.effective_discount`) from the model samples drawn for
+            ``"emd"``/``"mse_v"`` (none are drawn for it alone); skipped with a note when ``gt`` has no
+            trajectory.
+        discount_kwargs: keyword arguments of ``effective_discount`` (grid, ``max_starts``,
+            ``num_points``, ``seed``).
 
     Returns:
         Flat dict of floats (``emd_sqeuclidean``, ``emd_euclidean``, ``nll``, ``mse_v``,
         ``mse_v_gt_samples``, ``v_ghm_mean``, ``v_mc_mean``; with a normaliser also ``nll_standardized``
-        and ``state_log_scale``), ``notes`` (list of str) and
+        and ``state_log_scale``; with the diagnostic ``effective_gamma``, ``effective_horizon``,
+        ``effective_horizon_ratio`` and ``effective_gamma_at_edge``, None when skipped), ``notes`` (list of
+        str), ``effective_discount`` (the diagnostic's whole dict: its grid and EMD curve) and
         ``per_start`` (dict of ``(S,)`` arrays). A model without a density gets ``nll = None`` and a note.
     """
     unknown = [m for m in metrics if m not in METRICS]
@@ -148,4 +163,10 @@ def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_s
         part = value_metrics(model_samples, gt, reward_fn)
         result["per_start"].update(part.pop("per_start"))
         result.update(part)
+    if discount_diagnostic and model_samples is not None:
+        diag = effective_discount(model_samples, gt, **dict(discount_kwargs or {}))
+        result.update({k: diag[k] for k in EFFECTIVE_SCALARS})
+        result["effective_discount"] = diag
+        if diag["skipped"]:
+            result["notes"].append(f"effective discount skipped: {diag['skipped']}")
     return result

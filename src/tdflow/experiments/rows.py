@@ -263,7 +263,9 @@ def keep_samples(ghm: Any, gt: Any, job: RowJob, num: int) -> str | None:
 
 
 _SCALARS = ("emd_sqeuclidean", "emd_euclidean", "nll", "nll_standardized", "state_log_scale", "mse_v",
-            "mse_v_gt_samples", "v_ghm_mean", "v_mc_mean")
+            "mse_v_gt_samples", "v_ghm_mean", "v_mc_mean",
+            # the effective-discount diagnostic (tdflow.eval.effective_discount); the curve: row["effective_discount"]
+            "effective_gamma", "effective_horizon", "effective_horizon_ratio", "effective_gamma_at_edge")
 
 
 def compute_row(job: RowJob) -> dict[str, Any]:
@@ -293,6 +295,7 @@ def compute_row(job: RowJob) -> dict[str, Any]:
         "metrics": {k: res.get(k) for k in _SCALARS if k in res},
         "per_start": {k: np.asarray(v).tolist() for k, v in res.get("per_start", {}).items()},
         "notes": res.get("notes", []), "samples_file": samples,
+        "effective_discount": res.get("effective_discount"),
         # train_s is this process's training time; after a resume it covers the steps since resumed_from_step.
         "timings": {"train_s": train_s, "eval_s": eval_s, "model_reused": reused,
                     "resumed_from_step": side.get("resumed_from_step"), "reused_from": side.get("reused_from")},

@@ -207,7 +207,10 @@ def ensure_ground_truth(task: str, policy: Any, policy_id: str, gamma: float, ev
 
     ground_truth(task, policy, gamma, seed=ev.gt_seed, policy_id=policy_id, num_starts=ev.num_starts,
                  horizon=ev.horizon, num_samples=ev.num_samples, cache_dir=cache / "ground_truth",
-                 keep_trajectory=False, progress=sys.stderr.isatty())
+                 # the rollouts are kept for the effective-discount diagnostic, which resamples them at other
+                 # discounts (64 x 1001 x ds float32: 1 MB on the maze, 21 MB on the quadruped); a cache written
+                 # without them is recomputed once (same key, same samples) and rewritten with them
+                 keep_trajectory=True, progress=sys.stderr.isatty())
     return gt_stem(cache, task, policy_id, gamma, ev)
 
 

@@ -1,4 +1,5 @@
-"""The report's per-experiment sections: Table 1 layout, horizon sweep, ODE steps, curved path, precision."""
+"""The report's per-experiment sections: Table 1 layout, horizon sweep, ODE steps, curved path, precision,
+and under each the value bias V̂ / V next to the effective discount."""
 
 from __future__ import annotations
 
@@ -27,7 +28,50 @@ def experiment_sections(rows: list[dict[str, Any]], recs: list[dict[str, Any]], 
             lines += precision_section(sub)
         else:
             lines += table1_section(exp, sub, recs, figures)
+        lines += value_bias_section(exp, sub)
     return lines
+
+
+def _mean_of(rows: list[dict[str, Any]], metric: str) -> float | None:
+    """Mean over the rows that hold ``metric`` (None when none does: rows written before it existed)."""
+    vals = [float(r["metrics"][metric]) for r in rows if r.get("metrics", {}).get(metric) is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def _fmt(x: float | None) -> str:
+    return "—" if x is None or not np.isfinite(x) else f"{x:.3g}"
+
+
+def value_bias_section(exp: str, rows: list[dict[str, Any]]) -> list[str]:
+    """V̂ against V and the effective discount (tdflow.eval.effective_discount) per task, γ and method.
+
+    Means over seeds of ``v_ghm_mean`` (V̂), ``v_mc_mean`` (V), ``effective_gamma`` and
+    ``effective_horizon_ratio``; "—" where no row of the cell holds the field (rows evaluated before the
+    diagnostic existed, or a ground truth stored without its trajectories). A ratio marked "(edge)" had its
+    EMD minimum at an end of the grid in at least one seed, so the effective discount may lie beyond it.
+    """
+    if not any(r.get("metrics", {}).get(k) is not None for r in rows for k in ("v_ghm_mean", "effective_gamma")):
+        return []
+    lines = [f"### {exp}: value bias and effective discount", "",
+             "V̂ / V: the model's value estimate against the Monte-Carlo value (means over starts and seeds); "
+             "γ_eff: the discount whose Monte-Carlo ground truth, resampled from the same rollouts, is nearest "
+             "to the model's samples in EMD (W1); h_eff / h = (1−γ) / (1−γ_eff): 1 for an unbiased model, "
+             "< 1 for one that is too short-sighted (docs/evaluation.md §8).", "",
+             "| Task | Variant | γ | Method | seeds | V̂ | V | V̂ / V | γ_eff | h_eff / h |", "|" + "---|" * 10]
+    cells: dict[tuple[str, float, str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        cells[(r["task"], float(r["gamma"]), r["variant"], r["method"])].append(r)
+    for (task, gamma, var, meth), rs in sorted(cells.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2],
+                                                                           _method_key(kv[0][3]))):
+        v_hat, v = _mean_of(rs, "v_ghm_mean"), _mean_of(rs, "v_mc_mean")
+        ratio = v_hat / v if v_hat is not None and v is not None and v != 0 else None
+        h_ratio = _fmt(_mean_of(rs, "effective_horizon_ratio"))
+        if h_ratio != "—" and any(r["metrics"].get("effective_gamma_at_edge") for r in rs):
+            h_ratio += " (edge)"
+        g_eff = _mean_of(rs, "effective_gamma")
+        lines.append(f"| {task} | {var} | {gamma:g} | {METHOD_NAMES.get(meth, meth)} | {len(rs)} | {_fmt(v_hat)} | "
+                     f"{_fmt(v)} | {_fmt(ratio)} | {'—' if g_eff is None else f'{g_eff:.4g}'} | {h_ratio} |")
+    return lines + [""]
 
 
 def table1_section(exp: str, rows: list[dict[str, Any]], recs: list[dict[str, Any]],
