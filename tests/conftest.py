@@ -4,6 +4,9 @@ import pytest
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "disable")
+# TrainConfig.amp defaults to "auto", which probes the CPU's bf16 speed: force fp32 so every test trains in
+# the same precision on every machine (tests/core/test_amp_auto.py unsets it to test the probe itself).
+os.environ.setdefault("TDFLOW_AMP_PROBE", "none")
 # The CI machine has 2 cores; one intra-op thread avoids oversubscription when pytest and torch compete.
 torch.set_num_threads(1)
 

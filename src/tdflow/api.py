@@ -8,6 +8,7 @@ and samples are mapped back, so every method works on O(1)-scaled inputs whateve
 from __future__ import annotations
 
 import dataclasses
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ from tdflow.methods.base import Method, make_cond
 from tdflow.models.vector_field import NetConfig
 from tdflow.seeding import seed_everything
 from tdflow.training.checkpoint import load_checkpoint, save_checkpoint
+from tdflow.training.precision import check_amp, resolve_amp, trained_amp
 from tdflow.training.trainer import DeviceData, Trainer
 from tdflow.types import Transitions
 
@@ -263,8 +265,12 @@ def _norm_stats(data: Transitions, normalize: bool) -> tuple[torch.Tensor, torch
     return both.mean(0).float(), std.float()
 
 
-# Training settings that change how a run is carried out, not what it computes.
-HOW_FIELDS = frozenset({"checkpoint_every", "log_every", "compile"})
+# Training settings that change how a run is carried out, not what it computes. The precision (``amp``)
+# is one: master weights, EMA and optimiser state stay fp32 in either, so a checkpoint trained in bf16
+# resumes in fp32 and vice versa (a note says so), and a cached model trained with ``amp="bf16"`` still
+# serves a preset that now says ``"auto"``. (The training fingerprint does see the precision a model ran
+# in: ``training.precision.trained_config``.)
+HOW_FIELDS = frozenset({"checkpoint_every", "log_every", "compile", "amp"})
 # ... and what a resumed run may change besides: how long it runs.
 _RESUMABLE_CHANGES = HOW_FIELDS | {"steps"}
 
@@ -341,9 +347,11 @@ def train(
     if not 0.0 <= cfg.horizon_warmup <= 1.0:
         raise TdflowError(f"horizon_warmup must lie in [0, 1], got {cfg.horizon_warmup!r}")
     check_gamma(cfg.gamma_start)
-    if cfg.amp not in ("none", "bf16"):
-        raise TdflowError(f"amp must be 'none' or 'bf16', got {cfg.amp!r}")
+    check_amp(cfg.amp)
     dev = resolve_device(device)
+    # "auto" -> "none" or "bf16" for this device (one line says which and why); the Trainer runs the
+    # resolved value, the saved train_config keeps the requested one and meta["amp_resolved"] what ran.
+    amp = resolve_amp(cfg.amp, dev)
     generator = seed_everything(seed, dev)
     mean, std = _norm_stats(data, cfg.normalize)
     z_dim, next_action, next_action_fn = 0, None, None
@@ -356,10 +364,12 @@ def train(
     nets = method_obj.build(data.state_dim, data.state_dim + data.action_dim + z_dim).to(dev)
     meta = {"method": method, "gamma": gamma, "state_dim": data.state_dim, "action_dim": data.action_dim,
             "z_dim": z_dim, "seed": seed, "method_config": dataclasses.asdict(mcfg),
-            "train_config": dataclasses.asdict(cfg), "norm": {"mean": mean, "std": std}}
+            "train_config": dataclasses.asdict(cfg), "amp_resolved": amp, "norm": {"mean": mean, "std": std}}
     dd = DeviceData(to_device((data.obs - mean) / std, dev), to_device(data.action, dev),
                     to_device((data.next_obs - mean) / std, dev), next_action, z_sampler, next_action_fn)
-    trainer = Trainer(method_obj, nets, dd, cfg, gamma, ema, generator, dev, log_dir, checkpoint, meta, progress)
+    run_cfg = dataclasses.replace(cfg, amp=amp)
+    trainer = Trainer(method_obj, nets, dd, run_cfg, gamma, ema, generator, dev, log_dir, checkpoint, meta,
+                      progress)
     if resume and checkpoint is not None and Path(checkpoint).exists():
         payload = load_checkpoint(checkpoint, map_location=dev)
         for key in ("method", "state_dim", "action_dim", "gamma", "z_dim"):
@@ -367,6 +377,9 @@ def train(
                 raise TdflowError(f"checkpoint {checkpoint}: {key} is {payload['meta'].get(key)!r}, "
                                   f"this run has {meta[key]!r}; cannot resume")
         _check_resume_configs(checkpoint, payload["meta"], meta)
+        if (was := trained_amp(payload["meta"])) != amp:
+            print(f"tdflow: resuming {checkpoint} (trained so far with amp={was!r}) with amp={amp!r}",
+                  file=sys.stderr, flush=True)
         trainer.load_state(payload)
     trainer.fit()
     return GHM(method_obj, nets, {**meta, "step": trainer.step, "ema": ema}, mean, std, dev)

@@ -27,8 +27,11 @@ class TrainConfig:
     adam_eps: float = 1e-4
     ema: float | None = None
     """Target-network rate ``1 - zeta``. ``None`` = :func:`auto_ema` (tied to ``steps`` and ``gamma``)."""
-    amp: str = "none"
-    """``"none"`` or ``"bf16"`` (autocast of the forward passes; master weights stay fp32)."""
+    amp: str = "auto"
+    """``"none"`` (fp32), ``"bf16"`` (autocast of the forward passes; master weights stay fp32) or ``"auto"``:
+    bf16 where the hardware runs it faster (CUDA with bf16 support; a CPU whose bf16 matmuls beat fp32 by
+    >= 1.2x in a start-up probe), else fp32. ``tdflow.train`` resolves it (``training.precision``) and saves
+    the resolved value as ``meta["amp_resolved"]``; see docs/performance.md."""
     compile: bool = False
     """``torch.compile`` the networks the training losses call (online and target, ``dynamic=False``; the
     GAN's targets only); the GHM returned by ``tdflow.train`` stays uncompiled. Fuses each block's

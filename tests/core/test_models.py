@@ -88,7 +88,7 @@ def test_bf16_copy_runs_without_autocast_and_matches_autocast():
 def _trainer(compile: bool, name: str = "td2-cfm") -> Trainer:
     cfg = get_preset("tiny")
     cfg = type(cfg)(**{**cfg.__dict__, "steps": 3, "batch_size": 32, "compile": compile,
-                       "net": NET})
+                       "net": NET, "amp": "none"})
     cls = get_method(name)
     method = cls(cls.config_cls(), cfg.net)
     torch.manual_seed(0)

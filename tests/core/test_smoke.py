@@ -1,5 +1,7 @@
 """Every registered method trains a few steps; EMA, determinism, save/load, resume and bad input."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -27,7 +29,7 @@ def policy(obs):
 def _trainer(name, steps=4):
     data = _data()
     cls = get_method(name)
-    cfg = get_preset("tiny")
+    cfg = dataclasses.replace(get_preset("tiny"), amp="none")  # a Trainer takes a resolved precision
     method = cls(cls.config_cls(), cfg.net)
     seed_everything(0)
     nets = method.build(2, 3)
@@ -212,8 +214,6 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("name", sorted(METHODS))
 def test_every_method_trains_under_bf16_autocast(name):
-    import dataclasses
-
     tr = _trainer(name)
     tr.cfg = dataclasses.replace(tr.cfg, amp="bf16")
     tr2 = Trainer(tr.method, tr.nets, tr.data, tr.cfg, 0.9, 0.25, torch.Generator().manual_seed(0),

@@ -128,7 +128,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=d.preset)
     p.add_argument("--eval-points", type=int, default=d.eval_points)
     p.add_argument("--eval-samples", type=int, default=d.eval_samples)
-    p.add_argument("--amp", default="none", choices=["none", "bf16"])
+    p.add_argument("--amp", default="auto", choices=["auto", "none", "bf16"],
+                   help="training precision (TrainConfig.amp; auto = bf16 where the hardware runs it faster)")
     p.add_argument("--ema", type=float, default=None, help="target rate (default: auto_ema)")
     p.add_argument("--horizon-warmup", type=float, default=0.0,
                    help="horizon curriculum over this fraction of the steps (TrainConfig.horizon_warmup; 0 = off)")
@@ -143,8 +144,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = ExactBenchConfig(world=args.world, gamma=args.gamma, steps=args.steps, seed=args.seed,
                            preset=args.preset, eval_points=args.eval_points, eval_samples=args.eval_samples)
     overrides = {} if args.paper_net else dict(BENCH_NET)
-    if args.amp != "none":
-        overrides["amp"] = args.amp
+    overrides["amp"] = args.amp
     if args.ema is not None:
         overrides["ema"] = args.ema
     if args.horizon_warmup > 0:

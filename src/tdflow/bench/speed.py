@@ -301,7 +301,7 @@ def bench_sampling(cfg: SpeedConfig, device: torch.device, data: DeviceData) -> 
     obs, act = data.obs[:nc], data.action[:nc]
     ds, da = data.obs.shape[1], data.action.shape[1]
     for preset in cfg.presets:
-        tc = get_preset(preset)
+        tc = train_config(preset)  # fp32 networks (a Trainer takes an explicit precision, never "auto")
         ghm = _ghm(make_trainer("td2-cfm", tc, data, cfg.gamma, device, cfg.seed), data, cfg.gamma, device)
         for prec in base_precisions(cfg.precisions):
             def sample() -> torch.Tensor:

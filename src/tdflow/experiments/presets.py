@@ -124,7 +124,8 @@ CURVED_METHODS: tuple[str, ...] = ("td-cfm", "td-cfm-c", "td2-cfm")
 
 
 def _precision_variants() -> tuple[Variant, ...]:
-    # Issue 6: bf16 autocast is used only where it keeps accuracy; this pair of rows shows it on the maze.
+    # bf16 autocast is used only where it keeps accuracy; this pair of rows shows it on the maze. An ablation,
+    # so it names both precisions (never "auto", which would make both rows fp32 on some machines).
     return (Variant("fp32", 0.99, (("amp", "none"),)), Variant("bf16", 0.99, (("amp", "bf16"),)))
 
 _PAPER = dict(ghm_preset="paper", data=DataSpec(), policy=PolicySpec("paper"), eval=EvalSpec(), seeds=3,
@@ -171,17 +172,19 @@ def _build() -> dict[tuple[str, str], ExperimentPreset]:
         out[(exp, "cpu")] = ExperimentPreset(exp, "cpu", **cpu_spec, **_CPU)  # type: ignore[arg-type]
         out[(exp, "tiny")] = ExperimentPreset(exp, "tiny", **spec, **_TINY)  # type: ignore[arg-type]
     # cpu-long: maze loop only, aimed at the paper's loop row (Table 11). 100k steps at 96 ms (fp32, measured
-    # at these sizes) would be 2.7 h a row on one core; bf16 autocast + torch.compile measured 66 ms (1.45x) and
-    # the precision experiment showed bf16 = fp32 on this task (EMD, NLL, MSE(V) within 3e-4, 0.004, 1.4), so
-    # this preset uses both: ~1.9 h a row, two seeds in parallel on the 2 cores. Rows checkpoint every 5k
-    # steps and resume, so a run stopped part-way continues. The auto target rate is
-    # 6/((1-0.99) 100k) = 0.006 (600 turnovers, a fifth of the paper's 3,000).
+    # at these sizes on an AMX CPU) would be 2.7 h a row on one core; bf16 autocast + torch.compile measured
+    # 66 ms (1.45x) there, and the precision experiment showed bf16 = fp32 on this task (EMD, NLL, MSE(V)
+    # within 3e-4, 0.004, 1.4). The precision is left to amp="auto" (TrainConfig's default): bf16 where the
+    # hardware runs it faster, fp32 on a CPU without native bf16 (an AVX2 CPU runs bf16 matmuls ~60x slower).
+    # Rows checkpoint every 5k steps and resume, so a run stopped part-way continues (in either precision:
+    # amp is a how-setting for resuming). The auto target rate is 6/((1-0.99) 100k) = 0.006 (600 turnovers,
+    # a fifth of the paper's 3,000).
     out[("table1", "cpu-long")] = ExperimentPreset(
         "table1", "cpu-long", tasks=loop, methods=("td2-cfm",), seeds=2, variants=_default_variant(),
-        ghm_preset="cpu", ghm_overrides=(("steps", 100_000), *_CPU_NET, ("amp", "bf16"), ("compile", True)),
+        ghm_preset="cpu", ghm_overrides=(("steps", 100_000), *_CPU_NET, ("compile", True)),
         data=DataSpec(steps=300_000, preset="cpu"), policy=PolicySpec("cpu"), eval=EvalSpec(),
-        note="cpu-long: maze loop, 100k GHM steps (batch 128, width 128, bf16 + torch.compile), 300k RND steps, "
-             "the paper's 64 x 2048 protocol")
+        note="cpu-long: maze loop, 100k GHM steps (batch 128, width 128, amp auto + torch.compile), 300k RND "
+             "steps, the paper's 64 x 2048 protocol")
     # precision at cpu scale: the demo's 3k-step budget (6 rows of ~5 CPU-min) instead of 10k (15 CPU-min).
     out[("precision", "cpu")] = dataclasses.replace(
         out[("precision", "cpu")], ghm_overrides=(("steps", 3000), *_CPU_NET),

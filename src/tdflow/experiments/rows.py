@@ -24,6 +24,7 @@ from tdflow.errors import TdflowError
 from tdflow.experiments.presets import ExperimentPreset, Variant
 from tdflow.experiments.runner import ROW_FORMAT, ObsPolicy, Prepared, RowKey, atomic_write_json, data_tag, versions
 from tdflow.training.checkpoint import checkpoint_step, resume_cadence
+from tdflow.training.precision import trained_config
 
 
 @dataclass(frozen=True)
@@ -136,18 +137,21 @@ def training_fingerprint(task: str, method: str, seed: int, gamma: float, train_
 
 
 def job_fingerprint(job: RowJob) -> str:
-    """The fingerprint of the GHM that ``job`` would train (its configs resolved, nothing trained)."""
-    from tdflow.api import expected_configs
+    """The fingerprint of the GHM that ``job`` would train (its configs resolved, nothing trained; ``amp="auto"``
+    resolved for the job's device, as a model's own fingerprint sees the precision it ran in)."""
+    from tdflow.api import expected_configs, resolve_device
+    from tdflow.training.precision import resolve_amp
 
     overrides = {**dict(job.preset.ghm_overrides), **dict(job.variant.overrides)}
     train_config, method_config = expected_configs(job.preset.ghm_preset, job.key.method, overrides)
+    train_config["amp"] = resolve_amp(train_config["amp"], resolve_device(job.device), announce=False)
     return training_fingerprint(job.key.task, job.key.method, job.key.seed, job.variant.gamma, train_config,
                                 method_config, job.prep.data_path, job.prep.policy_id)
 
 
 def _model_fingerprint(ghm: Any, job: RowJob) -> str:
-    """The fingerprint of a GHM as trained (from its saved configs)."""
-    return training_fingerprint(job.key.task, job.key.method, job.key.seed, ghm.gamma, ghm.meta["train_config"],
+    """The fingerprint of a GHM as trained (from its saved configs, with the precision it ran in)."""
+    return training_fingerprint(job.key.task, job.key.method, job.key.seed, ghm.gamma, trained_config(ghm.meta),
                                 ghm.meta["method_config"], job.prep.data_path, job.prep.policy_id)
 
 
@@ -156,7 +160,7 @@ def row_fingerprint(row: dict[str, Any]) -> str | None:
     (rows written before fingerprints existed included); None for a row without them."""
     try:
         meta = row["ghm_meta"]
-        return training_fingerprint(row["task"], row["method"], row["seed"], row["gamma"], meta["train_config"],
+        return training_fingerprint(row["task"], row["method"], row["seed"], row["gamma"], trained_config(meta),
                                     meta["method_config"], row["inputs"]["data"], row["inputs"]["policy_id"])
     except (KeyError, TypeError):
         return None
@@ -289,7 +293,8 @@ def compute_row(job: RowJob) -> dict[str, Any]:
         "domain": job.key.task.split("-", 1)[0], "gamma": job.variant.gamma,
         "variant_overrides": dict(job.variant.overrides), "preset": job.preset.name, "preset_note": job.preset.note,
         "ghm_preset": job.preset.ghm_preset, "ghm_overrides": dict(job.preset.ghm_overrides),
-        "ghm_meta": {k: ghm.meta.get(k) for k in ("step", "ema", "train_config", "method_config") if k in ghm.meta},
+        "ghm_meta": {k: ghm.meta.get(k) for k in ("step", "ema", "train_config", "method_config", "amp_resolved")
+                     if k in ghm.meta},
         "eval": {"num_starts": gt.num_starts, "num_samples": ev.num_samples, "horizon": gt.key.horizon,
                  "paper_protocol": gt.num_starts == 64 and ev.num_samples == 2048 and gt.key.horizon == 1000},
         "metrics": {k: res.get(k) for k in _SCALARS if k in res},

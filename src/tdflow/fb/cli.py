@@ -70,6 +70,10 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
                 out[key] = tuple(float(v) if "float" in t else int(v) for v in value.split(","))
             elif t == "bool":
                 out[key] = value.lower() in ("1", "true", "yes")
+            elif t == "bool | str":  # bf16: true, false or auto (anything else: FBConfig's one-line error)
+                low = value.lower()
+                out[key] = True if low in ("1", "true", "yes") else False if low in ("0", "false", "no") \
+                    else low
             elif t == "int":
                 out[key] = int(value)
             elif t == "float":

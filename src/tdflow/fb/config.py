@@ -47,7 +47,9 @@ class FBConfig:
     actor_feature: int = 512
     reward_samples: int = 250_000  # reward-labelled samples for w_r (capped by the dataset size)
     normalize_obs: bool = True
-    bf16: bool = False  # bf16 autocast of the network forward passes (CPU or CUDA)
+    # bf16 autocast of the network forward passes: True, False or "auto" (bf16 where the hardware runs it
+    # faster: training.precision.resolve_amp, as for TrainConfig.amp; the model's meta["amp_resolved"] says)
+    bf16: bool | str = "auto"
 
     def __post_init__(self) -> None:
         check_gamma(self.gamma)
@@ -78,6 +80,8 @@ class FBConfig:
         for name in ("policy_noise", "noise_clip", "ortho_coef"):
             if float(getattr(self, name)) < 0.0:
                 raise TdflowError(f"FBConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.bf16 not in (True, False, "auto") or not isinstance(self.bf16, (bool, str)):
+            raise TdflowError(f"FBConfig.bf16 must be true, false or 'auto', got {self.bf16!r}")
         for name in ("actor_reduction", "target_reduction"):
             if getattr(self, name) not in REDUCTIONS:
                 raise TdflowError(f"FBConfig.{name} must be one of {', '.join(REDUCTIONS)}, "

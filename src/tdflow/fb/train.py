@@ -34,6 +34,7 @@ from tdflow.fb.losses import (
 )
 from tdflow.fb.model import FBModel, build_networks
 from tdflow.policies.td3 import _frozen_copy, _polyak  # shared target-network helpers
+from tdflow.training.precision import resolve_amp
 from tdflow.types import Transitions
 
 STD_FLOOR = 1e-3  # keeps (near-)constant observation features from being blown up by the normalisation
@@ -69,10 +70,12 @@ class FBLearner:
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=c.lr_actor, **adam)
         self.generator = torch.Generator(device=dev).manual_seed(seed)
         self.device = dev
+        requested = "auto" if c.bf16 == "auto" else "bf16" if c.bf16 else "none"
+        self.amp = resolve_amp(requested, dev)  # "none" or "bf16" ("auto" prints one line: what and why)
         self.step = 0
 
     def _autocast(self) -> Any:
-        if not self.config.bf16:
+        if self.amp != "bf16":
             return nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
 
@@ -196,6 +199,6 @@ def train_fb(
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     summary = {**last, "train_seconds": wall, "cpu_seconds": cpu,
                "steps_per_second": config.steps / max(wall, 1e-9), "threads": torch.get_num_threads()}
-    meta = {"seed": int(seed), "num_transitions": len(data), "train": summary,
+    meta = {"seed": int(seed), "num_transitions": len(data), "train": summary, "amp_resolved": learner.amp,
             "normalization": {"mean": learner.obs_mean.tolist(), "std": learner.obs_std.tolist()}}
     return learner.model(domain, meta)

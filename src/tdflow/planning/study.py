@@ -77,9 +77,11 @@ class StudyPreset:
 
 # The policy-conditioned GHM: 24k steps (was 6k until session 5). On the maze's validation episodes (env
 # seeds 5000-5001, never the reporting ones) the 24k-step GHM raised GHM-GPI on 7 of 8 tasks
-# (docs/planning_study.md); it trained at ~96 ms a step on one core in bf16 + torch.compile (2,311 s CPU).
+# (docs/planning_study.md); it trained at ~96 ms a step on one core of an AMX CPU in bf16 + torch.compile
+# (2,311 s CPU). The precision is TrainConfig's default amp="auto" (bf16 where the hardware runs it faster,
+# else fp32); GHMs cached with amp="bf16" are still accepted (amp is a how-setting, api.HOW_FIELDS).
 _CPU_GHM = (("steps", 24_000), ("batch_size", 128), ("widths", (128, 128, 128)), ("cond_widths", (128, 128)),
-            ("amp", "bf16"), ("compile", True))
+            ("compile", True))
 
 
 def _presets() -> dict[tuple[str, str], StudyPreset]:
@@ -96,7 +98,7 @@ def _presets() -> dict[tuple[str, str], StudyPreset]:
             "cpu", domain, cpu_tasks, seeds=2 if domain == "maze" else 1, data=DataSpec(steps=200_000, preset="cpu"),
             fb_preset="cpu", ghm_methods=("td2-cfm",), ghm_preset="cpu", ghm_overrides=_CPU_GHM,
             switch_overrides=(("steps", 4000),), planner_overrides=(("replan_every", 10),), episodes=2,
-            note="cpu scale (fewer of everything, said here): FB cpu preset (24k steps, 128 wide); one TD²-CFM GHM (24k steps, batch 128, bf16, "
+            note="cpu scale (fewer of everything, said here): FB cpu preset (24k steps, 128 wide); one TD²-CFM GHM (24k steps, batch 128, auto amp, "
                  "128 wide) + a 4k-step γ = 0.95 GHM for switching; planners' cpu presets (GPI 24 candidates x 16 "
                  "samples, switching 4² pairs, MPPI 64 x 3 rounds; GPI and switching re-plan every 10 steps, MPPI "
                  "every 8); Train candidates only; 2 episodes per task; 200k RND steps (the paper: 256 x 128, every step, "

@@ -103,6 +103,9 @@ class Trainer:
     def __init__(self, method: Method, nets: nn.ModuleDict, data: DeviceData, cfg: TrainConfig, gamma: float,
                  ema: float, generator: torch.Generator, device: torch.device, log_dir: str | Path | None = None,
                  checkpoint: str | Path | None = None, meta: dict[str, Any] | None = None, progress: bool = True):
+        if cfg.amp not in ("none", "bf16"):  # "auto" is the caller's to resolve (training.precision)
+            raise TdflowError(f"Trainer: amp must be 'none' or 'bf16' (resolve 'auto' first), "
+                              f"got {cfg.amp!r}")
         self.method, self.nets, self.data, self.cfg = method, nets, data, cfg
         self.gamma, self.ema, self.generator, self.device = gamma, ema, generator, device
         enable_tf32(device)
@@ -203,7 +206,9 @@ class Trainer:
     # ------------------------------------------------------------------ state
     def state(self) -> dict[str, Any]:
         return {
-            "meta": {**self.meta, "step": self.step, "train_config": asdict(self.cfg), "ema": self.ema},
+            # the caller's train_config where it gave one (tdflow.train's keeps amp as requested, e.g. "auto")
+            "meta": {**self.meta, "step": self.step, "ema": self.ema,
+                     "train_config": self.meta.get("train_config", asdict(self.cfg))},
             "nets": self.nets.state_dict(),
             "target": self.target.state_dict(),
             "optims": {g: o.state_dict() for g, o in self.optims.items()},
