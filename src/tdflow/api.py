@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from tdflow.config import TrainConfig, apply_overrides, auto_ema, get_preset
+from tdflow.config import LR_SCHEDULES, apply_overrides, auto_ema, get_preset
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.methods import get_method
 from tdflow.methods.base import Method, make_cond
@@ -208,7 +208,9 @@ def load(path: str | Path, device: str | torch.device = "cpu") -> GHM:
     payload = load_checkpoint(path, map_location=dev)
     meta = payload["meta"]
     method, nets = _build(meta)
-    nets.load_state_dict(payload["nets"])
+    # A training checkpoint with a sampling average (TrainConfig.sample_ema) samples with it, as the GHM
+    # that training returns does.
+    nets.load_state_dict(payload.get("averaged", payload["nets"]))
     norm = saved_norm(payload)
     return GHM(method, nets.to(dev), meta, torch.as_tensor(norm["mean"]), torch.as_tensor(norm["std"]), dev)
 
@@ -309,7 +311,8 @@ def train(
     data: Transitions, policy: Policy, method: str = "td2-cfm", gamma: float = 0.99, steps: int | None = None,
     seed: int = 0, device: str | torch.device = "auto", *, preset: str = "cpu", log_dir: str | Path | None = None,
     checkpoint: str | Path | None = None, resume: bool = False, progress: bool = True,
-    z_sampler: Callable[[int, torch.Generator], torch.Tensor] | None = None, **overrides: Any,
+    z_sampler: Callable[[int, torch.Generator], torch.Tensor] | None = None,
+    callback: Callable[[Trainer], None] | None = None, **overrides: Any,
 ) -> GHM:
     """Train a GHM of ``policy``'s successor measure from off-policy transitions.
 
@@ -330,6 +333,8 @@ def train(
         preset: a name in ``tdflow.config.PRESETS`` (``"cpu"`` by default; ``"paper"`` for Table 5).
         log_dir: CSV + TensorBoard logs. checkpoint: checkpoint path; with ``resume=True`` training
             continues from it.
+        callback: called as ``callback(trainer)`` after every training step (e.g. to evaluate at milestones:
+            ``trainer.step``, ``trainer.sampling_nets``; see ``tdflow.bench.accuracy``).
         **overrides: any field of TrainConfig, NetConfig or the method's config.
 
     Returns:
@@ -347,6 +352,13 @@ def train(
     if not 0.0 <= cfg.horizon_warmup <= 1.0:
         raise TdflowError(f"horizon_warmup must lie in [0, 1], got {cfg.horizon_warmup!r}")
     check_gamma(cfg.gamma_start)
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise TdflowError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {cfg.lr_schedule!r}")
+    if not 0.0 <= cfg.lr_warmup < 1.0 or not 0.0 <= cfg.lr_final <= 1.0:
+        raise TdflowError(f"lr_warmup must lie in [0, 1) and lr_final in [0, 1], got {cfg.lr_warmup!r} "
+                          f"and {cfg.lr_final!r}")
+    if cfg.sample_ema is not None and not 0.0 < cfg.sample_ema <= 1.0:
+        raise TdflowError(f"sample_ema must lie in (0, 1] or be None, got {cfg.sample_ema!r}")
     check_amp(cfg.amp)
     dev = resolve_device(device)
     # "auto" -> "none" or "bf16" for this device (one line says which and why); the Trainer runs the
@@ -369,7 +381,7 @@ def train(
                     to_device((data.next_obs - mean) / std, dev), next_action, z_sampler, next_action_fn)
     run_cfg = dataclasses.replace(cfg, amp=amp)
     trainer = Trainer(method_obj, nets, dd, run_cfg, gamma, ema, generator, dev, log_dir, checkpoint, meta,
-                      progress)
+                      progress, callback)
     if resume and checkpoint is not None and Path(checkpoint).exists():
         payload = load_checkpoint(checkpoint, map_location=dev)
         for key in ("method", "state_dim", "action_dim", "gamma", "z_dim"):
@@ -382,4 +394,4 @@ def train(
                   file=sys.stderr, flush=True)
         trainer.load_state(payload)
     trainer.fit()
-    return GHM(method_obj, nets, {**meta, "step": trainer.step, "ema": ema}, mean, std, dev)
+    return GHM(method_obj, trainer.sampling_nets, {**meta, "step": trainer.step, "ema": ema}, mean, std, dev)

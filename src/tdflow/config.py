@@ -8,6 +8,7 @@ method's own config (e.g. ``path="cosine"`` for the flow methods, ``beta=0.5`` f
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -39,6 +40,17 @@ class TrainConfig:
     needs a C++ compiler, else training falls back to eager with a warning. See docs/performance.md."""
     normalize: bool = True
     """Standardise states per dimension with the data's mean/std (§9 item 17); undone on output."""
+    lr_schedule: str = "constant"
+    """``"constant"`` or ``"cosine"``: after ``lr_warmup`` the rate decays as a half cosine from ``lr`` to
+    ``lr_final * lr`` at the last step (see docs/methods.md for what it measured)."""
+    lr_warmup: float = 0.0
+    """Fraction of the steps over which the rate rises linearly from ``lr / (warm-up steps)`` to ``lr``."""
+    lr_final: float = 0.0
+    """With ``lr_schedule="cosine"``: the last step's rate as a fraction of ``lr``."""
+    sample_ema: float | None = None
+    """Rate of a Polyak average of the online weights, kept beside the target network and used by the
+    returned GHM for sampling and densities (``None``: the online weights themselves). The TD target keeps
+    its own rate ``ema``; this average never feeds back into training."""
     horizon_warmup: float = 0.0
     """Horizon curriculum: over this fraction of the steps the training discount ``gamma_t`` grows so that
     the effective horizon ``1/(1-gamma_t)`` rises linearly from ``1/(1-gamma_start)`` to ``1/(1-gamma)``
@@ -48,6 +60,21 @@ class TrainConfig:
     checkpoint_every: int = 0
     """Save a checkpoint every N steps (0 = only at the end) when a checkpoint path is given."""
     net: NetConfig = field(default_factory=NetConfig)
+
+
+def lr_factor(schedule: str, step: int, steps: int, warmup: float, final: float) -> float:
+    """Multiplier of ``TrainConfig.lr`` at ``step`` (0-based) of ``steps``: linear warm-up over the first
+    ``warmup * steps`` steps, then constant or a half-cosine decay to ``final``."""
+    n_warm = int(round(warmup * steps))
+    if step < n_warm:
+        return (step + 1) / n_warm
+    if schedule == "constant":
+        return 1.0
+    q = (step - n_warm) / max(1, steps - 1 - n_warm)
+    return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, q)))
+
+
+LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
 
 
 def auto_ema(gamma: float, steps: int, turnovers_per_horizon: float = 6.0,

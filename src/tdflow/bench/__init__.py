@@ -12,6 +12,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "horizon": ("tdflow.bench.horizon", "time and error of V at horizon 100: GHM (10 ODE steps) vs one-step rollouts"),
     "gradvar": ("tdflow.bench.gradvar", "per-step gradient variance of the TD losses against gamma"),
     "plan-latency": ("tdflow.bench.plan_latency", "one GHM-GPI / FB-GPI planning step at a planner preset, no simulator"),
+    "accuracy": ("tdflow.bench.accuracy", "a GHM's EMD, MSE(V) and effective discount against training CPU-seconds"),
     "quality": ("tdflow.bench.quality", "maze loop, gamma 0.99, all 7 methods: EMD, NLL, MSE(V) with CIs and ratios"),
 }
 

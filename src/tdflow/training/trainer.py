@@ -16,7 +16,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from tdflow.config import TrainConfig
+from tdflow.config import TrainConfig, lr_factor
 from tdflow.errors import TdflowError
 from tdflow.methods.base import Batch, Context, Method
 from tdflow.training.checkpoint import save_checkpoint
@@ -102,7 +102,8 @@ class Trainer:
 
     def __init__(self, method: Method, nets: nn.ModuleDict, data: DeviceData, cfg: TrainConfig, gamma: float,
                  ema: float, generator: torch.Generator, device: torch.device, log_dir: str | Path | None = None,
-                 checkpoint: str | Path | None = None, meta: dict[str, Any] | None = None, progress: bool = True):
+                 checkpoint: str | Path | None = None, meta: dict[str, Any] | None = None, progress: bool = True,
+                 callback: Callable[[Trainer], None] | None = None):
         if cfg.amp not in ("none", "bf16"):  # "auto" is the caller's to resolve (training.precision)
             raise TdflowError(f"Trainer: amp must be 'none' or 'bf16' (resolve 'auto' first), "
                               f"got {cfg.amp!r}")
@@ -110,6 +111,12 @@ class Trainer:
         self.gamma, self.ema, self.generator, self.device = gamma, ema, generator, device
         enable_tf32(device)
         self.target = copy.deepcopy(nets).requires_grad_(False)
+        # A Polyak average of the online weights for sampling only (cfg.sample_ema); never a TD target.
+        self.averaged: nn.ModuleDict | None = None
+        if cfg.sample_ema is not None:
+            self.averaged = copy.deepcopy(nets).requires_grad_(False)
+            self._averaged_params = [p for p in self.averaged.parameters()]
+        self.callback = callback
         self.optims = {
             g: torch.optim.AdamW(group_parameters(method, nets, g), lr=cfg.lr, betas=cfg.adam_betas,
                                  eps=cfg.adam_eps, weight_decay=cfg.weight_decay)
@@ -139,6 +146,12 @@ class Trainer:
                 self._loss_nets = _compiled(nets)
             self._loss_target = _compiled(self._target_eval)
 
+    @property
+    def sampling_nets(self) -> nn.ModuleDict:
+        """The networks a GHM samples with: the sampling average when ``cfg.sample_ema`` is set, else the online
+        networks (implementation detail 13 of docs/methods.md)."""
+        return self.averaged if self.averaged is not None else self.nets
+
     def gamma_at(self, step: int) -> float:
         """The training discount at ``step``: ``gamma``, or the horizon curriculum of ``cfg.horizon_warmup``."""
         return horizon_schedule(self.gamma, step, self.cfg.steps, self.cfg.horizon_warmup, self.cfg.gamma_start)
@@ -149,9 +162,11 @@ class Trainer:
         batch = self.data.sample(self.cfg.batch_size, self.generator)
         ctx = Context(self.gamma_at(self.step), self.step, self.step / max(1, self.cfg.steps), self.generator)
         metrics: dict[str, torch.Tensor] = {}
+        lr = self.cfg.lr * lr_factor(self.cfg.lr_schedule, self.step, self.cfg.steps, self.cfg.lr_warmup,
+                                     self.cfg.lr_final)
         for group in self.method.groups:
             opt = self.optims[group]
-            for k, v in self.method.optim_hparams(group, ctx.progress).items():
+            for k, v in {"lr": lr, **self.method.optim_hparams(group, ctx.progress)}.items():
                 for pg in opt.param_groups:
                     pg[k] = v
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.amp == "bf16"):
@@ -166,6 +181,9 @@ class Trainer:
             torch._foreach_lerp_(self._target_params, self._online_params, self.ema)
             if self._target_eval is not self.target:
                 torch._foreach_copy_(self._target_eval_params, self._target_params)
+            if self.averaged is not None:
+                assert self.cfg.sample_ema is not None
+                torch._foreach_lerp_(self._averaged_params, self._online_params, self.cfg.sample_ema)
         self.step += 1
         return metrics
 
@@ -180,6 +198,8 @@ class Trainer:
             while self.step < cfg.steps:
                 metrics = self.train_step()
                 bar.update(1)
+                if self.callback is not None:
+                    self.callback(self)
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
                     values = self._check_finite(metrics)
                     sps = (self.step - s0) / max(1e-9, time.perf_counter() - t0)
@@ -211,6 +231,7 @@ class Trainer:
                      "train_config": self.meta.get("train_config", asdict(self.cfg))},
             "nets": self.nets.state_dict(),
             "target": self.target.state_dict(),
+            **({"averaged": self.averaged.state_dict()} if self.averaged is not None else {}),
             "optims": {g: o.state_dict() for g, o in self.optims.items()},
             "generator": self.generator.get_state(),
         }
@@ -222,6 +243,10 @@ class Trainer:
     def load_state(self, payload: dict[str, Any]) -> None:
         self.nets.load_state_dict(payload["nets"])
         self.target.load_state_dict(payload["target"])
+        if self.averaged is not None:
+            if "averaged" not in payload:
+                raise TdflowError("checkpoint has no sampling average (sample_ema); cannot resume with one")
+            self.averaged.load_state_dict(payload["averaged"])
         if self._target_eval is not self.target:
             self._target_eval.load_state_dict(payload["target"])
         for g, o in self.optims.items():

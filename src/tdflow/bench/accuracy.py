@@ -1,0 +1,327 @@
+"""``tdflow bench accuracy``: a GHM's accuracy against the CPU time its training took.
+
+One GHM per seed is trained on a task of an experiment preset (default: maze loop at the ``quality/cpu``
+scale, TD²-CFM) and evaluated at milestones during training: EMD (W1), MSE(V), V̂ against V and the
+effective discount (``tdflow.eval.effective_discount``), each next to the *training* CPU-seconds spent
+so far (``time.process_time`` of the training steps alone; evaluation is not counted). One JSON per
+(recipe, seed) is written, and ``--plot`` draws EMD and MSE(V) against CPU-seconds, log-log, with the
+power law fitted to each recipe's later milestones and the CPU time at which it would reach the paper's
+numbers.
+
+**Validation starts.** By default the ground truth uses ``--gt-seed 1``: other start states than the
+protocol's (``gt_seed = 0``), so a recipe tuned with this bench is never tuned on the evaluation starts.
+``--gt-seed 0`` is accepted only together with ``--protocol-starts``, for the final report of a recipe.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tdflow.errors import TdflowError
+
+# The paper's maze-loop TD²-CFM row (Table 11): what the scaling figure extrapolates to.
+PAPER_TARGETS: dict[str, float] = {"emd": 0.020, "mse_v": 1.75}
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``FIELD=VALUE`` strings -> overrides; values are JSON where they parse (``0.1``, ``[256, 256]``,
+    ``null``, ``true``), else strings (``cosine``). Lists become tuples (config fields are tuples)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise TdflowError(f"--set takes FIELD=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            val: Any = json.loads(v)
+        except json.JSONDecodeError:
+            val = v
+        out[k.strip()] = tuple(val) if isinstance(val, list) else val
+    return out
+
+
+def milestones(spec: str, steps: int) -> list[int]:
+    """Sorted evaluation steps: ``spec`` is a comma list of steps, or ``"log:K"`` for K log-spaced steps
+    ending at ``steps``; ``steps`` itself is always included."""
+    if spec.startswith("log:"):
+        k = int(spec[4:])
+        if k < 1:
+            raise TdflowError(f"--evals log:K needs K >= 1, got {spec!r}")
+        pts = {int(round(x)) for x in np.geomspace(max(1, steps / 2 ** (k - 1)), steps, k)}
+    else:
+        try:
+            pts = {int(s) for s in spec.split(",") if s.strip()}
+        except ValueError:
+            raise TdflowError(f"--evals takes a comma list of steps or log:K, got {spec!r}") from None
+    bad = [p for p in pts if not 0 < p <= steps]
+    if bad:
+        raise TdflowError(f"--evals: step {bad[0]} is outside 1..{steps}")
+    return sorted(pts | {steps})
+
+
+@dataclasses.dataclass
+class MilestoneEvaluator:
+    """Evaluates the trainer's sampling networks at the given steps (called after every step)."""
+
+    gt: Any
+    reward_fn: Any
+    steps: list[int]
+    num_samples: int
+    seed: int
+    out_path: Path | None
+    record: dict[str, Any]
+    progress: bool = True
+    train_cpu_s: float = 0.0
+    _t_last: float | None = None
+
+    def __call__(self, trainer: Any) -> None:
+        now = time.process_time()
+        # Training CPU time = time between callbacks, minus nothing else: evaluation happens inside the
+        # callback, after `now`, and the clock restarts when the callback returns.
+        if self._t_last is not None:
+            self.train_cpu_s += now - self._t_last
+        if trainer.step in self.steps:
+            self.record["evals"].append(self.evaluate(trainer))
+            if self.out_path is not None:
+                write_json(self.out_path, self.record)
+        self._t_last = time.process_time()
+
+    def start(self) -> None:
+        self._t_last = time.process_time()
+
+    def evaluate(self, trainer: Any) -> dict[str, Any]:
+        import torch
+
+        import tdflow
+        from tdflow.eval.effective_discount import effective_discount
+        from tdflow.eval.emd import batched_emd
+        from tdflow.eval.metrics import sample_model, value_metrics
+
+        nets = trainer.sampling_nets
+        meta = trainer.meta
+        ghm = tdflow.GHM(trainer.method, nets, meta, meta["norm"]["mean"], meta["norm"]["std"], trainer.device)
+        t0 = time.perf_counter()
+        x = sample_model(ghm, self.gt, self.num_samples, torch.Generator(device=trainer.device).manual_seed(self.seed))
+        nets.train()  # GHM() put them in eval mode; the networks have no mode-dependent layers, but be exact
+        emd = batched_emd(self.gt.samples, x, "euclidean", progress=False)
+        vm = value_metrics(x, self.gt, self.reward_fn)
+        eff = effective_discount(x, self.gt)
+        row = {"step": trainer.step, "train_cpu_s": self.train_cpu_s, "emd": float(emd.mean()),
+               "mse_v": float(vm["mse_v"]), "v_hat": float(vm["v_ghm_mean"]), "v": float(vm["v_mc_mean"]),
+               "effective_horizon_ratio": eff.get("effective_horizon_ratio"),
+               "effective_gamma": eff.get("effective_gamma"), "eval_s": time.perf_counter() - t0}
+        if self.progress:
+            ratio = row["effective_horizon_ratio"]
+            print(f"[accuracy] step {row['step']}: {row['train_cpu_s']:.0f} CPU-s, W1 {row['emd']:.4f}, "
+                  f"MSE(V) {row['mse_v']:.1f}, V̂ {row['v_hat']:.1f} / V {row['v']:.1f}, h_eff/h "
+                  f"{'—' if ratio is None else f'{ratio:.3f}'}", flush=True)
+        return row
+
+
+def write_json(path: Path, obj: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    tmp.replace(path)
+
+
+def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str = "quality", scale: str = "cpu",
+               task: str = "maze-loop", method: str = "td2-cfm", evals: str = "log:5", gt_seed: int = 1,
+               num_starts: int = 32, num_samples: int = 1024, cache: Path = Path("runs/cache"),
+               data: Path | None = None, out_dir: Path = Path("runs/accuracy"), progress: bool = True,
+               threads: int = 1) -> dict[str, Any]:
+    """Train one GHM of ``task``'s policy with the preset's GHM settings plus ``overrides`` and evaluate it
+    at the milestones; returns (and writes to ``out_dir/<name>__s<seed>.json``) the record."""
+    import torch
+
+    import tdflow
+    from tdflow import envs
+    from tdflow.data import load
+    from tdflow.eval import GroundTruth
+    from tdflow.experiments import runner
+    from tdflow.experiments.presets import get_preset
+    from tdflow.policies import load_policy
+
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
+    preset = get_preset(experiment, scale)
+    variant = preset.variants[0]
+    preset = dataclasses.replace(preset, eval=dataclasses.replace(preset.eval, num_starts=num_starts,
+                                                                  num_samples=num_samples, gt_seed=gt_seed))
+    key = runner.RowKey(preset.experiment, preset.scale, task, method, seed, variant.name)
+    prepared, _ = runner.prepare([(key, variant)], preset, Path(cache), {envs.domain_of(task): data} if data else None)
+    prep = prepared[(task, variant.gamma)]
+    spec = envs.make(task).spec
+    policy = load_policy(prep.policy_path, task=task, obs_dim=spec.obs_dim, action_dim=spec.action_dim)
+    gt = GroundTruth.load(prep.gt_path)
+    transitions = load(prep.data_path, task=task).transitions()
+    ov = {**dict(preset.ghm_overrides), **dict(variant.overrides), **overrides}
+    steps = int(ov.get("steps", tdflow.config.get_preset(preset.ghm_preset).steps))
+    record: dict[str, Any] = {
+        "name": name, "seed": seed, "task": task, "method": method, "experiment": preset.name, "gamma": variant.gamma,
+        "overrides": {k: v for k, v in overrides.items()}, "ghm_overrides": ov, "gt_seed": gt_seed,
+        "num_starts": num_starts, "num_samples": num_samples, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "threads": threads, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "evals": [],
+    }
+    out = Path(out_dir) / f"{name}__s{seed}.json"
+    ev = MilestoneEvaluator(gt, envs.reward_fn(task), milestones(evals, steps), num_samples, seed, out, record,
+                            progress)
+    t0 = time.perf_counter()
+    ev.start()
+    ghm = tdflow.train(transitions, runner.ObsPolicy(policy, spec.obs_dim), method=method, gamma=variant.gamma,
+                       seed=seed, device="cpu", preset=preset.ghm_preset, progress=progress, callback=ev, **ov)
+    record.update(wall_s=time.perf_counter() - t0, ema=ghm.meta["ema"], amp=ghm.meta.get("amp_resolved"),
+                  finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    write_json(out, record)
+    return record
+
+
+# ---------------------------------------------------------------------------------------------- analysis
+def power_law(cpu_s: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least-squares fit ``log y = log a + b log x``; returns ``(a, b)`` (``b < 0`` when ``y`` falls)."""
+    if len(cpu_s) < 2:
+        raise TdflowError("a power-law fit needs at least two milestones")
+    b, log_a = np.polyfit(np.log(cpu_s), np.log(y), 1)
+    return float(math.exp(log_a)), float(b)
+
+
+def summarise(records: list[dict[str, Any]], fit_from: float = 0.25) -> dict[str, dict[str, Any]]:
+    """Per recipe name: the seed-mean of each metric at each milestone step, and a power law in training
+    CPU-seconds fitted over the milestones after ``fit_from`` of the run, with the CPU-seconds at which it
+    would reach the paper's numbers (``PAPER_TARGETS``)."""
+    by_name: dict[str, list[dict[str, Any]]] = {}
+    for r in records:
+        by_name.setdefault(r["name"], []).append(r)
+    out: dict[str, dict[str, Any]] = {}
+    for name, recs in by_name.items():
+        steps = sorted(set.intersection(*[{e["step"] for e in r["evals"]} for r in recs]))
+        if not steps:
+            continue
+        rows = []
+        for s in steps:
+            es = [next(e for e in r["evals"] if e["step"] == s) for r in recs]
+            rows.append({k: float(np.mean([e[k] for e in es if e.get(k) is not None]))
+                         if any(e.get(k) is not None for e in es) else None
+                         for k in ("train_cpu_s", "emd", "mse_v", "v_hat", "v", "effective_horizon_ratio")}
+                        | {"step": s, "seeds": len(es)})
+        fits = {}
+        last = max(steps)
+        tail = [r for r in rows if r["step"] >= fit_from * last]
+        for metric, target in PAPER_TARGETS.items():
+            if len(tail) >= 2 and all(r[metric] is not None and r[metric] > 0 for r in tail):
+                a, b = power_law(np.array([r["train_cpu_s"] for r in tail]), np.array([r[metric] for r in tail]))
+                reach = (target / a) ** (1.0 / b) if b < 0 else math.inf
+                fits[metric] = {"a": a, "exponent": b, "cpu_s_to_paper": reach}
+        out[name] = {"rows": rows, "fits": fits, "seeds": len(recs)}
+    return out
+
+
+def plot(summary: dict[str, dict[str, Any]], path: Path) -> Path:
+    """EMD and MSE(V) against training CPU-seconds, log-log, one line per recipe with its fitted law."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, metric, label in ((axes[0], "emd", "EMD (W1)"), (axes[1], "mse_v", "MSE(V)")):
+        for name, s in summary.items():
+            x = np.array([r["train_cpu_s"] for r in s["rows"]])
+            y = np.array([r[metric] for r in s["rows"]])
+            (line,) = ax.plot(x, y, "o-", label=name)
+            fit = s["fits"].get(metric)
+            if fit:
+                xs = np.geomspace(x.min(), x.max() * 3, 50)
+                reach = fit["cpu_s_to_paper"]
+                where = f"{reach:.2g} CPU-s" if math.isfinite(reach) else "never"
+                ax.plot(xs, fit["a"] * xs ** fit["exponent"], "--", color=line.get_color(), alpha=0.6,
+                        label=f"  fit: exponent {fit['exponent']:.2f}, paper at {where}")
+        ax.axhline(PAPER_TARGETS[metric], color="k", lw=0.8, ls=":", label=f"paper ({PAPER_TARGETS[metric]})")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("training CPU-seconds (one core)")
+        ax.set_ylabel(label)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3, which="both")
+    fig.suptitle("maze loop, γ = 0.99: accuracy against training compute (seed means, validation starts)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def markdown(summary: dict[str, dict[str, Any]]) -> list[str]:
+    lines = ["| recipe | seeds | step | train CPU-s | EMD (W1) | MSE(V) | V̂ / V | h_eff / h |", "|" + "---|" * 8]
+    for name, s in summary.items():
+        for r in s["rows"]:
+            h = r["effective_horizon_ratio"]
+            lines.append(f"| {name} | {r['seeds']} | {r['step']} | {r['train_cpu_s']:.0f} | {r['emd']:.4f} | "
+                         f"{r['mse_v']:.1f} | {r['v_hat']:.1f} / {r['v']:.1f} | {'—' if h is None else f'{h:.3f}'} |")
+    lines += ["", "| recipe | metric | exponent | CPU-s to the paper's number |", "|---|---|---|---|"]
+    for name, s in summary.items():
+        for metric, f in s["fits"].items():
+            reach = f"{f['cpu_s_to_paper']:.3g}" if math.isfinite(f["cpu_s_to_paper"]) else "never"
+            lines.append(f"| {name} | {metric} | {f['exponent']:.3f} | {reach} |")
+    return lines
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--name", default=None, help="recipe name (the JSON's stem); default: from --set")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a GHM override on top of the preset's (repeatable), e.g. --set lr_schedule=cosine")
+    parser.add_argument("--experiment", default="quality", help="experiment preset for data/policy/GHM (quality)")
+    parser.add_argument("--preset", default="cpu", help="its scale (cpu)")
+    parser.add_argument("--task", default="maze-loop")
+    parser.add_argument("--method", default="td2-cfm")
+    parser.add_argument("--seeds", default="0", help="comma list of seeds (default 0)")
+    parser.add_argument("--evals", default="log:5", help="milestone steps: comma list, or log:K (default log:5)")
+    parser.add_argument("--gt-seed", type=int, default=1, help="start-state seed of the ground truth (1: validation)")
+    parser.add_argument("--protocol-starts", action="store_true", help="allow --gt-seed 0, the protocol's starts")
+    parser.add_argument("--starts", type=int, default=32)
+    parser.add_argument("--samples", type=int, default=1024)
+    parser.add_argument("--cache", default="runs/cache")
+    parser.add_argument("--data", default=None, help="dataset folder of the task's domain (default: the preset's)")
+    parser.add_argument("--out", default="runs/accuracy", help="folder of the JSON records")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--plot", nargs="*", default=None, metavar="JSON",
+                        help="no training: summarise these records (default: all in --out), write a figure and table")
+    parser.add_argument("--figure", default=None, help="with --plot: the PNG (default <out>/accuracy.png)")
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if args.plot is not None:
+        files = [Path(p) for p in args.plot] or sorted(out.glob("*.json"))
+        if not files:
+            raise TdflowError(f"no accuracy records in {out}")
+        records = [json.loads(f.read_text()) for f in files]
+        summary = summarise(records)
+        fig = plot(summary, Path(args.figure) if args.figure else out / "accuracy.png")
+        text = "\n".join(markdown(summary))
+        (fig.with_suffix(".md")).write_text(text + "\n")
+        print(text)
+        print(f"figure: {fig}")
+        return 0
+    if args.gt_seed == 0 and not args.protocol_starts:
+        raise TdflowError("--gt-seed 0 are the protocol's evaluation starts; tune on others (default 1), or pass "
+                          "--protocol-starts for a final report")
+    overrides = parse_overrides(args.set)
+    name = args.name or ("default" if not overrides else ",".join(f"{k}={v}" for k, v in overrides.items()))
+    try:
+        seeds = [int(s) for s in str(args.seeds).split(",") if s.strip()]
+    except ValueError:
+        raise TdflowError(f"--seeds takes a comma list of integers, got {args.seeds!r}") from None
+    for seed in seeds:
+        run_recipe(name, seed, overrides, args.experiment, args.preset, args.task, args.method, args.evals,
+                   args.gt_seed, args.starts, args.samples, Path(args.cache), Path(args.data) if args.data else None,
+                   out, threads=args.threads)
+    return 0
