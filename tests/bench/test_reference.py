@@ -5,8 +5,13 @@ from __future__ import annotations
 
 import torch
 
-from tdflow.bench.reference import (ReferenceField, ReferenceTrainer, reference_bootstrap, reference_from_field,
-                                    reference_loss)
+from tdflow.bench.reference import (
+    ReferenceField,
+    ReferenceTrainer,
+    reference_bootstrap,
+    reference_from_field,
+    reference_loss,
+)
 from tdflow.config import TINY_NET
 from tdflow.methods.flow import field_fn
 from tdflow.methods.td2_cfm import td2_cfm_loss

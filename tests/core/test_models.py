@@ -11,10 +11,10 @@ import torch
 import torch.nn.functional as F
 
 from tdflow.config import get_preset
+from tdflow.methods import get_method
 from tdflow.models.activations import mish
 from tdflow.models.vector_field import NetConfig, VectorField
 from tdflow.training.trainer import DeviceData, Trainer
-from tdflow.methods import get_method
 
 NET = NetConfig(widths=(32, 48), cond_widths=(16,), time_freq_dim=16, time_widths=(16,))
 

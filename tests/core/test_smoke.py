@@ -153,7 +153,7 @@ def test_sample_noise_argument_reproduces_the_drawn_noise(name):
 
 
 def test_every_preset_instantiates():
-    for name, cfg in PRESETS.items():
+    for cfg in PRESETS.values():
         for m in METHODS.values():
             m(m.config_cls(), cfg.net)
     assert get_preset("paper").ema == 1e-3 and get_preset("paper").batch_size == 1024

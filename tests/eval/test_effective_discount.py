@@ -8,8 +8,12 @@ import pytest
 import torch
 
 from tdflow.errors import TdflowError
-from tdflow.eval.effective_discount import (_parabola_vertex, effective_discount,
-                                            effective_discount_from_trajectories, horizon_grid)
+from tdflow.eval.effective_discount import (
+    _parabola_vertex,
+    effective_discount,
+    effective_discount_from_trajectories,
+    horizon_grid,
+)
 from tdflow.eval.geometric import resample_trajectories
 from tdflow.eval.ground_truth import GroundTruth, GroundTruthKey
 from tdflow.eval.metrics import evaluate

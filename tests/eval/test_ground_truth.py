@@ -44,7 +44,7 @@ def test_shapes_and_protocol(gt: GroundTruth) -> None:
     np.testing.assert_array_equal(gt.start_states, gt.trajectory[:, 0])
     # Starts come from the maze's initial distribution (top-left room, at rest) and are distinct.
     x, y = gt.start_obs[:, 0], gt.start_obs[:, 1]
-    assert ((-0.29 <= x) & (x <= -0.15) & (0.15 <= y) & (y <= 0.29)).all()
+    assert ((x >= -0.29) & (x <= -0.15) & (y >= 0.15) & (y <= 0.29)).all()
     assert len({tuple(p) for p in gt.start_physics}) == S
     np.testing.assert_array_equal(gt.start_actions, np.tile([1.0, 0.0], (S, 1)))
     # The +x push moves the ball right (it ends against a wall to the right of where it started).
@@ -65,7 +65,7 @@ def test_rollout_is_reproducible_from_physics(gt: GroundTruth) -> None:
     env = envs.make(TASK, seed=123)
     obs = env.reset_to(gt.start_physics[1])
     np.testing.assert_array_equal(obs, gt.start_obs[1])
-    for k in range(50):
+    for _ in range(50):
         obs, _, _ = env.step(np.array([1.0, 0.0]))
     np.testing.assert_array_equal(obs, gt.trajectory[1, 50].astype(np.float32))
 

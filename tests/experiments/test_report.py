@@ -10,8 +10,8 @@ from typing import Any
 import pytest
 
 from tdflow.errors import TdflowError
-from tdflow.experiments.report import cells, write_report
 from tdflow.experiments.paper_numbers import lookup, paper_cell
+from tdflow.experiments.report import cells, write_report
 
 
 def _row(exp: str, task: str, method: str, seed: int, variant: str = "g0.99", gamma: float = 0.99,

@@ -9,10 +9,9 @@ added (not combined in quadrature), which is conservative whatever their correla
 from __future__ import annotations
 
 import pytest
-
-from tdflow.bench.gradvar import trained_setup
 import torch
 
+from tdflow.bench.gradvar import trained_setup
 from tdflow.eval.gradvar import compare_methods, path_curvature
 from tdflow.models.vector_field import NetConfig
 

@@ -7,7 +7,6 @@ Thresholds were fixed before the first run and are never loosened:
 """
 
 import pytest
-import torch
 
 from tdflow.bench.exact import ExactBenchConfig, format_table, run_exact
 

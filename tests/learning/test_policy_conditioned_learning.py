@@ -41,11 +41,14 @@ def result():
         g = torch.Generator().manual_seed(100 + i)
         s, a = ex.evaluation_points(world, 16, g)
         z = torch.nn.functional.one_hot(torch.full((16,), i), 2).float()
-        model = ex.emd_to_exact(world, lambda s_, a_, n_: ghm.sample(s_, a_, n_, z=z, seed=0), s, a, GAMMA, 256, g)
+        # The samplers are called within this iteration: the default arguments only bind the loop's values.
+        model = ex.emd_to_exact(world, lambda s_, a_, n_, z=z: ghm.sample(s_, a_, n_, z=z, seed=0),
+                                s, a, GAMMA, 256, g)
         other = WORLDS[1 - i]
-        cross = ex.emd_to_exact(world, lambda s_, a_, n_: other.successor_sample(s_, a_, GAMMA, n_, g), s, a,
-                                GAMMA, 256, g)
-        one = ex.emd_to_exact(world, lambda s_, a_, n_: world.one_step_sample(s_, a_, n_, g), s, a, GAMMA, 256, g)
+        cross = ex.emd_to_exact(world, lambda s_, a_, n_, o=other, g=g: o.successor_sample(
+            s_, a_, GAMMA, n_, g), s, a, GAMMA, 256, g)
+        one = ex.emd_to_exact(world, lambda s_, a_, n_, w=world, g=g: w.one_step_sample(s_, a_, n_, g), s, a,
+                              GAMMA, 256, g)
         out.append({"policy": i, "emd": model, "cross_policy": cross, "one_step": one})
     print("\n", out)
     return out

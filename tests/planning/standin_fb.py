@@ -15,7 +15,7 @@ from tdflow.policies.base import Policy
 
 
 class _FixedZPolicy(Policy):
-    def __init__(self, fb: "StandInFB", z: torch.Tensor) -> None:
+    def __init__(self, fb: StandInFB, z: torch.Tensor) -> None:
         self.fb, self.z = fb, fb.project(torch.as_tensor(z, dtype=torch.float32).reshape(1, -1))
         self.obs_dim, self.action_dim = fb.obs_dim, fb.action_dim
 

@@ -112,7 +112,7 @@ def test_training_is_deterministic_under_a_seed():
     m1, m2 = (train_dynamics(d, preset="tiny", seed=3, steps=30, progress=False) for _ in range(2))
     m3 = train_dynamics(d, preset="tiny", seed=4, steps=30, progress=False)
     assert torch.equal(torch.get_rng_state(), before)  # the global RNG is untouched
-    for (k, v1), v2, v3 in zip(m1.state_dict().items(), m2.state_dict().values(), m3.state_dict().values()):
+    for (k, v1), v2 in zip(m1.state_dict().items(), m2.state_dict().values()):
         assert torch.equal(v1, v2), k
     assert not torch.equal(m1.net.inp.weight, m3.net.inp.weight)
 

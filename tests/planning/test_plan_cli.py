@@ -34,7 +34,8 @@ def standin(monkeypatch, tmp_path):
     made = {}
 
     def load(path, domain, device="cpu"):
-        fb = StandInFB(z_dim=8, domain=open(path).read().strip() or "maze")
+        with open(path) as f:
+            fb = StandInFB(z_dim=8, domain=f.read().strip() or "maze")
         if fb.domain != domain:
             from tdflow.errors import TdflowError
 

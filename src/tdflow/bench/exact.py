@@ -14,6 +14,7 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -143,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
     methods = [m for m in METHODS if m != "mc-cfm"] if args.methods == "all" else args.methods.split(",")
     cfg = ExactBenchConfig(world=args.world, gamma=args.gamma, steps=args.steps, seed=args.seed,
                            preset=args.preset, eval_points=args.eval_points, eval_samples=args.eval_samples)
-    overrides = {} if args.paper_net else dict(BENCH_NET)
+    overrides: dict[str, Any] = {} if args.paper_net else dict(BENCH_NET)
     overrides["amp"] = args.amp
     if args.ema is not None:
         overrides["ema"] = args.ema

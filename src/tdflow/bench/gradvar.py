@@ -76,7 +76,9 @@ def trained_setup(world: str = "linear", steps: int = 1000, train_gamma: float =
         tgt.load_state_dict(payload["target"])
     tgt.requires_grad_(target == "online")  # the online net must keep requires_grad when it is the target
     next_action = torch.as_tensor(w.policy(data.next_obs.numpy()), dtype=torch.float32)
-    norm = (lambda s: (s - ghm.mean) / ghm.std)  # the GHM works on standardised states
+    def norm(s: torch.Tensor) -> torch.Tensor:  # the GHM works on standardised states
+        return (s - ghm.mean) / ghm.std
+
     dd = DeviceData(norm(data.obs), data.action.float(), norm(data.next_obs), next_action)
     meta = {"world": WORLD_NAMES[world], "method": method, "steps": steps, "train_gamma": train_gamma,
             "seed": seed,

@@ -22,9 +22,11 @@ import argparse
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from torch import nn
@@ -120,6 +122,7 @@ def _timed(fn: Callable[[], torch.Tensor], repeats: int) -> tuple[torch.Tensor, 
         v = fn()
         best = min(best, time.perf_counter() - t0)
         out = v if out is None else out
+    assert out is not None  # fn ran at least once
     return out, best
 
 
@@ -161,12 +164,12 @@ def run_horizon(cfg: HorizonConfig, progress: bool = True) -> dict:
     add(f"GHM td2-cfm ({cfg.ode_steps} midpoint steps)", 2 * cfg.ode_steps, v, dt, ghm_train_s)
     gm = torch.Generator().manual_seed(cfg.seed + 1)
     for h in cfg.horizons:
-        v, dt = _timed(lambda: rollout_value(lambda x, u: model.sample(x, u, gm), world.policy, reward, s, a,
-                                             gamma, h, cfg.samples), cfg.timing_repeats)
+        v, dt = _timed(partial(rollout_value, lambda x, u: model.sample(x, u, gm), world.policy, reward, s, a,
+                               gamma, h, cfg.samples), cfg.timing_repeats)
         add(f"one-step model rollout H={h}", h, v, dt, model_train_s)
     for h in cfg.horizons:
-        v, dt = _timed(lambda: rollout_value(lambda x, u: world.step(x, u, gm), world.policy, reward, s, a,
-                                             gamma, h, cfg.samples), cfg.timing_repeats)
+        v, dt = _timed(partial(rollout_value, lambda x, u: world.step(x, u, gm), world.policy, reward, s, a,
+                               gamma, h, cfg.samples), cfg.timing_repeats)
         add(f"exact simulator rollout H={h}", h, v, dt, None)
     return {"config": asdict(cfg), "mean_abs_true_v": float(v_true.abs().mean()),
             "truncation_mass": {str(h): gamma**h for h in cfg.horizons}, "rows": rows}

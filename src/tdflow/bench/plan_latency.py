@@ -131,7 +131,8 @@ def _device_name(device: torch.device) -> str:
 
 def format_result(r: dict[str, Any]) -> str:
     c = r["config"]
-    head = (f"{c['domain']}, planning study preset {c['study']}: untrained {c['method']} GHM and FB of its sizes, K = {r['num_candidates']} x M = {r['num_samples']}, E = {c['episodes']} "
+    head = (f"{c['domain']}, planning study preset {c['study']}: untrained {c['method']} GHM and FB of its "
+            f"sizes, K = {r['num_candidates']} x M = {r['num_samples']}, E = {c['episodes']} "
             f"({r['ghm_samples_per_step']:,} GHM samples a step), {c['precision']}, {r['device_name']}")
     g, f = r["ghm_gpi"], r["fb_gpi"]
     return (head + f"\n  GHM-GPI planning step: median {g['median_s'] * 1e3:,.1f} ms wall (min {g['min_s'] * 1e3:,.1f}; "

@@ -16,8 +16,15 @@ from typing import Any
 import numpy as np
 
 from tdflow.experiments.cli import add_reuse_argument
-from tdflow.experiments.report import (COMPARED_METRICS, LABELS, METHOD_NAMES, METRICS,
-                                       _method_key, cells, load_rows)
+from tdflow.experiments.report import (
+    COMPARED_METRICS,
+    LABELS,
+    METHOD_NAMES,
+    METRICS,
+    _method_key,
+    cells,
+    load_rows,
+)
 
 REF = "td2-cfm"
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -91,12 +92,12 @@ class ReferenceField(nn.Module):
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         film = self.film(torch.cat([self.time(t), self.cond(cond)], dim=-1))
         h, skips, k = self.inp(x), [], 0
-        for blk in self.down:
+        for blk in cast("list[_Block]", self.down):
             n = blk.lin1.out_features
             h = blk(h, film[:, k : k + n], film[:, k + n : k + 2 * n])
             skips.append(h)
             k += 2 * n
-        for blk in self.up:
+        for blk in cast("list[_Block]", self.up):
             n = blk.lin1.out_features
             h = blk(torch.cat([h, skips.pop()], dim=-1), film[:, k : k + n], film[:, k + n : k + 2 * n])
             k += 2 * n

@@ -28,6 +28,7 @@ import statistics
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +41,6 @@ from tdflow.bench.reference import ReferenceField, ReferenceTrainer
 from tdflow.config import TrainConfig, auto_ema, get_preset
 from tdflow.errors import TdflowError
 from tdflow.methods import METHODS, get_method
-from tdflow.models.vector_field import NetConfig
 from tdflow.training.trainer import DeviceData, Trainer, enable_tf32
 
 # (m, k, n): the products of the paper-size net on a batch of 1024 (target / sampling rows), 2048 (the
@@ -107,7 +107,7 @@ class _GlobalOnly:
 
     parents = frozenset({"Global"})
 
-    def __enter__(self) -> "_GlobalOnly":
+    def __enter__(self) -> _GlobalOnly:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -216,7 +216,7 @@ def make_trainer(method: str, cfg: TrainConfig, data: DeviceData, gamma: float, 
     return Trainer(method_obj, nets, data, cfg, gamma, ema, gen, device, progress=False)
 
 
-def step_stats(step: Callable[[], Any], repeats: int, device: torch.device, flops: int | None = None
+def step_stats(step: Callable[[], Any], repeats: int, device: torch.device, flops: float | None = None
                ) -> dict[str, float]:
     """Warm up (counting FLOPs unless given) then time ``repeats`` steps: steps/s from the median."""
     if flops is None:
@@ -269,6 +269,7 @@ def bench_reference(cfg: SpeedConfig, device: torch.device, data: DeviceData) ->
         tc = get_preset(preset)
         torch.manual_seed(cfg.seed)
         field = ReferenceField(ds, ds + da, tc.net).to(device)
+        assert data.next_action is not None  # a fixed policy's pi(S')
         ref = ReferenceTrainer(field, data.obs, data.action, data.next_obs, data.next_action, tc.batch_size,
                                cfg.gamma, ema=tc.ema or 1e-3, lr=tc.lr, num_steps=cfg.ode_steps, seed=cfg.seed)
         fns: dict[str, Callable[[], Any]] = {"reference": ref.train_step}
@@ -304,7 +305,7 @@ def bench_sampling(cfg: SpeedConfig, device: torch.device, data: DeviceData) -> 
         tc = train_config(preset)  # fp32 networks (a Trainer takes an explicit precision, never "auto")
         ghm = _ghm(make_trainer("td2-cfm", tc, data, cfg.gamma, device, cfg.seed), data, cfg.gamma, device)
         for prec in base_precisions(cfg.precisions):
-            def sample() -> torch.Tensor:
+            def sample(prec: str = prec, ghm: GHM = ghm) -> torch.Tensor:  # bound now: called in this loop
                 with torch.autocast(device.type, dtype=torch.bfloat16, enabled=prec == "bf16"):
                     return ghm.sample(obs, act, ns, seed=0, num_steps=cfg.ode_steps)
             st = step_stats(sample, cfg.repeats, device)
@@ -315,15 +316,17 @@ def bench_sampling(cfg: SpeedConfig, device: torch.device, data: DeviceData) -> 
         grid = torch.linspace(0.0, 1.0, cfg.ode_steps + 1, device=device)
 
         @torch.no_grad()
-        def ref_sample() -> torch.Tensor:
+        def ref_sample(field: ReferenceField = field, cond: torch.Tensor = cond,
+                       grid: torch.Tensor = grid) -> torch.Tensor:
             x_0 = torch.randn(cond.shape[0], ds, device=device)
-            return odeint(lambda s, x: field(x, s.expand(x.shape[0]), cond), x_0, grid, method="midpoint")[-1]
+            return odeint(lambda t, x_t: field(x_t, t.expand(x_t.shape[0]), cond), x_0, grid,
+                          method="midpoint")[-1]
         st = step_stats(ref_sample, cfg.repeats, device)
         rows.append({"preset": preset, "what": "sample", "impl": "reference", "precision": "fp32",
                      "states_per_s": nc * ns * st["steps_per_s"], "ms": st["ms_per_step"]})
         n_nll = max(1, cfg.nll_states // nc)
         x = torch.randn(n_nll, nc, ds, device=device)
-        st = step_stats(lambda: ghm.log_prob(x, obs, act, num_steps=cfg.ode_steps), cfg.repeats, device)
+        st = step_stats(partial(ghm.log_prob, x, obs, act, num_steps=cfg.ode_steps), cfg.repeats, device)
         rows.append({"preset": preset, "what": "nll-exact", "impl": "real", "precision": "fp32",
                      "states_per_s": n_nll * nc * st["steps_per_s"], "ms": st["ms_per_step"]})
     return rows

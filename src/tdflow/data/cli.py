@@ -58,7 +58,8 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
         key, sep, value = item.partition("=")
         if not sep or key not in types:
             raise TdflowError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(types)}")
-        kind = types[key] if isinstance(types[key], str) else types[key].__name__
+        t = types[key]
+        kind = t if isinstance(t, str) else t.__name__
         try:
             if kind == "bool":
                 if value.lower() not in ("true", "false", "1", "0"):

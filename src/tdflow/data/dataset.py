@@ -16,9 +16,10 @@ import hashlib
 import json
 import os
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -103,10 +104,13 @@ class OfflineDataset:
 
     def transitions(self) -> Any:
         """All transitions as ``tdflow.Transitions(state, action, next_state)`` (GHM states)."""
+        import torch
+
         from tdflow.types import Transitions
 
         # np.array copies: the memmaps are read-only, and torch wants writable memory
-        return Transitions(np.array(self.state), np.array(self.action), np.array(self.next_state))
+        arrays = (self.state, self.action, self.next_state)
+        return Transitions(*(torch.from_numpy(np.array(x)) for x in arrays))
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
         """Uniformly sampled transitions (with replacement), as ExORL's ``train_offline.py`` does."""

@@ -7,9 +7,10 @@ episode files stays cheap.
 from __future__ import annotations
 
 import hashlib
-from functools import lru_cache
+from collections.abc import Callable
+from functools import cache
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -59,7 +60,7 @@ def make_env(domain: str, seed: int) -> Any:
     return _envs().make(collect_task(domain), seed=seed)
 
 
-@lru_cache(maxsize=None)
+@cache
 def domain_dims(domain: str) -> tuple[int, int, int]:
     """``(obs_dim, action_dim, physics_dim)`` of a domain, read from its env spec."""
     spec = make_env(domain, 0).spec
@@ -81,7 +82,7 @@ def throughput(domain: str, steps: int = 2000) -> float:
     return float(_envs().throughput(domain, steps))
 
 
-@lru_cache(maxsize=None)
+@cache
 def envs_hash() -> str:
     """Short hash of the ``tdflow.envs`` sources and assets; derived caches (GHM states, relabelled
     rewards) carry it in their names, so a change to a reward or state definition invalidates them."""

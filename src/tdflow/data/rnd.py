@@ -161,12 +161,12 @@ class RNDAgent:
         self.rnd = RND(obs_dim, cfg).to(self.device)
         # fused Adam: one kernel per step instead of a few per tensor; a third of the update time
         # on CPU at the ``cpu`` preset's sizes, where per-op overhead dominates.
-        adam = {"lr": cfg.lr, "fused": True}
+        adam: dict[str, Any] = {"lr": cfg.lr, "fused": True}
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), **adam)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), **adam)
         self.rnd_opt = torch.optim.Adam(self.rnd.predictor.parameters(), **adam)
-        self._online = list(self.critic.parameters())
-        self._target = list(self.critic_target.parameters())
+        self._online: list[torch.Tensor] = list(self.critic.parameters())
+        self._target: list[torch.Tensor] = list(self.critic_target.parameters())
         self.reward_rms = RunningMeanStd()
 
     @torch.inference_mode()

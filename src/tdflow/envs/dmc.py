@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Callable
+from collections.abc import Callable
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 import xml.etree.ElementTree as ET
 from collections import OrderedDict
-from functools import lru_cache
+from functools import cache
 from importlib import resources
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -50,7 +50,7 @@ def xml_variant(task: str) -> str:
     return "nogoal"
 
 
-@lru_cache(maxsize=None)
+@cache
 def maze_xml(variant: str = "nogoal") -> str:
     """The MJCF text of one XML variant (``reach_*`` or ``nogoal``)."""
     if variant not in XML_VARIANTS:

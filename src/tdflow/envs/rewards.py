@@ -21,8 +21,9 @@ uses the executed action. No DMC reward used here depends on the action.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
-from typing import Any, Callable
+from collections.abc import Callable
+from functools import cache
+from typing import Any
 
 import numpy as np
 
@@ -218,7 +219,7 @@ DMC_REWARDS: dict[str, tuple[tuple[str, ...], Callable[[dict[str, np.ndarray]], 
 }
 
 
-@lru_cache(maxsize=None)
+@cache
 def _kinematics(domain: str) -> Any:
     from tdflow.envs.dmc import Kinematics
 

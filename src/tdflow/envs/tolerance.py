@@ -11,7 +11,8 @@ outside it is ``S_σ(d)`` with ``d`` the distance to the nearer bound in units o
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 

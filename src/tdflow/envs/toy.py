@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import overload
 
 import numpy as np
 import scipy.linalg
@@ -92,6 +93,12 @@ class ExactWorld(ABC):
     @abstractmethod
     def _policy(self, s: torch.Tensor) -> torch.Tensor:
         """Deterministic ``π``: float64 ``(B, ds)`` -> ``(B, da)``."""
+
+    @overload
+    def policy(self, obs: torch.Tensor) -> torch.Tensor: ...
+
+    @overload
+    def policy(self, obs: np.ndarray) -> np.ndarray: ...
 
     def policy(self, obs: Array) -> Array:
         """Evaluation policy ``a = π(obs)``, batched ``(N, ds) -> (N, da)`` (a ``(ds,)`` row gives ``(da,)``).

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch
@@ -40,6 +40,9 @@ from tqdm.auto import tqdm
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.methods import get_method
 from tdflow.methods.base import Batch, Context, Method
+
+if TYPE_CHECKING:
+    from tdflow.models.vector_field import VectorField
 
 BatchSource = Callable[[int, torch.Generator], Batch]
 """``(batch_size, generator) -> Batch`` of normalised transitions, e.g. ``DeviceData.sample``."""
@@ -71,6 +74,8 @@ class _Recorder(nn.Module):
         raw = encoded if encoded is not None else cond
         with torch.no_grad():
             out = self.net(x, t, cond=raw)
+        if raw is None:
+            raise TypeError("the recorded network needs cond or encoded")
         leaf = out.detach().requires_grad_(True)
         self.calls.append((x.detach(), t.detach(), raw.detach(), leaf))
         return leaf
@@ -109,7 +114,7 @@ def per_sample_grads(loss_fn: LossFn, net: nn.Module, batch_size: int, name: str
                               f"{batch_size}")
         m = n // batch_size
 
-        def rows(a: torch.Tensor) -> torch.Tensor:  # (m*B, ...) -> (B, m, ...): sample-major
+        def rows(a: torch.Tensor, m: int = m) -> torch.Tensor:  # (m*B, ...) -> (B, m, ...): sample-major
             return a.reshape(m, batch_size, *a.shape[1:]).transpose(0, 1)
 
         cot = leaf.grad * batch_size  # dl_k/dpred = B dL/dpred because L = (1/B) sum_k l_k
@@ -127,7 +132,8 @@ def _method(method_name: str, method_config: dict[str, Any] | None) -> Method:
         cfg = cls.config_cls(**(method_config or {}))
     except TypeError as e:
         raise TdflowError(f"method_config for {method_name!r}: {e}") from None
-    method = cls(cfg, None)  # the net config only matters for build(); the networks are given
+    # No NetConfig: it only matters for build(), and the networks are given.
+    method = cls(cfg, None)  # type: ignore[arg-type]
     if tuple(method.groups) != ("model",) or tuple(method.group_nets["model"]) != ("field",):
         raise TdflowError(f"gradient_variance supports single-network methods (flow, diffusion), "
                           f"not {method_name!r}")
@@ -136,8 +142,11 @@ def _method(method_name: str, method_config: dict[str, Any] | None) -> Method:
 
 def _repeat_batch(batch: Batch, replicas: int) -> Batch:
     """Each transition ``replicas`` times in a row: ``(B, .) -> (B * replicas, .)``, row ``j*R + r``."""
-    rep = (lambda a: None if a is None else a.repeat_interleave(replicas, dim=0))
-    return Batch(rep(batch.obs), rep(batch.action), rep(batch.next_obs), rep(batch.next_action), rep(batch.z))
+    def rep(a: torch.Tensor) -> torch.Tensor:
+        return a.repeat_interleave(replicas, dim=0)
+
+    z = None if batch.z is None else rep(batch.z)
+    return Batch(rep(batch.obs), rep(batch.action), rep(batch.next_obs), rep(batch.next_action), z)
 
 
 def _group_stats(g: torch.Tensor, replicas: int) -> dict[str, float]:
@@ -216,10 +225,15 @@ def gradient_variance(
             batch = _repeat_batch(batch, replicas)
         n = batch.obs.shape[0]
         ctx = Context(gamma, step=0, progress=1.0, generator=noise_gen)
-        g = per_sample_grads(lambda nd: method.loss("model", nd, target, batch, ctx)[0], net, n)
+
+        def loss_fn(nd: nn.ModuleDict, batch: Batch = batch, ctx: Context = ctx) -> torch.Tensor:
+            return method.loss("model", nd, target, batch, ctx)[0]
+
+        g = per_sample_grads(loss_fn, net, n)
         net.zero_grad(set_to_none=True)
         groups.append(_group_stats(g, replicas))
         total = g.double().sum(0) if total is None else total + g.double().sum(0)
+    assert total is not None  # num_batches >= 2 was checked
     return _summarise(groups, total.cpu(), num_batches * batch_size * replicas, replicas, method_name, gamma)
 
 
@@ -314,7 +328,7 @@ def path_curvature(target: nn.ModuleDict, batch: Batch, generator: torch.Generat
     from tdflow.methods.flow import field_fn  # flow-only helper
     from tdflow.paths.solvers import midpoint
 
-    v = field_fn(target["field"], batch.next_cond)
+    v = field_fn(cast("VectorField", target["field"]), batch.next_cond)
     n = batch.next_obs.shape[0]
     x_0 = torch.randn(batch.next_obs.shape, generator=generator)
     t = torch.rand(n, generator=generator)

@@ -12,7 +12,8 @@ only difference between the two sides is the successor measure itself.
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch

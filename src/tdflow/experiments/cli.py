@@ -59,9 +59,9 @@ def parse_data(items: list[str]) -> dict[str, Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tdflow.experiments.runner import plan_rows, run_experiment
-
     import torch
+
+    from tdflow.experiments.runner import plan_rows, run_experiment
 
     # The prepare stage (data collection, TD3, ground truth) runs in this process: without this it would use
     # every core's OpenMP threads, which on a shared or busy machine slows small-network updates ~40x.

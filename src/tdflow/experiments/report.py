@@ -18,10 +18,9 @@ import argparse
 import csv
 import json
 from collections import defaultdict
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
-
-import numpy as np
+from typing import Any
 
 from tdflow.errors import TdflowError
 from tdflow.experiments.paper_numbers import SOURCE, lookup

@@ -22,7 +22,15 @@ import numpy as np
 from tdflow.config import get_preset
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import ExperimentPreset, Variant
-from tdflow.experiments.runner import ROW_FORMAT, ObsPolicy, Prepared, RowKey, atomic_write_json, data_tag, versions
+from tdflow.experiments.runner import (
+    ROW_FORMAT,
+    ObsPolicy,
+    Prepared,
+    RowKey,
+    atomic_write_json,
+    data_tag,
+    versions,
+)
 from tdflow.training.checkpoint import checkpoint_step, resume_cadence
 from tdflow.training.precision import trained_config
 

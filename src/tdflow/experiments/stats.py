@@ -9,8 +9,8 @@ replicates. The point estimate is the aggregate of the original scores.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -57,15 +57,15 @@ def iqm(x: np.ndarray, axis: int = -1) -> np.ndarray | float:
     return kept.mean(axis=axis)
 
 
-def _aggregate(groups: Sequence[np.ndarray], statistic: str) -> np.ndarray:
+def _aggregate(groups: Sequence[np.ndarray], statistic: str) -> np.ndarray | float:
     """Aggregate over the last axis of each group: ``(..., n_g)`` arrays -> ``(...)``."""
     if statistic == "mean":  # mean of per-task means (each task weighs the same)
         return np.mean([g.mean(axis=-1) for g in groups], axis=0)
     return iqm(np.concatenate(groups, axis=-1), axis=-1)
 
 
-def stratified_bootstrap_ci(groups: Sequence[Sequence[float]], statistic: str = "mean", reps: int = 2000,
-                            alpha: float = 0.05, seed: int = 0) -> CI:
+def stratified_bootstrap_ci(groups: Sequence[Sequence[float] | np.ndarray], statistic: str = "mean",
+                            reps: int = 2000, alpha: float = 0.05, seed: int = 0) -> CI:
     """Stratified percentile bootstrap CI of an aggregate over tasks (rliable's interval).
 
     Args:
@@ -91,7 +91,7 @@ def stratified_bootstrap_ci(groups: Sequence[Sequence[float]], statistic: str = 
     return CI(point, float(lo), float(hi), n)
 
 
-def bootstrap_ci(scores: Sequence[float], statistic: str = "mean", reps: int = 2000, alpha: float = 0.05,
-                 seed: int = 0) -> CI:
+def bootstrap_ci(scores: Sequence[float] | np.ndarray, statistic: str = "mean", reps: int = 2000,
+                 alpha: float = 0.05, seed: int = 0) -> CI:
     """Percentile bootstrap CI over the seeds of one task (a stratified bootstrap with one stratum)."""
     return stratified_bootstrap_ci([scores], statistic, reps, alpha, seed)

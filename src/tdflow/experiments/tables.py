@@ -9,8 +9,15 @@ from typing import Any
 import numpy as np
 
 from tdflow.experiments.paper_numbers import lookup
-from tdflow.experiments.report import (COMPARED_METRICS, LABELS, METHOD_NAMES,
-                                       _method_key, _value, domain_coverage, results_table)
+from tdflow.experiments.report import (
+    COMPARED_METRICS,
+    LABELS,
+    METHOD_NAMES,
+    _method_key,
+    _value,
+    domain_coverage,
+    results_table,
+)
 from tdflow.experiments.stats import bootstrap_ci, stratified_bootstrap_ci
 
 

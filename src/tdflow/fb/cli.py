@@ -159,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("policies") / f"fb-{domain}_s{args.seed}.safetensors"
     t_start, c_start = time.perf_counter(), time.process_time()
     ds = load(data_dir, domain=domain)
-    data = Transitions(np.array(ds.obs), np.array(ds.action), np.array(ds.next_obs))
+    data = Transitions(*(torch.from_numpy(np.array(x)) for x in (ds.obs, ds.action, ds.next_obs)))
     print(f"{domain}: {len(data)} transitions from {data_dir}; preset {args.preset}: {config.steps} steps, "
           f"batch {config.batch_size}, d {config.z_dim}, gamma {config.gamma}, goal_prob {config.goal_prob}")
     fb = train_fb(data, domain, preset=config, seed=args.seed, device=device, progress=not args.no_progress)

@@ -8,7 +8,7 @@ Notation: a minibatch of ``B`` rows ``(s_i, a_i, s'_i)`` with one ``z_i`` per ro
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 

@@ -20,7 +20,6 @@ from contextlib import nullcontext
 from typing import Any
 
 import torch
-from torch import nn
 
 from tdflow.errors import TdflowError
 from tdflow.fb.config import FBConfig, get_fb_preset
@@ -51,8 +50,8 @@ class FBLearner:
         # Network init draws from the global RNG: fork it so seeding here leaves the caller's stream alone.
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            nets = build_networks(ds, da, c)
-        self.forward, self.backward, self.actor = (m.to(dev) for m in nets)
+            fwd, bwd, actor = build_networks(ds, da, c)
+        self.forward, self.backward, self.actor = fwd.to(dev), bwd.to(dev), actor.to(dev)
         self.forward_target, self.backward_target = _frozen_copy(self.forward), _frozen_copy(self.backward)
         obs = data.obs.to(dev)
         if c.normalize_obs:
@@ -64,7 +63,7 @@ class FBLearner:
         self.next_obs_n = (data.next_obs.to(dev) - self.obs_mean) / self.obs_std
         self.action = data.action.to(dev)
         # fused Adam: one kernel for all parameters (the per-tensor loop was ~10 % of a cpu-preset step)
-        adam = dict(betas=c.adam_betas, eps=c.adam_eps, fused=True)
+        adam: dict[str, Any] = dict(betas=c.adam_betas, eps=c.adam_eps, fused=True)
         self.opt_f = torch.optim.Adam(self.forward.parameters(), lr=c.lr_f, **adam)
         self.opt_b = torch.optim.Adam(self.backward.parameters(), lr=c.lr_b, **adam)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=c.lr_actor, **adam)
@@ -125,8 +124,8 @@ class FBLearner:
 
     def model(self, domain: str, meta: dict[str, Any] | None = None) -> FBModel:
         """An :class:`FBModel` with copies of the online networks (training can go on independently)."""
-        nets = [copy.deepcopy(m) for m in (self.forward, self.backward, self.actor)]
-        return FBModel(*nets, self.obs_mean.clone(), self.obs_std.clone(), domain, self.config, meta)
+        return FBModel(copy.deepcopy(self.forward), copy.deepcopy(self.backward), copy.deepcopy(self.actor),
+                       self.obs_mean.clone(), self.obs_std.clone(), domain, self.config, meta)
 
 
 def _check_data(data: Any, domain: str) -> None:

@@ -19,7 +19,7 @@ from tdflow.paths.solvers import VelocityFn
 
 
 def mc_cfm_loss(v_online: VelocityFn, path: AffinePath, x_1: torch.Tensor, t: torch.Tensor,
-                x_0: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+                x_0: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """``mean || v(x_t | S, A) - u_{t|1}(x_t | X_1) ||^2`` with ``X_1 ~ m^pi(.|S, A)``, all ``(B, d)``."""
     ps = path.sample(x_0, x_1, t)
     loss = sq_norm(v_online(ps.x_t, t) - ps.dx_t).mean()

@@ -20,7 +20,7 @@ def td2_dd_loss(
     eps_online: EpsFn, eps_target: EpsFn, schedule: VPSchedule, next_obs: torch.Tensor,
     tau_one: torch.Tensor, eps_one: torch.Tensor, x_T: torch.Tensor, stop: torch.Tensor,
     gamma: float, ddim_steps: int, clip_x0: float | None = None,
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """TD²-DD loss with explicit noise.
 
     Args:

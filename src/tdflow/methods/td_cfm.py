@@ -20,7 +20,7 @@ def td_cfm_loss(
     v_online: VelocityFn, v_target: VelocityFn, path: AffinePath, next_obs: torch.Tensor,
     t: torch.Tensor, x0_one: torch.Tensor, x0_boot: torch.Tensor, x0_path: torch.Tensor,
     gamma: float, num_steps: int,
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """TD-CFM loss with explicit noise (``x0_path is x0_boot`` gives TD-CFM(C)).
 
     Args:

@@ -16,7 +16,7 @@ def td_dd_loss(
     eps_online: EpsFn, eps_target: EpsFn, schedule: VPSchedule, next_obs: torch.Tensor, tau: torch.Tensor,
     eps_one: torch.Tensor, eps_boot: torch.Tensor, x_T: torch.Tensor, gamma: float, ddim_steps: int,
     clip_x0: float | None = None,
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """TD-DD loss with explicit noise; ``eps_online`` takes ``2B`` rows; ``tau`` ``(B,)`` is shared."""
     with torch.no_grad():
         x0_boot = ddim_sample(eps_target, x_T, schedule, ddim_steps, clip_x0=clip_x0)

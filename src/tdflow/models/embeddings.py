@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from torch import nn
@@ -46,4 +47,4 @@ class TimeEmbedding(nn.Module):
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         # Features in the weights' dtype, so a bf16 copy of the net runs without autocast.
-        return self.net(sinusoidal_embedding(t, self.freq_dim).to(self.net[0].weight.dtype))
+        return self.net(sinusoidal_embedding(t, self.freq_dim).to(cast(nn.Linear, self.net[0]).weight.dtype))

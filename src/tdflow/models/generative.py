@@ -6,13 +6,14 @@ import torch
 from torch import nn
 
 from tdflow.models.activations import Mish
-
 from tdflow.models.embeddings import mlp
 from tdflow.models.vector_field import FiLMBlock, NetConfig
 
 
 class ResMLP(nn.Module):
     """``f(x | c)``: ``(B, in_dim), (B, cond_dim) -> (B, out_dim)``; FiLM residual blocks, no time input."""
+
+    state_dim: int  # set by the GAN on its generator: the width of its noise input
 
     def __init__(self, in_dim: int, out_dim: int, cond_dim: int, cfg: NetConfig = NetConfig(),
                  act: type[nn.Module] = Mish):

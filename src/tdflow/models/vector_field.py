@@ -22,7 +22,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from tdflow.models.activations import Mish
-
 from tdflow.models.embeddings import TimeEmbedding, mlp
 
 
@@ -64,6 +63,8 @@ class FiLMBlock(nn.Module):
 
 class VectorField(nn.Module):
     """U-Net MLP ``v(x, t | c)``: ``(B, d), (B,), (B, cond_dim) -> (B, d)``."""
+
+    film_offset: torch.Tensor  # buffer
 
     def __init__(self, state_dim: int, cond_dim: int, cfg: NetConfig = NetConfig()):
         super().__init__()
@@ -108,6 +109,8 @@ class VectorField(nn.Module):
         Pass either the raw ``cond`` ``(B, cond_dim)`` or ``encoded = self.encode(cond)``.
         """
         if encoded is None:
+            if cond is None:
+                raise TypeError("VectorField.forward: pass cond or encoded")
             encoded = self.encode(cond)
         # One addmm for the time part on top of the encoded rest (no separate bias broadcast and add of
         # a (B, total_film) tensor, which were ~20% of a paper-size bootstrap integration).

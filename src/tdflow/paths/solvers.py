@@ -78,7 +78,7 @@ def velocity_and_divergence(
     """
     with torch.enable_grad():
         x = x.detach()
-        out, vjp_fn = torch.func.vjp(lambda y: v(y, t), x)
+        out, vjp_fn = torch.func.vjp(lambda y: v(y, t), x)  # type: ignore[misc]  # 3-tuple only with has_aux
         d = x.shape[-1]
         if divergence == "exact":
             basis = torch.eye(d, device=x.device, dtype=out.dtype).unsqueeze(1).expand(d, *out.shape)

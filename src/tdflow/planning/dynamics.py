@@ -28,7 +28,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -126,7 +126,8 @@ class ResidualDeltaNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.inp(x)
-        for lin1, lin2 in self.blocks:
+        for block in self.blocks:
+            lin1, lin2 = cast(nn.ModuleList, block)
             h = h + lin2(mish(F.layer_norm(lin1(h), (self.width,))))
         return self.out(mish(F.layer_norm(h, (self.width,))))
 
@@ -138,6 +139,14 @@ class DynamicsModel(nn.Module):
         obs_dim, action_dim: state and action sizes. config: the :class:`DynamicsConfig`.
         meta: JSON-able facts saved with the model (seed, training summary, anything the caller adds).
     """
+
+    # buffers (registered in __init__)
+    obs_mean: torch.Tensor
+    obs_std: torch.Tensor
+    action_mean: torch.Tensor
+    action_std: torch.Tensor
+    delta_mean: torch.Tensor
+    delta_std: torch.Tensor
 
     def __init__(self, obs_dim: int, action_dim: int, config: DynamicsConfig,
                  meta: dict[str, Any] | None = None) -> None:

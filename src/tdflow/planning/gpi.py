@@ -301,7 +301,8 @@ class CandidatePlanner(Policy):
     # ------------------------------------------------------------------ policy contract
     def reset(self) -> None:
         """Forget the episodes: step 0, no ``z*``, fresh per-episode random streams, empty records."""
-        self.t, self.num_envs = 0, None
+        self.t = 0
+        self.num_envs: int | None = None
         self.z_star: torch.Tensor | None = None
         self._z: torch.Tensor | None = None
         self._gens: list[torch.Generator] = []
@@ -382,6 +383,7 @@ class GPIPlanner(CandidatePlanner):
     """
 
     planner_name = "gpi"
+    cfg: GPIConfig
 
     def __init__(self, ghm: Any, fb: Any, task: str, w_r: Any, cfg: GPIConfig, seed: int = 0,
                  obs_pool: torch.Tensor | None = None, reward: RewardFn | None = None) -> None:

@@ -22,13 +22,17 @@ import json
 import sys
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import DataSpec
+
+if TYPE_CHECKING:
+    from tdflow.policies.base import Policy
 
 MAZE_TASKS = ("maze-fast_slow", "maze-loop", "maze-reach_bottom_left", "maze-reach_bottom_left_long",
               "maze-reach_bottom_right", "maze-reach_top_left", "maze-reach_top_right", "maze-square")
@@ -98,14 +102,18 @@ def _presets() -> dict[tuple[str, str], StudyPreset]:
             "cpu", domain, cpu_tasks, seeds=2 if domain == "maze" else 1, data=DataSpec(steps=200_000, preset="cpu"),
             fb_preset="cpu", ghm_methods=("td2-cfm",), ghm_preset="cpu", ghm_overrides=_CPU_GHM,
             switch_overrides=(("steps", 4000),), planner_overrides=(("replan_every", 10),), episodes=2,
-            note="cpu scale (fewer of everything, said here): FB cpu preset (24k steps, 128 wide); one TD²-CFM GHM (24k steps, batch 128, auto amp, "
-                 "128 wide) + a 4k-step γ = 0.95 GHM for switching; planners' cpu presets (GPI 24 candidates x 16 "
-                 "samples, switching 4² pairs, MPPI 64 x 3 rounds; GPI and switching re-plan every 10 steps, MPPI "
-                 "every 8); Train candidates only; 2 episodes per task; 200k RND steps (the paper: 256 x 128, every step, "
+            note="cpu scale (fewer of everything, said here): FB cpu preset (24k steps, 128 wide); "
+                 "one TD²-CFM GHM (24k steps, batch 128, auto amp, 128 wide) + a 4k-step γ = 0.95 GHM for "
+                 "switching; planners' cpu presets (GPI 24 candidates x 16 samples, switching 4² pairs, "
+                 "MPPI 64 x 3 rounds; GPI and switching re-plan every 10 steps, MPPI every 8); Train "
+                 "candidates only; 2 episodes per task; 200k RND steps (the paper: 256 x 128, every step, "
                  "100 episodes, 10M steps)")
         out[(domain, "tiny")] = dataclasses.replace(
-            out[(domain, "cpu")], scale="tiny", tasks=("maze-reach_top_left",) if domain == "maze" else tasks[:1], seeds=1, data=DataSpec(steps=2000, preset="cpu"),
-            fb_preset="tiny", fb_overrides=(), ghm_preset="tiny", ghm_overrides=(("steps", 20),), switch_overrides=(("steps", 20),),
+            out[(domain, "cpu")], scale="tiny",
+            tasks=("maze-reach_top_left",) if domain == "maze" else tasks[:1], seeds=1,
+            data=DataSpec(steps=2000, preset="cpu"),
+            fb_preset="tiny", fb_overrides=(), ghm_preset="tiny", ghm_overrides=(("steps", 20),),
+            switch_overrides=(("steps", 20),),
             dynamics_preset="tiny", planner_preset="tiny", planner_overrides=(), mppi_preset="tiny", episodes=1,
             note="tiny test scale: numbers are meaningless")
     return out
@@ -279,15 +287,19 @@ def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: boo
         for name, method, cand in mine:
             if (rows_dir / f"{row_id(task, name, cand, seed)}.json").is_file():
                 continue  # another worker on the same folder finished it meanwhile
+            planner: Policy
+            cfg: Any  # the planner's config: GPIConfig, SwitchingConfig, MPPIConfig or None (FB)
             if name == "fb":
                 planner, cfg = FBZeroShot(fb, task, w_r), None
             elif name == "fb-gpi":
                 cfg = gcfg.replace(candidates=cand)
                 planner = FBGPIPlanner(fb, task, w_r, cfg, seed, pool)
             elif name.startswith("gpi-"):
+                assert method is not None  # GPI and switching rows name their GHM's method
                 cfg = gcfg.replace(candidates=cand, common_noise=name.startswith("gpi-crn-"))
                 planner = GPIPlanner(ghms[method], fb, task, w_r, cfg, seed, pool)
             elif name.startswith("switching-"):
+                assert method is not None
                 cfg = scfg.replace(candidates=cand)
                 planner = SwitchingGPIPlanner(ghms[method], switch, fb, task, w_r, cfg, seed, pool)
             else:
@@ -295,8 +307,8 @@ def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: boo
                 planner = MPPIPlanner(dyn, task, cfg, seed)
             if hasattr(planner, "reset"):
                 planner.reset()
-            (returns, wall, cpu) = _timed(lambda: evaluate_return(planner, task, p.episodes, seed=1000,
-                                                                  progress=progress))
+            (returns, wall, cpu) = _timed(partial(evaluate_return, planner, task, p.episodes, seed=1000,
+                                                  progress=progress))
             lat = planner.latency_summary() if hasattr(planner, "latency_summary") else {}
             choices = planner.choice_summary() if hasattr(planner, "choice_summary") else {}
             row = {"study": p.name, "domain": p.domain, "task": task, "planner": name, "method": method,
@@ -416,7 +428,7 @@ def write_report(out: Path) -> Path:
     preset = json.loads((out / "preset.json").read_text()) if (out / "preset.json").is_file() else {}
     table, csv = study_tables(rows)
     seeds = sorted({r["seed"] for r in rows})
-    lat = {}
+    lat: dict[str, list[float]] = {}
     for r in rows:
         if r.get("latency", {}).get("planning_steps"):
             lat.setdefault(_label(r), []).append(r["latency"]["cpu_mean_s"] / max(1, r["latency"].get("episodes_per_step", 1)))

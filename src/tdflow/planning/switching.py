@@ -30,8 +30,8 @@ import torch
 
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.planning.gpi import (
-    CandidatePlanner,
     CandidateConfig,
+    CandidatePlanner,
     RewardFn,
     _positive_int,
     check_ghm,
@@ -156,6 +156,7 @@ class SwitchingGPIPlanner(CandidatePlanner):
     """
 
     planner_name = "switching"
+    cfg: SwitchingConfig
 
     def __init__(self, ghm_gamma: Any, ghm_switch: Any, fb: Any, task: str, w_r: Any, cfg: SwitchingConfig,
                  seed: int = 0, obs_pool: torch.Tensor | None = None, reward: RewardFn | None = None) -> None:

@@ -117,8 +117,9 @@ def load_policy(
         raise TdflowError(f"{p}: bad policy metadata ({e!r})") from None
     actor = Actor(ds, da, hidden)
     # Map file layer j back to the Sequential index (Linear layers sit at even positions).
-    state = {f"net.{2 * j}.{k.split('.')[2]}": v for k, v in tensors.items() if k.startswith("net.")
-             for j in [int(k.split(".")[1])]}
+    state: dict[str, torch.Tensor | None] = {
+        f"net.{2 * j}.{k.split('.')[2]}": v for k, v in tensors.items() if k.startswith("net.")
+        for j in [int(k.split(".")[1])]}
     state["obs_mean"], state["obs_std"] = tensors.get("obs_mean"), tensors.get("obs_std")
     try:
         actor.load_state_dict(state, strict=True)

@@ -24,14 +24,13 @@ import math
 import sys
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
 from torch import nn
 
 from tdflow.errors import TdflowError, check_gamma
-from tdflow.policies.base import Policy
 
 
 @dataclass(frozen=True)
@@ -121,6 +120,9 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 
 class Actor(nn.Module):
     """Deterministic actor ``mu(s) = tanh(MLP((s - mean) / std))``; obs ``(N, ds)`` -> action ``(N, da)``."""
+
+    obs_mean: torch.Tensor  # buffers
+    obs_std: torch.Tensor
 
     def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
         super().__init__()
@@ -334,7 +336,10 @@ class TD3:
         return {"actor_loss": loss_a.detach(), "bc": bc.detach()}
 
 
-def _frozen_copy(module: nn.Module) -> nn.Module:
+_M = TypeVar("_M", bound=nn.Module)
+
+
+def _frozen_copy(module: _M) -> _M:
     import copy
 
     m = copy.deepcopy(module)

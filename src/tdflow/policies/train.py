@@ -11,7 +11,6 @@ from tdflow.errors import TdflowError
 from tdflow.policies.io import TD3Policy
 from tdflow.policies.td3 import OfflineArrays, TD3Config, train_td3
 
-
 REWARD_MODES = ("online", "exorl")
 _CHUNK = 200_000
 

@@ -5,6 +5,10 @@ from __future__ import annotations
 import csv
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from torch.utils.tensorboard import SummaryWriter
 
 
 class Logger:
@@ -18,8 +22,8 @@ class Logger:
     def __init__(self, log_dir: str | os.PathLike | None, tensorboard: bool = True):
         self.dir = Path(log_dir) if log_dir is not None else None
         self.tensorboard = tensorboard
-        self._csv = None
-        self._writer = None
+        self._csv: csv.DictWriter[str] | None = None
+        self._writer: SummaryWriter | None = None
         self._fields: list[str] | None = None
         self._start: int | None = None
 
@@ -53,7 +57,8 @@ class Logger:
         row = {"step": step, **{f"train/{k}": float(v) for k, v in metrics.items()}}
         if self._csv is None:
             self._fields = list(row)
-            self._file = open(self.dir / "metrics.csv", "a", newline="")
+            # Kept open across log() calls; close() closes it.
+            self._file = open(self.dir / "metrics.csv", "a", newline="")  # noqa: SIM115
             self._csv = csv.DictWriter(self._file, fieldnames=self._fields, extrasaction="ignore")
             if self._file.tell() == 0:
                 self._csv.writeheader()
