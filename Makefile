@@ -13,6 +13,8 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 test: $(STAMP)
+	$(BIN)/ruff check src tests
+	$(BIN)/mypy
 	MUJOCO_GL=disable $(BIN)/python -m pytest -q
 
 test-slow: $(STAMP)

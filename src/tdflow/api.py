@@ -156,7 +156,8 @@ class GHM:
         (``divergence="hutchinson"`` with ``num_probes`` Rademacher probes is the cheap option).
         """
         if not self.method.has_density:
-            self.method.log_prob(self.nets, None, None, None, divergence, num_probes, None)  # raises
+            empty = torch.empty(0, self.state_dim)
+            self.method.log_prob(self.nets, empty, empty, None, divergence, num_probes, None)  # raises
         cond = self._cond(obs, action, z)
         x_t = _to_tensor(x, "x", self.device)
         if x_t.ndim != 3 or x_t.shape[1:] != (cond.shape[0], self.state_dim):
@@ -239,7 +240,7 @@ def _policy_family(
     """
     probe = z_sampler(2, torch.Generator(device=dev).manual_seed(0))
     if not isinstance(probe, torch.Tensor) or probe.ndim != 2 or probe.shape[0] != 2:
-        got = tuple(probe.shape) if isinstance(probe, torch.Tensor) else type(probe).__name__
+        got: tuple[int, ...] | str = tuple(probe.shape) if isinstance(probe, torch.Tensor) else type(probe).__name__
         raise TdflowError(f"z_sampler(n, generator) must return a tensor of shape (n, z_dim), got {got} for n = 2")
     z_dim = int(probe.shape[1])
     try:
@@ -370,7 +371,8 @@ def train(
     if z_sampler is None:
         next_action = _policy_actions(policy, data.next_obs, data.action_dim).to(dev)
     else:
-        z_dim, next_action_fn = _policy_family(policy, z_sampler, data, mean.to(dev), std.to(dev), dev)
+        # with a z_sampler, `policy` is a family policy(obs, z) (checked on a probe batch by _policy_family)
+        z_dim, next_action_fn = _policy_family(policy, z_sampler, data, mean.to(dev), std.to(dev), dev)  # type: ignore[arg-type]
     ema = cfg.ema if cfg.ema is not None else auto_ema(gamma, cfg.steps)
     method_obj = cls(mcfg, cfg.net)
     nets = method_obj.build(data.state_dim, data.state_dim + data.action_dim + z_dim).to(dev)

@@ -121,7 +121,9 @@ def apply_overrides(train: TrainConfig, method_cfg: Any, overrides: dict[str, An
     """Route each override to the train, net or method config that has a field of that name."""
     t_fields, n_fields = field_names(TrainConfig) - {"net"}, field_names(NetConfig)
     m_fields = field_names(type(method_cfg)) if dataclasses.is_dataclass(method_cfg) else set()
-    t_kw, n_kw, m_kw = {}, {}, {}
+    t_kw: dict[str, Any] = {}
+    n_kw: dict[str, Any] = {}
+    m_kw: dict[str, Any] = {}
     for k, v in overrides.items():
         if k in m_fields:
             m_kw[k] = v

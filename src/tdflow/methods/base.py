@@ -116,7 +116,9 @@ class Method:
         raise NotImplementedError
 
     def loss(self, group: str, nets: nn.ModuleDict, target: nn.ModuleDict, batch: Batch,
-             ctx: Context) -> tuple[torch.Tensor, dict[str, float]]:
+             ctx: Context) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """``(loss, metrics)``: the group's scalar loss and detached scalar tensors to log (read on the host
+        only every ``log_every`` steps)."""
         raise NotImplementedError
 
     def sample(self, nets: nn.ModuleDict, cond: torch.Tensor, generator: torch.Generator | None,

@@ -19,7 +19,7 @@ from tdflow.paths.solvers import VelocityFn, midpoint
 def td2_cfm_loss(
     v_online: VelocityFn, v_target: VelocityFn, path: AffinePath, next_obs: torch.Tensor,
     t: torch.Tensor, x0_one: torch.Tensor, x0_boot: torch.Tensor, gamma: float, num_steps: int,
-) -> tuple[torch.Tensor, dict[str, float]]:
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """TD²-CFM loss with explicit noise.
 
     Args:

@@ -44,8 +44,10 @@ class DeviceData:
         z = None if self.z_sampler is None else self.z_sampler(batch_size, generator)
         next_obs = self.next_obs[idx]
         if self.next_action_fn is not None:
+            assert z is not None, "a policy family (next_action_fn) needs a z_sampler"
             next_action = self.next_action_fn(next_obs, z)
         else:
+            assert self.next_action is not None, "a fixed policy needs its precomputed next actions"
             next_action = self.next_action[idx]
         return Batch(self.obs[idx], self.action[idx], next_obs, next_action, z)
 
@@ -81,7 +83,8 @@ def enable_tf32(device: torch.device) -> None:
 
 
 def _compiled(nets: nn.ModuleDict) -> nn.ModuleDict:
-    return nn.ModuleDict({k: torch.compile(m, dynamic=False) for k, m in nets.items()})
+    # torch.compile returns an OptimizedModule (an nn.Module) for a module argument; its stub says "callable".
+    return nn.ModuleDict({k: torch.compile(m, dynamic=False) for k, m in nets.items()})  # type: ignore[misc]
 
 
 def group_parameters(method: Method, nets: nn.ModuleDict, group: str) -> list[nn.Parameter]:
@@ -115,7 +118,7 @@ class Trainer:
         self.averaged: nn.ModuleDict | None = None
         if cfg.sample_ema is not None:
             self.averaged = copy.deepcopy(nets).requires_grad_(False)
-            self._averaged_params = [p for p in self.averaged.parameters()]
+            self._averaged_params: list[torch.Tensor] = [p for p in self.averaged.parameters()]
         self.callback = callback
         self.optims = {
             g: torch.optim.AdamW(group_parameters(method, nets, g), lr=cfg.lr, betas=cfg.adam_betas,
@@ -127,15 +130,15 @@ class Trainer:
         self.checkpoint, self.meta, self.progress = checkpoint, meta or {}, progress
         self.last_good_step: int | None = None
         self.last_saved_step: int | None = None
-        self._online_params = [p for p in nets.parameters()]
-        self._target_params = [p for p in self.target.parameters()]
+        self._online_params: list[torch.Tensor] = [p for p in nets.parameters()]
+        self._target_params: list[torch.Tensor] = [p for p in self.target.parameters()]
         # Under bf16 autocast the target nets are only ever evaluated in bf16. Autocast caches bf16 weight
         # copies only for parameters that require grad, so the frozen target would be re-cast on each of
         # its ~21 evaluations per step; a bf16 copy refreshed once per EMA update avoids that.
         self._target_eval = self.target
         if cfg.amp == "bf16":
             self._target_eval = copy.deepcopy(self.target).to(torch.bfloat16)
-            self._target_eval_params = [p for p in self._target_eval.parameters()]
+            self._target_eval_params: list[torch.Tensor] = [p for p in self._target_eval.parameters()]
         # What the losses see. With cfg.compile these are torch.compile wrappers sharing the parameters
         # (attribute access such as ``encode`` falls through to the module), used for training only: the
         # nets handed back to the GHM stay plain, so sampling at new batch sizes never recompiles.
@@ -237,6 +240,8 @@ class Trainer:
         }
 
     def save(self) -> None:
+        if self.checkpoint is None:
+            raise TdflowError("Trainer.save: no checkpoint path was given")
         save_checkpoint(self.checkpoint, self.state())
         self.last_saved_step = self.step
 
