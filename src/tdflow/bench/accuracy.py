@@ -143,6 +143,7 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
 
     import tdflow
     from tdflow import envs
+    from tdflow.config import get_preset as ghm_preset
     from tdflow.data import load
     from tdflow.eval import GroundTruth
     from tdflow.experiments import runner
@@ -163,7 +164,7 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
     gt = GroundTruth.load(prep.gt_path)
     transitions = load(prep.data_path, task=task).transitions()
     ov = {**dict(preset.ghm_overrides), **dict(variant.overrides), **overrides}
-    steps = int(ov.get("steps", tdflow.config.get_preset(preset.ghm_preset).steps))
+    steps = int(ov.get("steps", ghm_preset(preset.ghm_preset).steps))
     record: dict[str, Any] = {
         "name": name, "seed": seed, "task": task, "method": method, "experiment": preset.name, "gamma": variant.gamma,
         "overrides": {k: v for k, v in overrides.items()}, "ghm_overrides": ov, "gt_seed": gt_seed,
