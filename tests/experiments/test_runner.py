@@ -19,11 +19,13 @@ import torch
 import tdflow
 from tdflow.cli import main
 from tdflow.errors import TdflowError
-from tdflow.experiments.presets import PRESETS, get_preset
+from tdflow.experiments.presets import PRESETS, Variant, get_preset
 from tdflow.experiments.rows import check_model, model_path
 from tdflow.experiments.runner import RowKey, plan_rows, run_experiment
 
-PRESET = dataclasses.replace(get_preset("table1", "tiny"), methods=("td-cfm", "gan"), seeds=1)
+# A per-method override on one method only (ExperimentPreset.method_overrides), checked on the real rows.
+PRESET = dataclasses.replace(get_preset("table1", "tiny"), methods=("td-cfm", "gan"), seeds=1,
+                             method_overrides=(("td-cfm", (("ema", 0.3),)),))
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +62,8 @@ def test_rows_are_written_with_metrics_timings_and_versions(done: tuple[Path, Pa
         assert 0.0 < r["metrics"]["effective_gamma"] < 1.0 and r["metrics"]["effective_horizon_ratio"] > 0
         assert isinstance(r["metrics"]["effective_gamma_at_edge"], bool)
         assert len(r["effective_discount"]["grid_emd"]) == len(r["effective_discount"]["grid_gamma"]) == 14
+    assert td["ghm_meta"]["ema"] == 0.3 and td["ghm_overrides"]["ema"] == 0.3  # td-cfm's own recipe ...
+    assert rows["maze-loop__gan__g0.99__s0"]["ghm_meta"]["ema"] != 0.3  # ... and not the GAN's
     assert td["timings"]["train_s"] > 0 and td["versions"]["torch"].startswith("2.13")
     assert td["inputs"]["policy_id"].startswith("file:") and Path(td["samples_file"]).is_file()
     assert not list((out / "rows").glob(".*"))  # no temporary files left behind
@@ -148,6 +152,14 @@ def test_bad_names_and_foreign_out_dir(done: tuple[Path, Path], tmp_path: Path,
     assert "has no preset 'huge'" in capsys.readouterr().err
 
 
+def test_row_overrides_are_preset_then_method_then_variant() -> None:
+    p = dataclasses.replace(get_preset("quality", "tiny"), ghm_overrides=(("steps", 5), ("lr", 1.0)),
+                            method_overrides=(("td2-cfm", (("lr", 2.0), ("ema", 0.1))),))
+    v = Variant("v", 0.99, (("ema", 0.2),))
+    assert p.row_overrides("td2-cfm", v) == {"steps": 5, "lr": 2.0, "ema": 0.2}
+    assert p.row_overrides("td-cfm", Variant("w")) == {"steps": 5, "lr": 1.0}
+
+
 def test_every_experiment_has_paper_and_cpu_presets() -> None:
     for exp in ("table1", "horizon", "ode-steps", "curved", "quality"):
         paper, cpu = PRESETS[(exp, "paper")], PRESETS[(exp, "cpu")]
@@ -227,7 +239,9 @@ def test_reuse_models_copies_an_identically_trained_model(done: tuple[Path, Path
 
     table1_out, cache = _copy(done, tmp_path)
     out = tmp_path / "quality"
-    preset = dataclasses.replace(get_preset("quality", "tiny"), methods=("td-cfm",), seeds=2)
+    # (the same per-method recipe as table1's rows: without it the training differs and nothing is reused)
+    preset = dataclasses.replace(get_preset("quality", "tiny"), methods=("td-cfm",), seeds=2,
+                                 method_overrides=PRESET.method_overrides)
     capsys.readouterr()
     run_experiment(preset, out, cache, jobs=1, episodes=1, reuse_models=[str(table1_out)])
     row0, row1 = (json.loads((out / "rows" / f"maze-loop__td-cfm__g0.99__s{s}.json").read_text()) for s in (0, 1))

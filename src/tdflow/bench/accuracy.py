@@ -163,7 +163,7 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
     policy = load_policy(prep.policy_path, task=task, obs_dim=spec.obs_dim, action_dim=spec.action_dim)
     gt = GroundTruth.load(prep.gt_path)
     transitions = load(prep.data_path, task=task).transitions()
-    ov = {**dict(preset.ghm_overrides), **dict(variant.overrides), **overrides}
+    ov = {**preset.row_overrides(method, variant), **overrides}
     steps = int(ov.get("steps", ghm_preset(preset.ghm_preset).steps))
     record: dict[str, Any] = {
         "name": name, "seed": seed, "task": task, "method": method, "experiment": preset.name, "gamma": variant.gamma,

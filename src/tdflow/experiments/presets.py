@@ -91,6 +91,9 @@ class ExperimentPreset:
     policy: PolicySpec = field(default_factory=PolicySpec)
     eval: EvalSpec = field(default_factory=EvalSpec)
     note: str = ""
+    method_overrides: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
+    """Per-method GHM overrides on top of ``ghm_overrides`` (e.g. a training recipe measured for one method
+    only); a variant's own overrides still come last."""
 
     @property
     def name(self) -> str:
@@ -98,6 +101,11 @@ class ExperimentPreset:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def row_overrides(self, method: str, variant: Variant) -> dict[str, Any]:
+        """The GHM overrides of one row: the preset's, then the method's, then the variant's."""
+        return {**dict(self.ghm_overrides), **dict(dict(self.method_overrides).get(method, ())),
+                **dict(variant.overrides)}
 
 
 def _default_variant(gamma: float = 0.99) -> tuple[Variant, ...]:

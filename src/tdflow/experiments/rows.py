@@ -150,7 +150,7 @@ def job_fingerprint(job: RowJob) -> str:
     from tdflow.api import expected_configs, resolve_device
     from tdflow.training.precision import resolve_amp
 
-    overrides = {**dict(job.preset.ghm_overrides), **dict(job.variant.overrides)}
+    overrides = job.preset.row_overrides(job.key.method, job.variant)
     train_config, method_config = expected_configs(job.preset.ghm_preset, job.key.method, overrides)
     train_config["amp"] = resolve_amp(train_config["amp"], resolve_device(job.device), announce=False)
     return training_fingerprint(job.key.task, job.key.method, job.key.seed, job.variant.gamma, train_config,
@@ -225,7 +225,7 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
         return ghm, 0.0, True
     t0 = time.perf_counter()
     data = load(job.prep.data_path, task=key.task).transitions()
-    overrides = {**dict(job.preset.ghm_overrides), **dict(v.overrides)}
+    overrides = job.preset.row_overrides(key.method, v)
     # A training checkpoint every ~5 % of the run, so a row stopped part-way (Ctrl-C, a session's end, a
     # crash) continues from it on the next `tdflow run`, bit for bit as if it had not stopped (tested).
     ckpt = training_checkpoint(out, key)
@@ -300,7 +300,7 @@ def compute_row(job: RowJob) -> dict[str, Any]:
         "format": ROW_FORMAT, "key": dataclasses.asdict(job.key), **dataclasses.asdict(job.key),
         "domain": job.key.task.split("-", 1)[0], "gamma": job.variant.gamma,
         "variant_overrides": dict(job.variant.overrides), "preset": job.preset.name, "preset_note": job.preset.note,
-        "ghm_preset": job.preset.ghm_preset, "ghm_overrides": dict(job.preset.ghm_overrides),
+        "ghm_preset": job.preset.ghm_preset, "ghm_overrides": job.preset.row_overrides(job.key.method, Variant("")),
         "ghm_meta": {k: ghm.meta.get(k) for k in ("step", "ema", "train_config", "method_config", "amp_resolved")
                      if k in ghm.meta},
         "eval": {"num_starts": gt.num_starts, "num_samples": ev.num_samples, "horizon": gt.key.horizon,
