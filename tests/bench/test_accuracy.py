@@ -63,10 +63,13 @@ def test_tiny_end_to_end(tmp_path):
     acc.add_arguments(p)
     args = p.parse_args(["--preset", "tiny", "--evals", "5", "--set", "steps=10", "--set", "ema=0.2",
                          "--starts", "2", "--samples", "16", "--cache", str(tmp_path / "c"),
-                         "--out", str(tmp_path / "o"), "--name", "t"])
+                         "--out", str(tmp_path / "o"), "--name", "t", "--diagnose", "3"])
     assert acc.run(args) == 0
     rec = json.loads((tmp_path / "o" / "t__s0.json").read_text())
     assert [e["step"] for e in rec["evals"]] == [5, 10] and rec["ema"] == 0.2 and rec["gt_seed"] == 1
     later = rec["evals"][1]
     assert later["train_cpu_s"] > rec["evals"][0]["train_cpu_s"] > 0
     assert np.isfinite(later["emd"]) and later["v"] is not None
+    # the diagnostics: the target network and a 3-step sampler, each a full set of metrics
+    assert set(later["target"]) == set(later["ode3"]) >= {"emd", "mse_v", "v_hat", "effective_horizon_ratio"}
+    assert later["ode3"]["emd"] != later["emd"]

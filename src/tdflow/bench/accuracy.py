@@ -78,6 +78,9 @@ class MilestoneEvaluator:
     out_path: Path | None
     record: dict[str, Any]
     progress: bool = True
+    diagnose: tuple[int, ...] = ()
+    """Also evaluate, at every milestone, the target network and the sampling networks with each of these
+    numbers of ODE steps (the pessimism's candidate causes "which network" and "which sampler")."""
     train_cpu_s: float = 0.0
     _t_last: float | None = None
 
@@ -96,7 +99,8 @@ class MilestoneEvaluator:
     def start(self) -> None:
         self._t_last = time.process_time()
 
-    def evaluate(self, trainer: Any) -> dict[str, Any]:
+    def metrics(self, trainer: Any, nets: Any, num_steps: int | None = None) -> dict[str, Any]:
+        """W1, MSE(V), V̂, V and the effective discount of ``nets`` sampled with ``num_steps`` ODE steps."""
         import torch
 
         import tdflow
@@ -104,25 +108,42 @@ class MilestoneEvaluator:
         from tdflow.eval.emd import batched_emd
         from tdflow.eval.metrics import sample_model, value_metrics
 
-        nets = trainer.sampling_nets
         meta = trainer.meta
         ghm = tdflow.GHM(trainer.method, nets, meta, meta["norm"]["mean"], meta["norm"]["std"], trainer.device)
-        t0 = time.perf_counter()
-        x = sample_model(ghm, self.gt, self.num_samples, torch.Generator(device=trainer.device).manual_seed(self.seed))
+        model: Any = ghm if num_steps is None else _WithSteps(ghm, num_steps)
+        x = sample_model(model, self.gt, self.num_samples, torch.Generator(device=trainer.device).manual_seed(self.seed))
         nets.train()  # GHM() put them in eval mode; the networks have no mode-dependent layers, but be exact
         emd = batched_emd(self.gt.samples, x, "euclidean", progress=False)
         vm = value_metrics(x, self.gt, self.reward_fn)
         eff = effective_discount(x, self.gt)
-        row = {"step": trainer.step, "train_cpu_s": self.train_cpu_s, "emd": float(emd.mean()),
-               "mse_v": float(vm["mse_v"]), "v_hat": float(vm["v_ghm_mean"]), "v": float(vm["v_mc_mean"]),
-               "effective_horizon_ratio": eff.get("effective_horizon_ratio"),
-               "effective_gamma": eff.get("effective_gamma"), "eval_s": time.perf_counter() - t0}
+        return {"emd": float(emd.mean()), "mse_v": float(vm["mse_v"]), "v_hat": float(vm["v_ghm_mean"]),
+                "v": float(vm["v_mc_mean"]), "effective_horizon_ratio": eff.get("effective_horizon_ratio"),
+                "effective_gamma": eff.get("effective_gamma")}
+
+    def evaluate(self, trainer: Any) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        row = {"step": trainer.step, "train_cpu_s": self.train_cpu_s, **self.metrics(trainer, trainer.sampling_nets)}
+        if self.diagnose:
+            row["target"] = self.metrics(trainer, trainer.target)
+            for k in self.diagnose:
+                row[f"ode{k}"] = self.metrics(trainer, trainer.sampling_nets, k)
+        row["eval_s"] = time.perf_counter() - t0
         if self.progress:
             ratio = row["effective_horizon_ratio"]
             print(f"[accuracy] step {row['step']}: {row['train_cpu_s']:.0f} CPU-s, W1 {row['emd']:.4f}, "
                   f"MSE(V) {row['mse_v']:.1f}, V̂ {row['v_hat']:.1f} / V {row['v']:.1f}, h_eff/h "
                   f"{'—' if ratio is None else f'{ratio:.3f}'}", flush=True)
         return row
+
+
+class _WithSteps:
+    """A GHM whose ``sample`` integrates with a given number of ODE steps (for the sampler diagnostic)."""
+
+    def __init__(self, ghm: Any, num_steps: int):
+        self.ghm, self.num_steps, self.device = ghm, num_steps, ghm.device
+
+    def sample(self, *args: Any, **kwargs: Any) -> Any:
+        return self.ghm.sample(*args, num_steps=self.num_steps, **kwargs)
 
 
 def write_json(path: Path, obj: dict[str, Any]) -> None:
@@ -136,7 +157,7 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
                task: str = "maze-loop", method: str = "td2-cfm", evals: str = "log:5", gt_seed: int = 1,
                num_starts: int = 32, num_samples: int = 1024, cache: Path = Path("runs/cache"),
                data: Path | None = None, out_dir: Path = Path("runs/accuracy"), progress: bool = True,
-               threads: int = 1) -> dict[str, Any]:
+               threads: int = 1, diagnose: tuple[int, ...] = ()) -> dict[str, Any]:
     """Train one GHM of ``task``'s policy with the preset's GHM settings plus ``overrides`` and evaluate it
     at the milestones; returns (and writes to ``out_dir/<name>__s<seed>.json``) the record."""
     import torch
@@ -173,7 +194,7 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
     }
     out = Path(out_dir) / f"{name}__s{seed}.json"
     ev = MilestoneEvaluator(gt, envs.reward_fn(task), milestones(evals, steps), num_samples, seed, out, record,
-                            progress)
+                            progress, diagnose)
     t0 = time.perf_counter()
     ev.start()
     ghm = tdflow.train(transitions, runner.ObsPolicy(policy, spec.obs_dim), method=method, gamma=variant.gamma,
@@ -293,6 +314,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default=None, help="dataset folder of the task's domain (default: the preset's)")
     parser.add_argument("--out", default="runs/accuracy", help="folder of the JSON records")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--diagnose", default="", metavar="K,K",
+                        help="also evaluate the target network and sampling with these ODE-step counts, e.g. 5,20,40")
     parser.add_argument("--plot", nargs="*", default=None, metavar="JSON",
                         help="no training: summarise these records (default: all in --out), write a figure and table")
     parser.add_argument("--figure", default=None, help="with --plot: the PNG (default <out>/accuracy.png)")
@@ -321,8 +344,12 @@ def run(args: argparse.Namespace) -> int:
         seeds = [int(s) for s in str(args.seeds).split(",") if s.strip()]
     except ValueError:
         raise TdflowError(f"--seeds takes a comma list of integers, got {args.seeds!r}") from None
+    try:
+        diagnose = tuple(int(k) for k in str(args.diagnose).split(",") if k.strip())
+    except ValueError:
+        raise TdflowError(f"--diagnose takes a comma list of ODE-step counts, got {args.diagnose!r}") from None
     for seed in seeds:
         run_recipe(name, seed, overrides, args.experiment, args.preset, args.task, args.method, args.evals,
                    args.gt_seed, args.starts, args.samples, Path(args.cache), Path(args.data) if args.data else None,
-                   out, threads=args.threads)
+                   out, threads=args.threads, diagnose=diagnose)
     return 0
