@@ -63,10 +63,12 @@ def test_tiny_end_to_end(tmp_path):
     acc.add_arguments(p)
     args = p.parse_args(["--preset", "tiny", "--evals", "5", "--set", "steps=10", "--set", "ema=0.2",
                          "--starts", "2", "--samples", "16", "--cache", str(tmp_path / "c"),
-                         "--out", str(tmp_path / "o"), "--name", "t", "--diagnose", "3"])
+                         "--out", str(tmp_path / "o"), "--name", "t", "--diagnose", "3", "--on-policy", "2"])
     assert acc.run(args) == 0
     rec = json.loads((tmp_path / "o" / "t__s0.json").read_text())
     assert [e["step"] for e in rec["evals"]] == [5, 10] and rec["ema"] == 0.2 and rec["gt_seed"] == 1
+    # two episodes of the policy's own transitions (1,000 steps each) were added to the tiny preset's 400
+    assert rec["on_policy_starts"] == 2 and rec["num_transitions"] == 400 + 2 * 1000
     later = rec["evals"][1]
     assert later["train_cpu_s"] > rec["evals"][0]["train_cpu_s"] > 0
     assert np.isfinite(later["emd"]) and later["v"] is not None

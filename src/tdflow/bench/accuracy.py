@@ -136,6 +136,27 @@ class MilestoneEvaluator:
         return row
 
 
+def with_on_policy_data(data: Any, task: str, policy: Any, num_starts: int, seed: int = 1000) -> Any:
+    """``data`` plus the evaluated policy's own transitions: ``num_starts`` episodes from fresh start states
+    (``seed`` differs from the ground truths' 0 and 1). The *data-coverage* diagnostic: with them, the
+    conditioning ``(s, pi(s))`` the bootstrap queries is in the training data along the policy's path."""
+    import torch
+
+    from tdflow import envs
+    from tdflow.eval.ground_truth import rollout
+    from tdflow.types import Transitions
+
+    if envs.domain_of(task) == "quadruped":
+        raise TdflowError("--on-policy needs GHM states that are observations (not the quadruped's)")
+    spec = envs.make(task).spec
+    traj = rollout(task, policy, num_starts, spec.episode_len, seed=seed, progress=False)["trajectory"]
+    obs = traj[:, :-1].reshape(-1, traj.shape[-1])
+    action = np.asarray(policy(obs), dtype=np.float32)
+    nxt = traj[:, 1:].reshape(-1, traj.shape[-1])
+    return Transitions(torch.cat([data.obs, torch.as_tensor(obs)]), torch.cat([data.action, torch.as_tensor(action)]),
+                       torch.cat([data.next_obs, torch.as_tensor(nxt)]))
+
+
 class _WithSteps:
     """A GHM whose ``sample`` integrates with a given number of ODE steps (for the sampler diagnostic)."""
 
@@ -157,7 +178,7 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
                task: str = "maze-loop", method: str = "td2-cfm", evals: str = "log:5", gt_seed: int = 1,
                num_starts: int = 32, num_samples: int = 1024, cache: Path = Path("runs/cache"),
                data: Path | None = None, out_dir: Path = Path("runs/accuracy"), progress: bool = True,
-               threads: int = 1, diagnose: tuple[int, ...] = ()) -> dict[str, Any]:
+               threads: int = 1, diagnose: tuple[int, ...] = (), on_policy_starts: int = 0) -> dict[str, Any]:
     """Train one GHM of ``task``'s policy with the preset's GHM settings plus ``overrides`` and evaluate it
     at the milestones; returns (and writes to ``out_dir/<name>__s<seed>.json``) the record."""
     import torch
@@ -184,13 +205,16 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
     policy = load_policy(prep.policy_path, task=task, obs_dim=spec.obs_dim, action_dim=spec.action_dim)
     gt = GroundTruth.load(prep.gt_path)
     transitions = load(prep.data_path, task=task).transitions()
+    if on_policy_starts > 0:
+        transitions = with_on_policy_data(transitions, task, policy, on_policy_starts)
     ov = {**preset.row_overrides(method, variant), **overrides}
     steps = int(ov.get("steps", ghm_preset(preset.ghm_preset).steps))
     record: dict[str, Any] = {
         "name": name, "seed": seed, "task": task, "method": method, "experiment": preset.name, "gamma": variant.gamma,
         "overrides": {k: v for k, v in overrides.items()}, "ghm_overrides": ov, "gt_seed": gt_seed,
         "num_starts": num_starts, "num_samples": num_samples, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "threads": threads, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "evals": [],
+        "threads": threads, "on_policy_starts": on_policy_starts, "num_transitions": len(transitions.obs),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "evals": [],
     }
     out = Path(out_dir) / f"{name}__s{seed}.json"
     ev = MilestoneEvaluator(gt, envs.reward_fn(task), milestones(evals, steps), num_samples, seed, out, record,
@@ -314,6 +338,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default=None, help="dataset folder of the task's domain (default: the preset's)")
     parser.add_argument("--out", default="runs/accuracy", help="folder of the JSON records")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--on-policy", type=int, default=0, metavar="N",
+                        help="add N episodes of the evaluated policy's own transitions to the data (a diagnostic)")
     parser.add_argument("--diagnose", default="", metavar="K,K",
                         help="also evaluate the target network and sampling with these ODE-step counts, e.g. 5,20,40")
     parser.add_argument("--plot", nargs="*", default=None, metavar="JSON",
@@ -351,5 +377,5 @@ def run(args: argparse.Namespace) -> int:
     for seed in seeds:
         run_recipe(name, seed, overrides, args.experiment, args.preset, args.task, args.method, args.evals,
                    args.gt_seed, args.starts, args.samples, Path(args.cache), Path(args.data) if args.data else None,
-                   out, threads=args.threads, diagnose=diagnose)
+                   out, threads=args.threads, diagnose=diagnose, on_policy_starts=args.on_policy)
     return 0
