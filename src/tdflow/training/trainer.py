@@ -205,6 +205,9 @@ class Trainer:
                     self.callback(self)
                 if self.step % cfg.log_every == 0 or self.step == cfg.steps:
                     values = self._check_finite(metrics)
+                    # The losses were computed before this step's update: the weights after it are what a
+                    # checkpoint saves, so they are checked too before the step counts as good.
+                    self._check_finite_weights()
                     sps = (self.step - s0) / max(1e-9, time.perf_counter() - t0)
                     bar.set_postfix(loss=f"{values[f'loss_{self.method.groups[0]}']:.4g}", sps=f"{sps:.1f}")
                     self.logger.log(self.step, {**values, "steps_per_s": sps})
@@ -217,14 +220,32 @@ class Trainer:
         if self.checkpoint is not None:
             self.save()
 
+    def _kept(self) -> str:
+        if self.last_saved_step is None:
+            return "no checkpoint had been written yet"
+        return f"the last good checkpoint (step {self.last_saved_step}) is kept at {self.checkpoint}"
+
     def _check_finite(self, metrics: dict[str, torch.Tensor]) -> dict[str, float]:
         values = {k: float(v) for k, v in metrics.items()}
         bad = [k for k, v in values.items() if not math.isfinite(v)]
         if bad:
-            kept = (f"the last good checkpoint (step {self.last_saved_step}) is kept at {self.checkpoint}"
-                    if self.last_saved_step is not None else "no checkpoint had been written yet")
-            raise TdflowError(f"non-finite {bad[0]} at step {self.step}; training stopped, {kept}")
+            raise TdflowError(f"non-finite {bad[0]} at step {self.step}; training stopped, {self._kept()}")
         return values
+
+    def weight_sets(self) -> dict[str, nn.ModuleDict]:
+        """The networks a checkpoint saves: online, target and (with ``cfg.sample_ema``) the sampling average."""
+        return {"online": self.nets, "target": self.target,
+                **({"averaged": self.averaged} if self.averaged is not None else {})}
+
+    def _check_finite_weights(self) -> None:
+        """Raise when any saved weight is NaN or inf (one device sync for all of them)."""
+        sets = self.weight_sets()
+        flags = torch.stack([torch.stack([torch.isfinite(p).all() for p in m.parameters()]).all()
+                             for m in sets.values()]).cpu()
+        if not bool(flags.all()):
+            which = next(name for name, ok in zip(sets, flags.tolist()) if not ok)
+            raise TdflowError(f"non-finite {which} weights after step {self.step}; training stopped, "
+                              f"{self._kept()}")
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict[str, Any]:

@@ -1,0 +1,74 @@
+"""A diverging run keeps a checkpoint whose weights are all finite, and its error names that checkpoint's step.
+
+The Trainer checks the losses of a logged step, which were computed *before* that step's update; the weights
+a checkpoint saves are the ones *after* it, so they are checked as well (online, target and the sampling
+average).
+"""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+import torch
+
+import tdflow
+from tdflow.envs.toy import LinearGaussianWorld
+from tdflow.training.checkpoint import load_checkpoint
+
+
+def _nonfinite(state: dict[str, torch.Tensor]) -> int:
+    return sum(int((~torch.isfinite(v)).sum()) for v in state.values() if v.is_floating_point())
+
+
+def _assert_finite_checkpoint(path, step: int) -> None:
+    payload = load_checkpoint(path)
+    assert int(payload["meta"]["step"]) == step
+    for key in ("nets", "target", "averaged"):
+        if key in payload:
+            assert _nonfinite(payload[key]) == 0, key
+    ghm = tdflow.load(path)
+    assert all(bool(torch.isfinite(p).all()) for p in ghm.nets.parameters())
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = LinearGaussianWorld()
+    return w, w.dataset(2000, seed=0)
+
+
+def test_real_divergence_keeps_a_finite_checkpoint(tmp_path, world):
+    """The issue's reproduction: td-cfm at lr = 0.1 blows up within ~70 steps."""
+    w, d = world
+    ckpt = tmp_path / "div.ckpt"
+    with pytest.raises(tdflow.TdflowError) as e:
+        tdflow.train(d, w.policy, method="td-cfm", preset="tiny", steps=300, lr=0.1, checkpoint=ckpt,
+                     checkpoint_every=10, log_every=10, progress=False, device="cpu")
+    msg = str(e.value)
+    assert "\n" not in msg and "non-finite" in msg and str(ckpt) in msg
+    kept = re.search(r"checkpoint \(step (\d+)\)", msg)
+    assert kept, msg
+    _assert_finite_checkpoint(ckpt, int(kept.group(1)))
+
+
+@pytest.mark.parametrize("which", ["online", "target", "averaged"])
+def test_weights_poisoned_after_a_finite_loss_are_not_saved(tmp_path, world, which):
+    """NaN written into the weights right after the update of a logged step (whose loss was finite): that
+    step's checkpoint must not be written, the one before it is kept and named."""
+    w, d = world
+    ckpt = tmp_path / "m.ckpt"
+
+    def poison(trainer):
+        if trainer.step == 30:
+            nets = {"online": trainer.nets, "target": trainer.target, "averaged": trainer.averaged}[which]
+            with torch.no_grad():
+                next(iter(nets.parameters())).view(-1)[0] = float("nan")
+
+    with pytest.raises(tdflow.TdflowError) as e:
+        tdflow.train(d, w.policy, method="td2-cfm", preset="tiny", steps=50, checkpoint=ckpt, checkpoint_every=10,
+                     log_every=10, progress=False, device="cpu", sample_ema=0.1, callback=poison)
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert f"non-finite {which} weights after step 30" in msg
+    assert "(step 20)" in msg and str(ckpt) in msg
+    _assert_finite_checkpoint(ckpt, 20)
