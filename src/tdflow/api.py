@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from tdflow.config import LR_SCHEDULES, apply_overrides, auto_ema, get_preset
+from tdflow.config import apply_overrides, auto_ema, get_preset
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.methods import get_method
 from tdflow.methods.base import Method, make_cond
@@ -27,6 +27,12 @@ from tdflow.training.checkpoint import load_checkpoint, save_checkpoint
 from tdflow.training.precision import check_amp, resolve_amp, trained_amp
 from tdflow.training.trainer import DeviceData, Trainer
 from tdflow.types import Transitions
+from tdflow.validation import (
+    check_int,
+    validate_checkpoint_target,
+    validate_method_config,
+    validate_train_config,
+)
 
 Policy = Callable[[Any], Any]
 
@@ -348,19 +354,17 @@ def train(
     if steps is not None:
         overrides["steps"] = steps
     cfg, mcfg = apply_overrides(get_preset(preset), cls.config_cls(), overrides)
-    if cfg.steps < 1 or cfg.batch_size < 1:
-        raise TdflowError(f"steps and batch_size must be >= 1, got {cfg.steps} and {cfg.batch_size}")
-    if not 0.0 <= cfg.horizon_warmup <= 1.0:
-        raise TdflowError(f"horizon_warmup must lie in [0, 1], got {cfg.horizon_warmup!r}")
-    check_gamma(cfg.gamma_start)
-    if cfg.lr_schedule not in LR_SCHEDULES:
-        raise TdflowError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {cfg.lr_schedule!r}")
-    if not 0.0 <= cfg.lr_warmup < 1.0 or not 0.0 <= cfg.lr_final <= 1.0:
-        raise TdflowError(f"lr_warmup must lie in [0, 1) and lr_final in [0, 1], got {cfg.lr_warmup!r} "
-                          f"and {cfg.lr_final!r}")
-    if cfg.sample_ema is not None and not 0.0 < cfg.sample_ema <= 1.0:
-        raise TdflowError(f"sample_ema must lie in (0, 1] or be None, got {cfg.sample_ema!r}")
+    # Validation at the door: every setting is checked before any work (or any file) is touched.
+    validate_train_config(cfg)
+    validate_method_config(mcfg)
     check_amp(cfg.amp)
+    seed = check_int("seed", seed, minimum=0)
+    validate_checkpoint_target(checkpoint, cfg)
+    if not callable(policy):
+        raise TdflowError(f"policy must be callable, got {type(policy).__name__}")
+    for name, fn in (("z_sampler", z_sampler), ("callback", callback)):
+        if fn is not None and not callable(fn):
+            raise TdflowError(f"{name} must be callable or None, got {type(fn).__name__}")
     dev = resolve_device(device)
     # "auto" -> "none" or "bf16" for this device (one line says which and why); the Trainer runs the
     # resolved value, the saved train_config keeps the requested one and meta["amp_resolved"] what ran.
