@@ -209,15 +209,83 @@ def saved_norm(payload: dict[str, Any]) -> dict[str, Any]:
     return payload.get("norm") or payload["meta"]["norm"]
 
 
+def _first_nonfinite(state: Any) -> str | None:
+    """The name of the first floating-point tensor of a state dict holding NaN or inf, else ``None``."""
+    names = [k for k, v in state.items() if isinstance(v, torch.Tensor) and v.is_floating_point()]
+    if not names:
+        return None
+    flags = torch.stack([torch.isfinite(state[k]).all() for k in names]).cpu().tolist()
+    return next((k for k, ok in zip(names, flags) if not ok), None)
+
+
+def check_payload(path: str | Path, payload: dict[str, Any], weights: tuple[str, ...] = ("nets",)) -> None:
+    """One-line TdflowError naming ``path`` unless a loaded GHM or training checkpoint is usable: its metadata
+    (method, gamma in (0, 1), positive state and action dims), a normaliser of the state's shape with finite
+    mean and finite std > 0, and finite tensors in each of the ``weights`` state dicts it has."""
+    meta = payload.get("meta")
+    if not isinstance(meta, dict):
+        raise TdflowError(f"checkpoint {path}: no metadata ('meta'); not a GHM or training checkpoint")
+    for key in ("method", "gamma", "state_dim", "action_dim", "method_config", "train_config"):
+        if key not in meta:
+            raise TdflowError(f"checkpoint {path}: metadata has no {key!r}")
+    if not isinstance(meta["method"], str):
+        raise TdflowError(f"checkpoint {path}: method is {meta['method']!r}, not a name")
+    try:
+        get_method(meta["method"])
+    except TdflowError as e:
+        raise TdflowError(f"checkpoint {path}: {e}") from None
+    g = meta["gamma"]
+    if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0.0 < float(g) < 1.0:
+        raise TdflowError(f"checkpoint {path}: gamma is {g!r}, must lie in the open interval (0, 1)")
+    for key, lo in (("state_dim", 1), ("action_dim", 1), ("z_dim", 0)):
+        v = meta.get(key, 0)
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise TdflowError(f"checkpoint {path}: {key} is {v!r}, must be an integer >= {lo}")
+    if not isinstance(payload.get("nets"), dict):
+        raise TdflowError(f"checkpoint {path}: no network weights ('nets')")
+    try:
+        norm = saved_norm(payload)
+    except (KeyError, TypeError):
+        norm = None
+    if not isinstance(norm, dict) or not all(isinstance(norm.get(k), torch.Tensor) for k in ("mean", "std")):
+        raise TdflowError(f"checkpoint {path}: no state normaliser (norm mean and std)")
+    ds = meta["state_dim"]
+    for key in ("mean", "std"):
+        t = norm[key]
+        if tuple(t.shape) != (ds,):
+            raise TdflowError(f"checkpoint {path}: norm {key} has shape {tuple(t.shape)}, state_dim is {ds}")
+        if not bool(torch.isfinite(t).all()):
+            raise TdflowError(f"checkpoint {path}: norm {key} holds NaN or inf")
+    if not bool((norm["std"] > 0).all()):
+        raise TdflowError(f"checkpoint {path}: norm std has an entry <= 0 ({norm['std'].min().item():g})")
+    for key in weights:
+        state = payload.get(key)
+        if isinstance(state, dict) and (bad := _first_nonfinite(state)) is not None:
+            raise TdflowError(f"checkpoint {path}: weight {key}/{bad} holds NaN or inf")
+
+
 def load(path: str | Path, device: str | torch.device = "cpu") -> GHM:
-    """Load a GHM saved by :meth:`GHM.save` or a training checkpoint (``weights_only``, no code runs)."""
+    """Load a GHM saved by :meth:`GHM.save` or a training checkpoint (``weights_only``, no code runs).
+
+    The file is checked first (:func:`check_payload`): finite weights and normaliser, std > 0, gamma in
+    (0, 1), dims that match; a bad one is refused with one line naming it.
+    """
     dev = resolve_device(device)
     payload = load_checkpoint(path, map_location=dev)
-    meta = payload["meta"]
-    method, nets = _build(meta)
     # A training checkpoint with a sampling average (TrainConfig.sample_ema) samples with it, as the GHM
     # that training returns does.
-    nets.load_state_dict(payload.get("averaged", payload["nets"]))
+    weights = "averaged" if "averaged" in payload else "nets"
+    check_payload(path, payload, (weights,))
+    meta = payload["meta"]
+    try:
+        method, nets = _build(meta)
+        nets.load_state_dict(payload[weights])
+    except TdflowError as e:
+        raise TdflowError(f"checkpoint {path}: {e}") from None
+    except (TypeError, ValueError, RuntimeError, KeyError) as e:
+        first = next((line.strip() for line in str(e).splitlines() if line.strip()), "")
+        raise TdflowError(f"checkpoint {path}: its networks do not match its metadata "
+                          f"({type(e).__name__}: {first[:200]})") from None
     norm = saved_norm(payload)
     return GHM(method, nets.to(dev), meta, torch.as_tensor(norm["mean"]), torch.as_tensor(norm["std"]), dev)
 
@@ -390,6 +458,7 @@ def train(
                       progress, callback)
     if resume and checkpoint is not None and Path(checkpoint).exists():
         payload = load_checkpoint(checkpoint, map_location=dev)
+        check_payload(checkpoint, payload, ("nets", "target", "averaged"))
         for key in ("method", "state_dim", "action_dim", "gamma", "z_dim"):
             if payload["meta"].get(key) != meta[key]:
                 raise TdflowError(f"checkpoint {checkpoint}: {key} is {payload['meta'].get(key)!r}, "

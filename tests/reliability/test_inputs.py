@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 
 import tdflow
 from tdflow.envs.toy import LinearGaussianWorld
@@ -159,7 +160,94 @@ TRAIN_CASES = [
          ("good.ckpt", "gamma")),
 ]
 
-CASES = TRAIN_CASES
+
+def _edited(edit: Callable[[dict[str, Any]], Any], source: str = "ckpt") -> Callable[[Ctx], Path]:
+    """A setup writing ``bad.ckpt``: the good checkpoint (or GHM file) read, changed by ``edit``, saved."""
+    def setup(c: Ctx) -> Path:
+        payload = torch.load(c.ckpt if source == "ckpt" else c.ghm_file, weights_only=True)
+        edit(payload)
+        torch.save(payload, c.root / "bad.ckpt")
+        return c.root / "bad.ckpt"
+    return setup
+
+
+def _bytes(make: Callable[[bytes], bytes]) -> Callable[[Ctx], Path]:
+    def setup(c: Ctx) -> Path:
+        (c.root / "bad.ckpt").write_bytes(make(c.ckpt.read_bytes()))
+        return c.root / "bad.ckpt"
+    return setup
+
+
+def _first_weight(payload: dict[str, Any], key: str = "nets") -> torch.Tensor:
+    return next(v for v in payload[key].values() if v.is_floating_point())
+
+
+def _set(path: str, value: Any) -> Callable[[dict[str, Any]], None]:
+    def edit(payload: dict[str, Any]) -> None:
+        *parents, last = path.split(".")
+        d = payload
+        for k in parents:
+            d = d[k]
+        d[last] = value
+    return edit
+
+
+class _Evil:
+    def __reduce__(self):
+        import os
+        return (os.system, ("touch pwned",))
+
+
+def _load(c: Ctx, p: Path) -> Any:
+    return tdflow.load(p)
+
+
+LOAD_CASES = [
+    Case("load-missing", lambda c, _: tdflow.load(c.root / "nope.ckpt"), ("nope.ckpt", "no such file")),
+    Case("load-folder", lambda c, _: tdflow.load(c.root), ("folder",)),
+    Case("load-zero-bytes", _load, ("bad.ckpt", "empty"), _bytes(lambda b: b"")),
+    Case("load-truncated-half", _load, ("bad.ckpt", "truncated"), _bytes(lambda b: b[: len(b) // 2])),
+    Case("load-truncated-10-bytes", _load, ("bad.ckpt", "truncated"), _bytes(lambda b: b[:10])),
+    Case("load-garbage", _load, ("bad.ckpt", "unreadable"), _bytes(lambda b: b"not a checkpoint\n" * 50)),
+    Case("load-malicious-pickle", _load, ("bad.ckpt", "unreadable"),
+         lambda c: (torch.save({"format_version": 1, "x": _Evil()}, c.root / "bad.ckpt"), c.root / "bad.ckpt")[1]),
+    Case("load-not-a-dict", _load, ("bad.ckpt", "not a tdflow checkpoint"),
+         lambda c: (torch.save([1, 2, 3], c.root / "bad.ckpt"), c.root / "bad.ckpt")[1]),
+    Case("load-no-format", _load, ("bad.ckpt", "not a tdflow checkpoint"), _edited(lambda p: p.pop("format_version"))),
+    Case("load-no-meta", _load, ("bad.ckpt", "meta"), _edited(lambda p: p.pop("meta"))),
+    Case("load-no-nets", _load, ("bad.ckpt", "nets"), _edited(lambda p: p.pop("nets"))),
+    Case("load-nan-weight", _load, ("bad.ckpt", "NaN or inf", "nets/"),
+         _edited(lambda p: _first_weight(p).view(-1).__setitem__(0, float("nan")))),
+    Case("load-inf-weight-ghm-file", _load, ("bad.ckpt", "NaN or inf"),
+         _edited(lambda p: _first_weight(p).view(-1).__setitem__(0, float("inf")), source="ghm")),
+    Case("load-std-0", _load, ("bad.ckpt", "std"), _edited(lambda p: p["meta"]["norm"]["std"].zero_())),
+    Case("load-std-neg", _load, ("bad.ckpt", "std"), _edited(lambda p: p["meta"]["norm"]["std"].mul_(-1))),
+    Case("load-std-nan", _load, ("bad.ckpt", "std", "NaN"),
+         _edited(lambda p: p["meta"]["norm"]["std"].fill_(float("nan")))),
+    Case("load-mean-inf", _load, ("bad.ckpt", "mean", "inf"),
+         _edited(lambda p: p["meta"]["norm"]["mean"].fill_(float("inf")))),
+    Case("load-std-ghm-file", _load, ("bad.ckpt", "std"), _edited(lambda p: p["norm"]["std"].zero_(), "ghm")),
+    Case("load-norm-shape", _load, ("bad.ckpt", "norm mean", "shape"),
+         _edited(_set("meta.norm.mean", torch.zeros(5)))),
+    Case("load-gamma-1.5", _load, ("bad.ckpt", "gamma", "1.5"), _edited(_set("meta.gamma", 1.5))),
+    Case("load-gamma-0", _load, ("bad.ckpt", "gamma", "0.0"), _edited(_set("meta.gamma", 0.0))),
+    Case("load-gamma-str", _load, ("bad.ckpt", "gamma", "'0.9'"), _edited(_set("meta.gamma", "0.9"))),
+    Case("load-state-dim-0", _load, ("bad.ckpt", "state_dim", "0"), _edited(_set("meta.state_dim", 0))),
+    Case("load-action-dim-0", _load, ("bad.ckpt", "action_dim", "0"), _edited(_set("meta.action_dim", 0))),
+    Case("load-action-dim-wrong", _load, ("bad.ckpt", "do not match"), _edited(_set("meta.action_dim", 7))),
+    Case("load-unknown-method", _load, ("bad.ckpt", "td9"), _edited(_set("meta.method", "td9"))),
+    Case("load-method-config", _load, ("bad.ckpt", "do not match"),
+         _edited(_set("meta.method_config", {"bogus": 1}))),
+    Case("load-widths-changed", _load, ("bad.ckpt", "do not match"),
+         _edited(_set("meta.train_config.net.widths", [8, 8]))),
+    Case("resume-from-nan-checkpoint", lambda c, p: train(c, checkpoint=p, resume=True, steps=6),
+         ("bad.ckpt", "target/", "NaN or inf"),
+         _edited(lambda p: _first_weight(p, "target").view(-1).__setitem__(0, float("nan")))),
+    Case("resume-from-truncated", lambda c, p: train(c, checkpoint=p, resume=True, steps=6),
+         ("bad.ckpt", "truncated"), _bytes(lambda b: b[: len(b) // 3])),
+]
+
+CASES = TRAIN_CASES + LOAD_CASES
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
@@ -170,8 +258,10 @@ def test_bad_input(case: Case, ctx: Ctx):
         case.call(ctx, arg)
     msg = str(e.value)
     assert msg and "\n" not in msg, msg
+    # The folder's path holds the case's id (pytest's tmp_path): take it out before looking for the names.
+    bare = msg.replace(str(ctx.root), "<root>")
     for name in case.names:
-        assert name in msg, f"{name!r} not in {msg!r}"
+        assert name in bare, f"{name!r} not in {bare!r}"
     assert snapshot(ctx.root) == before, "a refused call changed the files on disk"
 
 
@@ -201,3 +291,37 @@ def test_every_preset_and_method_default_validates():
 def test_valid_settings_still_train(ctx: Ctx, kw):
     ghm = train(ctx, steps=kw.pop("steps", 2), **kw)
     assert ghm.meta["step"] == 2
+
+
+# ---------------------------------------------------------------------------------------------- files
+def test_leftover_tmp_files_are_removed_on_the_next_save(ctx: Ctx):
+    """Killed saves leave ``<name>.pid<PID>.<random>.tmp`` (or an older tdflow's ``<name>.<random>.tmp``);
+    the next save to that path removes those of dead processes and keeps everything else."""
+    import os
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True)
+    pid = int(dead.stdout)
+    stale = ctx.root / f"good.ckpt.pid{pid}.abcd_123.tmp"
+    stale.write_bytes(b"x" * 1000)
+    old = ctx.root / "good.ckpt.q1w2e3r4.tmp"
+    old.write_bytes(b"x")
+    os.utime(old, (0, 0))
+    alive = ctx.root / f"good.ckpt.pid{os.getppid()}.zzzzzzzz.tmp"  # a live process's save in flight
+    alive.write_bytes(b"x")
+    other = ctx.root / "good.ckpt.backup.tmp"  # not a name tdflow makes
+    other.write_bytes(b"x")
+    os.utime(other, (0, 0))
+    ctx.ghm.save(ctx.ckpt)
+    assert not stale.exists() and not old.exists()
+    assert alive.exists() and other.exists()
+    assert tdflow.load(ctx.ckpt).state_dim == ctx.data.state_dim
+
+
+def test_good_checkpoint_and_ghm_file_load(ctx: Ctx):
+    for path in (ctx.ckpt, ctx.ghm_file):
+        ghm = tdflow.load(path)
+        assert (ghm.state_dim, ghm.action_dim) == (ctx.data.state_dim, ctx.data.action_dim)
+        assert bool(torch.isfinite(ghm.sample(ctx.obs, ctx.act, 4, seed=0)).all())

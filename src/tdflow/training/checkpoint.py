@@ -8,8 +8,11 @@ mid-write never leaves a half-written checkpoint in place of a good one.
 
 from __future__ import annotations
 
+import glob
 import os
+import re
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -38,11 +41,55 @@ def checkpoint_step(path: str | os.PathLike) -> int | None:
     return int(load_checkpoint(path)["meta"]["step"]) if Path(path).is_file() else None
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # exists (another user's), or cannot tell: keep its file
+    return True
+
+
+def remove_stale_tmp(path: str | os.PathLike, min_age_s: float = 60.0) -> list[Path]:
+    """Delete the temporary files that killed saves to ``path`` left beside it; return what was removed.
+
+    A save's temporary file is ``<name>.pid<PID>.<random>.tmp``. It is stale when process PID is gone; one
+    without a PID (an older tdflow's) when it is older than ``min_age_s``. Files of live processes, including
+    this one (a save in another thread), are kept, so concurrent saves to one path never lose theirs.
+    """
+    path = Path(path)
+    removed: list[Path] = []
+    if not path.parent.is_dir():
+        return removed
+    now = time.time()
+    # mkstemp's names: the prefix, then 8 random characters, then the suffix.
+    pattern = re.compile(re.escape(path.name) + r"\.(?:pid(\d+)\.)?[A-Za-z0-9_]{8}\.tmp")
+    for tmp in path.parent.glob(glob.escape(path.name) + ".*.tmp"):
+        match = pattern.fullmatch(tmp.name)
+        if match is None:
+            continue  # not one of ours
+        try:
+            if match.group(1) is not None:
+                pid = int(match.group(1))
+                stale = pid != os.getpid() and not _pid_alive(pid)
+            else:
+                stale = now - tmp.stat().st_mtime > min_age_s
+            if stale and tmp.is_file():
+                tmp.unlink()
+                removed.append(tmp)
+        except FileNotFoundError:
+            continue  # removed meanwhile by another process
+    return removed
+
+
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
-    """Atomically write ``payload`` (plain data and tensors only) to ``path``."""
+    """Atomically write ``payload`` (plain data and tensors only) to ``path``; temporary files that killed
+    saves to the same path left behind are removed first (:func:`remove_stale_tmp`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    remove_stale_tmp(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f"{path.name}.pid{os.getpid()}.", suffix=".tmp")
     os.close(fd)
     try:
         torch.save({"format_version": FORMAT_VERSION, **payload}, tmp)
@@ -56,11 +103,15 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     """Read a checkpoint written by :func:`save_checkpoint` (no code is executed)."""
     path = Path(path)
     if not path.is_file():
-        raise TdflowError(f"checkpoint {path}: no such file")
+        raise TdflowError(f"checkpoint {path}: " + ("is a folder, not a file" if path.is_dir() else "no such file"))
+    if path.stat().st_size == 0:
+        raise TdflowError(f"checkpoint {path}: empty file (0 bytes); a save was interrupted or it was never written")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file for the user
-        raise TdflowError(f"checkpoint {path}: unreadable ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+        first = next((line.strip() for line in str(e).splitlines() if line.strip()), "")
+        why = f"{type(e).__name__}: {first[:200]}" if first else type(e).__name__
+        raise TdflowError(f"checkpoint {path}: unreadable, truncated or not a torch file ({why})") from None
     if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
         raise TdflowError(f"checkpoint {path}: not a tdflow checkpoint (format {payload.get('format_version')!r})"
                           if isinstance(payload, dict) else f"checkpoint {path}: not a tdflow checkpoint")
