@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from tdflow.config import apply_overrides, auto_ema, get_preset
-from tdflow.errors import TdflowError, check_gamma
+from tdflow.errors import TdflowError, brief, check_gamma
 from tdflow.methods import get_method
 from tdflow.methods.base import Method, make_cond
 from tdflow.models.vector_field import NetConfig
@@ -50,8 +50,37 @@ def resolve_device(device: str | torch.device) -> torch.device:
 
 
 def _to_tensor(x: Any, name: str, device: torch.device) -> torch.Tensor:
-    t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x, dtype=np.float32))
-    return t.to(device=device, dtype=torch.float32)
+    """``x`` (array-like or tensor) as a float32 tensor on ``device``; one line naming ``name`` if it is not a
+    real numeric array or holds NaN or inf (one reduction over the input, no per-element Python)."""
+    if isinstance(x, torch.Tensor):
+        t = x.detach()
+    else:
+        try:
+            arr = np.asarray(x)
+        except Exception as e:  # noqa: BLE001 - ragged lists and the like
+            raise TdflowError(f"{name}: cannot convert to an array ({type(e).__name__})") from None
+        if arr.dtype.kind not in "biuf":
+            raise TdflowError(f"{name}: expected a real numeric array, got dtype {arr.dtype}")
+        t = torch.as_tensor(arr)
+    if t.is_complex() or not (t.is_floating_point() or t.dtype in _REAL_INT_DTYPES):
+        raise TdflowError(f"{name}: expected a real numeric array, got dtype {t.dtype}")
+    t = t.to(device=device, dtype=torch.float32)
+    if not bool(torch.isfinite(t).all()):
+        raise TdflowError(f"{name}: contains NaN or inf")
+    return t
+
+
+_REAL_INT_DTYPES = (torch.bool, torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
+
+
+def _check_count(name: str, value: Any, optional: bool = False) -> int:
+    """``value`` as an int if it is a positive integer, else a one-line error naming ``name``. With ``optional``
+    ``None`` passes too (and is returned as 0: the caller keeps its own ``None``)."""
+    if optional and value is None:
+        return 0
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise TdflowError(f"{name} must be an integer >= 1{' or None' if optional else ''}, got {value!r}")
+    return int(value)
 
 
 def call_policy(policy: Policy, obs: torch.Tensor, action_dim: int | None = None) -> torch.Tensor:
@@ -118,13 +147,24 @@ class GHM:
         if z_dim:
             if z is None:
                 raise TdflowError(f"this GHM is policy-conditioned: pass z of shape (batch, {z_dim})")
-            z_t = _to_tensor(z, "z", self.device).expand(obs_t.shape[0], z_dim)
+            z_t = _to_tensor(z, "z", self.device)
+            if z_t.ndim == 1:
+                z_t = z_t.unsqueeze(0)
+            if z_t.ndim != 2 or z_t.shape[1] != z_dim or z_t.shape[0] not in (1, obs_t.shape[0]):
+                raise TdflowError(f"z must have shape ({obs_t.shape[0]}, {z_dim}) or (1, {z_dim}), "
+                                  f"got {tuple(z_t.shape)}")
+            z_t = z_t.expand(obs_t.shape[0], z_dim)
         elif z is not None:
             raise TdflowError("this GHM is not policy-conditioned: z must be None")
         return make_cond((obs_t - self.mean) / self.std, act_t, z_t)
 
     def _generator(self, seed: int | None, generator: torch.Generator | None) -> torch.Generator | None:
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+            raise TdflowError(f"seed must be an integer >= 0 or None, got {seed!r}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TdflowError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         if generator is None and seed is not None:
+            seed = int(seed)
             generator = torch.Generator(device=self.device).manual_seed(seed)
         return generator
 
@@ -139,6 +179,8 @@ class GHM:
         flows, diffusion and GAN, ``2 ds`` for the VAE) fixes each sample's source noise instead of
         drawing it: samples sharing a noise row are common-random-number draws for their conditions.
         """
+        num_samples, chunk = _check_count("num_samples", num_samples), _check_count("chunk", chunk)
+        _check_count("num_steps", num_steps, optional=True)
         cond = self._cond(obs, action, z)
         g = self._generator(seed, generator)
         rep = cond.repeat(num_samples, 1)  # sample-major: row i*B + b is sample i of condition b
@@ -146,10 +188,11 @@ class GHM:
         noises: Any = [None] * len(conds)
         if noise is not None:
             d = self.method.noise_dim(self.state_dim)
-            if tuple(noise.shape) != (num_samples, cond.shape[0], d):
+            noise_t = _to_tensor(noise, "noise", self.device)
+            if tuple(noise_t.shape) != (num_samples, cond.shape[0], d):
                 raise TdflowError(f"noise must have shape ({num_samples}, {cond.shape[0]}, {d}), "
-                                  f"got {tuple(noise.shape)}")
-            noises = noise.to(self.device, torch.float32).reshape(-1, d).split(chunk)
+                                  f"got {tuple(noise_t.shape)}")
+            noises = noise_t.reshape(-1, d).split(chunk)
         out = torch.cat([self.method.sample(self.nets, c, g, num_steps, noise=e) for c, e in zip(conds, noises)])
         return (out * self.std + self.mean).view(num_samples, cond.shape[0], self.state_dim)
 
@@ -164,6 +207,11 @@ class GHM:
         if not self.method.has_density:
             empty = torch.empty(0, self.state_dim)
             self.method.log_prob(self.nets, empty, empty, None, divergence, num_probes, None)  # raises
+        chunk = _check_count("chunk", chunk)
+        _check_count("num_probes", num_probes)
+        _check_count("num_steps", num_steps, optional=True)
+        if divergence not in ("exact", "hutchinson"):
+            raise TdflowError(f"divergence must be 'exact' or 'hutchinson', got {divergence!r}")
         cond = self._cond(obs, action, z)
         x_t = _to_tensor(x, "x", self.device)
         if x_t.ndim != 3 or x_t.shape[1:] != (cond.shape[0], self.state_dim):
@@ -181,10 +229,15 @@ class GHM:
     def q_value(self, reward_fn: Callable[[Any], Any], obs: Any, action: Any, num_samples: int,
                 z: Any | None = None, **kw: Any) -> torch.Tensor:
         """``Q(s, a) = E_{X ~ m(.|s,a)}[r(X)] / (1 - gamma)`` (eq. 2): ``(B,)``."""
+        if not callable(reward_fn):
+            raise TdflowError(f"reward_fn must be callable, got {type(reward_fn).__name__}")
         x = self.sample(obs, action, num_samples, z, **kw)
-        r = reward_fn(x.reshape(-1, self.state_dim))
-        r_t = r if isinstance(r, torch.Tensor) else torch.as_tensor(np.asarray(r), dtype=torch.float32)
-        return r_t.to(x.device).float().view(num_samples, -1).mean(0) / (1.0 - self.gamma)
+        n = x.shape[0] * x.shape[1]
+        r_t = _to_tensor(reward_fn(x.reshape(-1, self.state_dim)), "reward_fn's output", x.device)
+        if tuple(r_t.shape) not in ((n,), (n, 1)):
+            raise TdflowError(f"reward_fn's output must have shape ({n},) (one reward per state of the "
+                              f"({n}, {self.state_dim}) batch it was given), got {tuple(r_t.shape)}")
+        return r_t.view(num_samples, -1).mean(0) / (1.0 - self.gamma)
 
     def save(self, path: str | Path) -> None:
         """Write the GHM (online networks, metadata, normalisation) atomically to ``path``."""
@@ -283,9 +336,7 @@ def load(path: str | Path, device: str | torch.device = "cpu") -> GHM:
     except TdflowError as e:
         raise TdflowError(f"checkpoint {path}: {e}") from None
     except (TypeError, ValueError, RuntimeError, KeyError) as e:
-        first = next((line.strip() for line in str(e).splitlines() if line.strip()), "")
-        raise TdflowError(f"checkpoint {path}: its networks do not match its metadata "
-                          f"({type(e).__name__}: {first[:200]})") from None
+        raise TdflowError(f"checkpoint {path}: its networks do not match its metadata ({brief(e)})") from None
     norm = saved_norm(payload)
     return GHM(method, nets.to(dev), meta, torch.as_tensor(norm["mean"]), torch.as_tensor(norm["std"]), dev)
 

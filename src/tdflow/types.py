@@ -16,11 +16,18 @@ def _as_tensor(x: Any, name: str) -> torch.Tensor:
         t = x.detach()
     else:
         try:
-            t = torch.as_tensor(np.asarray(x))
+            arr = np.asarray(x)
         except Exception as e:  # noqa: BLE001 - turned into a one-line error
-            raise TdflowError(f"Transitions.{name}: cannot convert to an array ({e})") from None
+            raise TdflowError(f"Transitions.{name}: cannot convert to an array ({type(e).__name__})") from None
+        if arr.dtype.kind not in "biuf":
+            raise TdflowError(f"Transitions.{name}: expected a real numeric array, got dtype {arr.dtype}")
+        t = torch.as_tensor(arr)
+    if t.is_complex():
+        raise TdflowError(f"Transitions.{name}: expected a real numeric array, got dtype {t.dtype}")
     if t.ndim != 2:
         raise TdflowError(f"Transitions.{name}: expected a 2-D array (N, dim), got shape {tuple(t.shape)}")
+    if t.shape[1] == 0:
+        raise TdflowError(f"Transitions.{name}: has 0 columns (shape {tuple(t.shape)}); each row needs >= 1 value")
     if not torch.is_floating_point(t):
         t = t.to(torch.float32)
     t = t.to(torch.float32)

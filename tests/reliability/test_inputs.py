@@ -247,7 +247,96 @@ LOAD_CASES = [
          ("bad.ckpt", "truncated"), _bytes(lambda b: b[: len(b) // 3])),
 ]
 
-CASES = TRAIN_CASES + LOAD_CASES
+
+def _nan(a: np.ndarray) -> np.ndarray:
+    a = a.copy()
+    a.flat[0] = np.nan
+    return a
+
+
+def _sample(**kw: Any) -> Callable[[Ctx, Any], Any]:
+    def call(c: Ctx, _: Any) -> Any:
+        args: dict[str, Any] = dict(obs=c.obs, action=c.act, num_samples=2)
+        args.update({k: (v(c) if callable(v) else v) for k, v in kw.items()})
+        return c.ghm.sample(**args)
+    return call
+
+
+def _log_prob(**kw: Any) -> Callable[[Ctx, Any], Any]:
+    def call(c: Ctx, _: Any) -> Any:
+        args: dict[str, Any] = dict(x=np.zeros((2, 3, c.data.state_dim), np.float32), obs=c.obs, action=c.act,
+                                    num_steps=2)
+        args.update({k: (v(c) if callable(v) else v) for k, v in kw.items()})
+        return c.ghm.log_prob(**args)
+    return call
+
+
+def _q(reward: Callable[[Any], Any], **kw: Any) -> Callable[[Ctx, Any], Any]:
+    return lambda c, _: c.ghm.q_value(reward, c.obs, c.act, kw.pop("num_samples", 2), num_steps=2, **kw)
+
+
+def _transitions(**kw: Any) -> Callable[[Ctx, Any], Any]:
+    def call(c: Ctx, _: Any) -> Any:
+        args: dict[str, Any] = dict(obs=np.zeros((4, 2)), action=np.zeros((4, 1)), next_obs=np.zeros((4, 2)))
+        args.update(kw)
+        return Transitions(**args)
+    return call
+
+
+GHM_CASES = [
+    Case("sample-n-neg", _sample(num_samples=-1), ("num_samples", "-1")),
+    Case("sample-n-0", _sample(num_samples=0), ("num_samples", "0")),
+    Case("sample-n-float", _sample(num_samples=2.5), ("num_samples", "2.5")),
+    Case("sample-chunk-0", _sample(chunk=0), ("chunk", "0")),
+    Case("sample-num-steps-0", _sample(num_steps=0), ("num_steps", "0")),
+    Case("sample-seed-str", _sample(seed="x"), ("seed", "'x'")),
+    Case("sample-obs-nan", _sample(obs=lambda c: _nan(c.obs)), ("obs", "NaN")),
+    Case("sample-obs-inf", _sample(obs=lambda c: c.obs + np.inf), ("obs", "inf")),
+    Case("sample-action-nan", _sample(action=lambda c: _nan(c.act)), ("action", "NaN")),
+    Case("sample-action-torch-inf", _sample(action=lambda c: torch.full(c.act.shape, float("inf"))),
+         ("action", "inf")),
+    Case("sample-obs-shape", _sample(obs=lambda c: np.zeros((3, c.data.state_dim + 1))), ("obs", "shape")),
+    Case("sample-obs-1d", _sample(obs=lambda c: np.zeros(c.data.state_dim)), ("obs", "shape")),
+    Case("sample-action-rows", _sample(action=lambda c: np.zeros((2, c.data.action_dim))), ("action", "shape")),
+    Case("sample-obs-complex", _sample(obs=lambda c: c.obs.astype(np.complex64)), ("obs", "complex")),
+    Case("sample-obs-torch-complex", _sample(obs=lambda c: torch.zeros(c.obs.shape, dtype=torch.complex64)),
+         ("obs", "complex")),
+    Case("sample-obs-str", _sample(obs=lambda c: [["a", "b"]] * 3), ("obs", "dtype")),
+    Case("sample-obs-ragged", _sample(obs=[[0.0, 1.0], [2.0]]), ("obs",)),
+    Case("sample-z-not-conditioned", _sample(z=lambda c: np.zeros((3, 2))), ("z",)),
+    Case("sample-noise-shape", _sample(noise=torch.zeros(2, 3, 99)), ("noise", "shape")),
+    Case("sample-noise-nan", _sample(noise=lambda c: torch.full((2, 3, c.data.state_dim), float("nan"))),
+         ("noise", "NaN")),
+    Case("log-prob-x-nan", _log_prob(x=lambda c: np.full((2, 3, c.data.state_dim), np.nan)), ("x", "NaN")),
+    Case("log-prob-x-shape", _log_prob(x=lambda c: np.zeros((3, c.data.state_dim))), ("x", "shape")),
+    Case("log-prob-obs-nan", _log_prob(obs=lambda c: _nan(c.obs)), ("obs", "NaN")),
+    Case("log-prob-chunk-0", _log_prob(chunk=0), ("chunk", "0")),
+    Case("log-prob-probes-0", _log_prob(divergence="hutchinson", num_probes=0), ("num_probes", "0")),
+    Case("log-prob-divergence", _log_prob(divergence="trace"), ("divergence", "'trace'")),
+    Case("log-prob-x-complex", _log_prob(x=lambda c: np.zeros((2, 3, c.data.state_dim), np.complex128)),
+         ("x", "complex")),
+    Case("q-reward-wrong-shape", _q(lambda x: np.zeros((len(x), 2))), ("reward_fn", "shape")),
+    Case("q-reward-scalar", _q(lambda x: 1.0), ("reward_fn", "shape")),
+    Case("q-reward-per-condition", _q(lambda x: torch.zeros(3)), ("reward_fn", "shape")),
+    Case("q-reward-nan", _q(lambda x: np.full(len(x), np.nan)), ("reward_fn", "NaN")),
+    Case("q-reward-not-callable", lambda c, _: c.ghm.q_value(3.0, c.obs, c.act, 2), ("reward_fn",)),
+    Case("q-n-0", _q(lambda x: np.zeros(len(x)), num_samples=0), ("num_samples", "0")),
+    Case("transitions-action-dim-0", _transitions(action=np.zeros((4, 0))), ("Transitions.action", "0 columns")),
+    Case("transitions-obs-dim-0", _transitions(obs=np.zeros((4, 0)), next_obs=np.zeros((4, 0))),
+         ("Transitions.obs", "0 columns")),
+    Case("transitions-complex", _transitions(obs=np.zeros((4, 2), np.complex64)), ("Transitions.obs", "complex")),
+    Case("transitions-torch-complex", _transitions(next_obs=torch.zeros(4, 2, dtype=torch.complex64)),
+         ("Transitions.next_obs", "complex")),
+    Case("transitions-nan", _transitions(action=np.full((4, 1), np.nan)), ("Transitions.action", "NaN")),
+    Case("transitions-rows", _transitions(action=np.zeros((3, 1))), ("Transitions.action", "3 rows")),
+    Case("transitions-1d", _transitions(obs=np.zeros(4)), ("Transitions.obs", "2-D")),
+    Case("transitions-dims", _transitions(next_obs=np.zeros((4, 3))), ("Transitions.next_obs", "dim 3")),
+    Case("transitions-empty", _transitions(obs=np.zeros((0, 2)), action=np.zeros((0, 1)), next_obs=np.zeros((0, 2))),
+         ("no rows",)),
+    Case("transitions-str", _transitions(obs=np.array([["a", "b"]] * 4)), ("Transitions.obs", "dtype")),
+]
+
+CASES = TRAIN_CASES + LOAD_CASES + GHM_CASES
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
@@ -325,3 +414,19 @@ def test_good_checkpoint_and_ghm_file_load(ctx: Ctx):
         ghm = tdflow.load(path)
         assert (ghm.state_dim, ghm.action_dim) == (ctx.data.state_dim, ctx.data.action_dim)
         assert bool(torch.isfinite(ghm.sample(ctx.obs, ctx.act, 4, seed=0)).all())
+
+
+def test_valid_door_inputs_still_work(ctx: Ctx):
+    """Lists, numpy and torch inputs of any real dtype, rewards of shape (N,) or (N, 1), seeds as numpy ints."""
+    g, n = ctx.ghm, ctx.obs.shape[0]
+    out = g.sample(ctx.obs.tolist(), torch.zeros(n, ctx.data.action_dim, dtype=torch.float64), 2, seed=np.int64(1),
+                   chunk=4)
+    assert out.shape == (2, n, ctx.data.state_dim)
+    assert g.sample(ctx.obs.astype(np.int32), ctx.act, 1, num_steps=2).shape == (1, n, ctx.data.state_dim)
+    for reward in (lambda x: x[:, 0], lambda x: x[:, :1].numpy()):
+        q = g.q_value(reward, ctx.obs, ctx.act, 3, seed=0, num_steps=2)
+        assert q.shape == (n,) and bool(torch.isfinite(q).all())
+    lp = g.log_prob(out, ctx.obs, ctx.act, num_steps=2, chunk=1)
+    assert lp.shape == (2, n) and bool(torch.isfinite(lp).all())
+    t = Transitions(np.zeros((4, 2), np.float64), np.zeros((4, 1), bool), torch.zeros(4, 2))
+    assert (t.state_dim, t.action_dim) == (2, 1)

@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from tdflow.errors import TdflowError
+from tdflow.errors import TdflowError, brief
 
 FORMAT_VERSION = 1
 
@@ -109,9 +109,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file for the user
-        first = next((line.strip() for line in str(e).splitlines() if line.strip()), "")
-        why = f"{type(e).__name__}: {first[:200]}" if first else type(e).__name__
-        raise TdflowError(f"checkpoint {path}: unreadable, truncated or not a torch file ({why})") from None
+        raise TdflowError(f"checkpoint {path}: unreadable, truncated or not a torch file ({brief(e)})") from None
     if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
         raise TdflowError(f"checkpoint {path}: not a tdflow checkpoint (format {payload.get('format_version')!r})"
                           if isinstance(payload, dict) else f"checkpoint {path}: not a tdflow checkpoint")
