@@ -430,3 +430,21 @@ def test_valid_door_inputs_still_work(ctx: Ctx):
     assert lp.shape == (2, n) and bool(torch.isfinite(lp).all())
     t = Transitions(np.zeros((4, 2), np.float64), np.zeros((4, 1), bool), torch.zeros(4, 2))
     assert (t.state_dim, t.action_dim) == (2, 1)
+
+
+def test_a_save_that_fails_midway_leaves_the_old_checkpoint_intact(ctx: Ctx, monkeypatch):
+    """Atomic writes: a save that dies after writing part of the file (disk full) leaves the previous
+    checkpoint byte-identical and no temporary file behind."""
+    import tdflow.training.checkpoint as ck
+
+    def half_then_fail(obj: Any, f: Any) -> None:
+        Path(f).write_bytes(b"partial")
+        raise OSError("No space left on device")
+
+    before = snapshot(ctx.root)
+    monkeypatch.setattr(ck.torch, "save", half_then_fail)
+    with pytest.raises(OSError):
+        ctx.ghm.save(ctx.ckpt)
+    assert snapshot(ctx.root) == before
+    monkeypatch.undo()
+    assert tdflow.load(ctx.ckpt).state_dim == ctx.data.state_dim
