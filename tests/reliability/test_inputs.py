@@ -138,6 +138,8 @@ TRAIN_CASES = [
     Case("train-device", _t(device="tpu"), ("device", "'tpu'")),
     Case("train-data-type", lambda c, _: tdflow.train(np.zeros((3, 2)), c.policy, preset="tiny", steps=2),
          ("data", "ndarray")),
+    Case("train-callback-not-callable", _t(callback=5), ("callback", "int")),
+    Case("train-z-sampler-not-callable", _t(z_sampler="fb"), ("z_sampler", "str")),
     Case("train-policy-not-callable", lambda c, _: tdflow.train(c.data, 3, preset="tiny", steps=2), ("policy",)),
     Case("train-policy-bad-shape",
          lambda c, _: tdflow.train(c.data, lambda o: np.zeros((len(o), 5)), preset="tiny", steps=2, progress=False),
@@ -193,9 +195,21 @@ def _set(path: str, value: Any) -> Callable[[dict[str, Any]], None]:
 
 
 class _Evil:
+    """Unpickling it would run a shell command that creates ``path`` (inside the case's folder, which the
+    snapshot watches)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
     def __reduce__(self):
         import os
-        return (os.system, ("touch pwned",))
+        import shlex
+        return (os.system, (f"touch {shlex.quote(str(self.path))}",))
+
+
+def _malicious(c: Ctx) -> Path:
+    torch.save({"format_version": 1, "meta": _Evil(c.root / "pwned")}, c.root / "bad.ckpt")
+    return c.root / "bad.ckpt"
 
 
 def _load(c: Ctx, p: Path) -> Any:
@@ -209,8 +223,9 @@ LOAD_CASES = [
     Case("load-truncated-half", _load, ("bad.ckpt", "truncated"), _bytes(lambda b: b[: len(b) // 2])),
     Case("load-truncated-10-bytes", _load, ("bad.ckpt", "truncated"), _bytes(lambda b: b[:10])),
     Case("load-garbage", _load, ("bad.ckpt", "unreadable"), _bytes(lambda b: b"not a checkpoint\n" * 50)),
-    Case("load-malicious-pickle", _load, ("bad.ckpt", "unreadable"),
-         lambda c: (torch.save({"format_version": 1, "x": _Evil()}, c.root / "bad.ckpt"), c.root / "bad.ckpt")[1]),
+    Case("load-malicious-pickle", _load, ("bad.ckpt", "unreadable"), _malicious),
+    Case("resume-from-malicious-pickle", lambda c, p: train(c, checkpoint=p, resume=True, steps=6),
+         ("bad.ckpt", "unreadable"), _malicious),
     Case("load-not-a-dict", _load, ("bad.ckpt", "not a tdflow checkpoint"),
          lambda c: (torch.save([1, 2, 3], c.root / "bad.ckpt"), c.root / "bad.ckpt")[1]),
     Case("load-no-format", _load, ("bad.ckpt", "not a tdflow checkpoint"), _edited(lambda p: p.pop("format_version"))),
