@@ -160,6 +160,16 @@ def test_row_overrides_are_preset_then_method_then_variant() -> None:
     assert p.row_overrides("td-cfm", Variant("w")) == {"steps": 5, "lr": 1.0}
 
 
+def test_cpu_td2_cfm_bootstrap_uses_two_ode_steps_and_nothing_else_changes() -> None:
+    q = get_preset("quality", "cpu")
+    v = q.variants[0]
+    assert q.row_overrides("td2-cfm", v)["train_ode_steps"] == 2
+    assert "train_ode_steps" not in q.row_overrides("td-cfm", v)  # other methods keep the method default 10
+    assert "train_ode_steps" not in get_preset("quality", "paper").row_overrides("td2-cfm", v)
+    ode = get_preset("ode-steps", "cpu")
+    assert [ode.row_overrides("td2-cfm", w)["train_ode_steps"] for w in ode.variants] == [2, 5, 10, 20]
+
+
 def test_every_experiment_has_paper_and_cpu_presets() -> None:
     for exp in ("table1", "horizon", "ode-steps", "curved", "quality"):
         paper, cpu = PRESETS[(exp, "paper")], PRESETS[(exp, "cpu")]

@@ -148,9 +148,16 @@ _PAPER = dict(ghm_preset="paper", data=DataSpec(), policy=PolicySpec("paper"), e
 # maze RND explorer covers every room >= 95% at 200k, but the bottom-right room only ~49% at 100k), 32 x 1024 eval.
 _CPU_EVAL = EvalSpec(num_starts=32, num_samples=1024)
 _CPU_NET = (("batch_size", 128), ("widths", (128, 128, 128)), ("cond_widths", (128, 128)))
+# TD²-CFM's bootstrap at cpu scale integrates the target flow in 2 midpoint steps instead of 10: measured with
+# `tdflow bench accuracy` on validation starts (3 seeds, docs/methods.md "Accuracy per compute"), the same W1,
+# MSE(V) and V̂ at every milestone up to 5k steps, for 1.5-2.3x less CPU per step. The paper preset keeps 10
+# (Table 10 loses accuracy at 2 steps after 3M steps); the other methods keep 10 until measured.
+TD2_CFM_CPU: tuple[tuple[str, Any], ...] = (("train_ode_steps", 2),)
 _CPU = dict(ghm_preset="cpu", ghm_overrides=(("steps", 10_000), *_CPU_NET),
+            method_overrides=(("td2-cfm", TD2_CFM_CPU),),
             data=DataSpec(steps=200_000, preset="cpu"), policy=PolicySpec("cpu"), eval=_CPU_EVAL, seeds=3,
-            note="cpu scale: 10k GHM steps (batch 128, width 128, auto target rate 0.05), TD3 cpu preset, "
+            note="cpu scale: 10k GHM steps (batch 128, width 128, auto target rate 0.05; TD²-CFM's bootstrap in 2 "
+                 "midpoint steps), TD3 cpu preset, "
                  "200k RND steps, 32 starts x 1024 samples (the paper: 64 x 2048)")
 
 # tiny: for tests only; runs in seconds and means nothing.
