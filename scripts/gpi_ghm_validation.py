@@ -1,4 +1,4 @@
-"""Does a better-trained policy-conditioned GHM fix GHM-GPI on the maze? (issue 5, validation seeds only)
+"""Does a better-trained policy-conditioned GHM fix GHM-GPI on the maze? (validation seeds only)
 
 Usage: python scripts/gpi_ghm_validation.py OUT_DIR MAZE_DATA_DIR [--steps 24000] [--ghms 6k,long] [--crn]
 Trains (once, cached in OUT_DIR/models) a TD²-CFM GHM of the seed-0 FB of `tdflow gpi-study maze --preset cpu`

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 6's GPU table and issue 5's paper-setting planning latency in one prepared run (<= 10 minutes) on a lent device machine, whose image has
+# The speed bench's GPU table and the paper-setting planning latency in one prepared run (<= 10 minutes) on a lent device machine, whose image has
 # PyTorch (CUDA) but not MuJoCo/POT: nothing imported here needs them. Written before any GPU was
 # lent to this project; it has only been run here with --device cpu --quick. Usage, from the repo root:
 #     bash scripts/gpu_check.sh            # writes $OUT (device tool) or runs/gpu
@@ -20,7 +20,7 @@ timeout 420 python3 -m tdflow.cli bench speed --device "$dev" ${extra:---presets
 timeout 150 python3 -m tdflow.cli bench speed --device "$dev" --presets tiny --methods mc-cfm --precisions fp32 \
     --no-reference --scaling --scaling-preset $base ${QUICK:+--quick} --repeats 5 \
     --json "$out/scaling.json" 2>&1 | grep -v Warning | tee "$out/scaling.txt"
-# Issue 5: one GPI planning step at the paper's settings (256 candidates x 128 samples, paper-multi GHM,
+# One GPI planning step at the paper's settings (256 candidates x 128 samples, paper-multi GHM,
 # Table 8 FB; untrained networks of those sizes, no simulator needed), per planning domain and precision.
 study=paper; [ -n "$QUICK" ] && study=tiny
 for dom in maze walker cheetah; do

@@ -38,7 +38,7 @@ def world():
 
 
 def test_real_divergence_keeps_a_finite_checkpoint(tmp_path, world):
-    """The issue's reproduction: td-cfm at lr = 0.1 blows up within ~70 steps."""
+    """A known divergence: td-cfm at lr = 0.1 blows up within ~70 steps."""
     w, d = world
     ckpt = tmp_path / "div.ckpt"
     with pytest.raises(tdflow.TdflowError) as e:

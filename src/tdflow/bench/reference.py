@@ -1,4 +1,4 @@
-"""A plain reference implementation of the TD²-CFM train step, for ``tdflow bench speed`` (issue 6 (d)).
+"""A plain reference implementation of the TD²-CFM train step, for ``tdflow bench speed``.
 
 It is written the way a first implementation would be, so the real path can be measured against it:
 

@@ -1,4 +1,4 @@
-"""``tdflow bench speed``: how close the GHM train step runs to the machine's matmul rate (issue 6).
+"""``tdflow bench speed``: how close the GHM train step runs to the machine's matmul rate.
 
 In one run it measures
 

@@ -241,7 +241,7 @@ def curved_section(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def precision_section(rows: list[dict[str, Any]]) -> list[str]:
-    """fp32 against bf16 autocast on the same seeds (issue 6: bf16 only where accuracy holds)."""
+    """fp32 against bf16 autocast on the same seeds (bf16 only where accuracy holds)."""
     body, _ = paired_deltas(rows, "fp32", "bf16")
     return ["## Precision: fp32 against bf16 autocast, Δ = bf16 − fp32 paired by seed", "",
             "| Task | Method | metric | fp32 | bf16 | Δ |", "|" + "---|" * 6, *body, ""]

@@ -2,7 +2,7 @@
 
 Example::
 
-    tdflow train-fb maze --data /tmp/maze_rnd --preset cpu --out policies/fb-maze_s0.safetensors
+    tdflow train-fb maze --data datasets/maze/rnd --preset cpu --out policies/fb-maze_s0.safetensors
 
 After training it prints the orthonormality error of B on the data and, for every task of the domain,
 the return of ``pi_{w_r}`` (``w_r`` inferred from up to ``reward_samples`` reward-relabelled

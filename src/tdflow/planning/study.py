@@ -79,7 +79,7 @@ class StudyPreset:
         return f"gpi-{self.domain}/{self.scale}"
 
 
-# The policy-conditioned GHM: 24k steps (was 6k until session 5). On the maze's validation episodes (env
+# The policy-conditioned GHM: 24k steps (6k before 2026-12-13). On the maze's validation episodes (env
 # seeds 5000-5001, never the reporting ones) the 24k-step GHM raised GHM-GPI on 7 of 8 tasks
 # (docs/planning_study.md); it trained at ~96 ms a step on one core of an AMX CPU in bf16 + torch.compile
 # (2,311 s CPU). The precision is TrainConfig's default amp="auto" (bf16 where the hardware runs it faster,

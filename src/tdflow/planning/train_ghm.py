@@ -2,7 +2,7 @@
 
 Example::
 
-    tdflow train-ghm maze --fb policies/fb-maze_s0.safetensors --data /tmp/maze_rnd --preset cpu \\
+    tdflow train-ghm maze --fb policies/fb-maze_s0.safetensors --data datasets/maze/rnd --preset cpu \\
         --out models/ghm-maze_g0.99.pt
     tdflow train-ghm maze --fb policies/fb-maze_s0.safetensors --gamma 0.95 --out models/ghm-maze_g0.95.pt
 

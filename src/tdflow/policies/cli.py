@@ -2,7 +2,7 @@
 
 Example::
 
-    tdflow train-policy maze-loop --data /tmp/maze_rnd --preset cpu --out policies/maze-loop.safetensors
+    tdflow train-policy maze-loop --data datasets/maze/rnd --preset cpu --out policies/maze-loop.safetensors
 
 After training it prints the policy's return over ``--episodes`` simulator episodes next to a uniform
 random policy's return on the same start states (mean ± std).
