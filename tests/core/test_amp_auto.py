@@ -18,7 +18,6 @@ import dataclasses
 import math
 import time
 
-import numpy as np
 import pytest
 import torch
 
@@ -27,6 +26,8 @@ from tdflow.config import PRESETS, TrainConfig, get_preset
 from tdflow.errors import TdflowError
 from tdflow.training import precision
 from tdflow.training.precision import resolve_amp
+
+from .toy import toy_data, toy_policy
 
 CPU = torch.device("cpu")
 
@@ -56,14 +57,10 @@ def _auto_lines(err: str) -> list[str]:
 
 
 def _data(n: int = 256, seed: int = 0) -> tdflow.Transitions:
-    g = torch.Generator().manual_seed(seed)
-    s = torch.randn(n, 2, generator=g)
-    a = torch.rand(n, 1, generator=g) * 2 - 1
-    return tdflow.Transitions(s, a, 0.9 * s + 0.1 * a + 0.1 * torch.randn(n, 2, generator=g))
+    return toy_data(n, seed)
 
 
-def _policy(obs):
-    return np.clip(-0.5 * np.asarray(obs)[:, :1], -1, 1)
+_policy = toy_policy
 
 
 TRAIN = {"method": "td2-cfm", "gamma": 0.9, "steps": 3, "preset": "tiny", "progress": False, "device": "cpu",

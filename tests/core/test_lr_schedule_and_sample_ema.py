@@ -10,16 +10,9 @@ import tdflow
 from tdflow.config import lr_factor
 from tdflow.errors import TdflowError
 
+from .toy import toy_data, toy_policy
 
-def _data(n=512, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    s = torch.randn(n, 2, generator=g)
-    a = torch.rand(n, 1, generator=g) * 2 - 1
-    return tdflow.Transitions(s, a, 0.9 * s + 0.1 * a + 0.1 * torch.randn(n, 2, generator=g))
-
-
-def policy(obs):
-    return np.clip(-0.5 * np.asarray(obs)[:, :1], -1, 1)
+_data, policy = toy_data, toy_policy
 
 
 KW = dict(method="td2-cfm", gamma=0.9, preset="tiny", progress=False, device="cpu", seed=0)

@@ -13,17 +13,9 @@ from tdflow.methods import METHODS, get_method
 from tdflow.seeding import seed_everything
 from tdflow.training.trainer import DeviceData, Trainer
 
+from .toy import toy_data, toy_policy
 
-def _data(n=512, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    s = torch.randn(n, 2, generator=g)
-    a = torch.rand(n, 1, generator=g) * 2 - 1
-    sp = 0.9 * s + 0.1 * a + 0.1 * torch.randn(n, 2, generator=g)
-    return tdflow.Transitions(s, a, sp)
-
-
-def policy(obs):
-    return np.clip(-0.5 * np.asarray(obs)[:, :1], -1, 1)
+_data, policy = toy_data, toy_policy
 
 
 def _trainer(name, steps=4):
