@@ -28,6 +28,9 @@ class TrainConfig:
     adam_eps: float = 1e-4
     ema: float | None = None
     """Target-network rate ``1 - zeta``. ``None`` = :func:`auto_ema` (tied to ``steps`` and ``gamma``)."""
+    ema_final: float | None = None
+    """Target-rate decay: the rate falls geometrically from ``ema`` at the first step to ``ema_final`` at the
+    last (:func:`ema_factor`); ``None`` keeps it constant. Fast early turnovers, precise late fits."""
     amp: str = "auto"
     """``"none"`` (fp32), ``"bf16"`` (autocast of the forward passes; master weights stay fp32) or ``"auto"``:
     bf16 where the hardware runs it faster (CUDA with bf16 support; a CPU whose bf16 matmuls beat fp32 by
@@ -75,6 +78,16 @@ def lr_factor(schedule: str, step: int, steps: int, warmup: float, final: float)
 
 
 LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
+
+
+def ema_at(ema: float, ema_final: float | None, step: int, steps: int) -> float:
+    """Target rate at ``step`` (0-based) of ``steps``: ``ema`` throughout, or with ``ema_final`` the geometric
+    interpolation ``ema * (ema_final / ema) ** (step / (steps - 1))`` (equal ratios per step, so the number of
+    target turnovers ``sum(rate)`` is spread evenly in log-rate)."""
+    if ema_final is None or steps <= 1:
+        return ema
+    q = min(1.0, step / (steps - 1))
+    return float(ema * (ema_final / ema) ** q)
 
 
 def auto_ema(gamma: float, steps: int, turnovers_per_horizon: float = 6.0,

@@ -85,6 +85,8 @@ def validate_train_config(cfg: TrainConfig) -> None:
     check_number("adam_eps", cfg.adam_eps, 0.0, lo_open=True)
     if cfg.ema is not None:
         check_number("ema", cfg.ema, 0.0, 1.0, lo_open=True)
+    if cfg.ema_final is not None:
+        check_number("ema_final", cfg.ema_final, 0.0, 1.0, lo_open=True)
     if cfg.sample_ema is not None:
         check_number("sample_ema", cfg.sample_ema, 0.0, 1.0, lo_open=True)
     check_bool("compile", cfg.compile)
@@ -105,6 +107,7 @@ _METHOD_RANGES: dict[str, dict[str, Any]] = {
     "beta_min": {"lo": 0.0, "lo_open": True},
     "beta_max": {"lo": 0.0, "lo_open": True},
     "clip_x0": {"lo": 0.0, "lo_open": True},
+    "time_power": {"lo": 0.0, "lo_open": True},
     "penalty_start": {"lo": 0.0},
     "penalty_end": {"lo": 0.0},
     "beta2_start": {"lo": 0.0, "hi": 1.0, "hi_open": True},

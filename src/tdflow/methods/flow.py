@@ -23,6 +23,10 @@ class FlowConfig:
     """Midpoint steps for the bootstrap integration during training (dt = 0.1)."""
     eval_ode_steps: int = 10
     """Midpoint steps for sampling and for the likelihood ODE (dt = 0.1)."""
+    time_power: float = 1.0
+    """Training flow times ``t = u ** (1 / time_power)``, ``u ~ U[0, 1)``: density ``p t^(p-1)``. 1 is the
+    paper's uniform times; ``p > 1`` weights the regression towards ``t -> 1``, where a thin target's field
+    is steep. Any positive density keeps the minimiser (the marginal field at every t)."""
 
 
 def field_fn(net: VectorField, cond: torch.Tensor, repeat: int = 1) -> VelocityFn:
@@ -37,9 +41,12 @@ def field_fn(net: VectorField, cond: torch.Tensor, repeat: int = 1) -> VelocityF
     return lambda x, t: net(x, t, encoded=encoded)
 
 
-def sample_times(batch: int, generator: torch.Generator | None, device: torch.device) -> torch.Tensor:
-    """Flow times ``t ~ U[0, 1)``, one per sample, shared by the one-step and bootstrap terms."""
-    return torch.rand(batch, generator=generator, device=device)
+def sample_times(batch: int, generator: torch.Generator | None, device: torch.device,
+                 power: float = 1.0) -> torch.Tensor:
+    """Flow times ``(B,)``, one per sample, shared by the one-step and bootstrap terms: ``t ~ U[0, 1)``, or
+    with ``power = p`` the density ``p t^(p-1)`` on [0, 1) (``t = u^(1/p)``)."""
+    u = torch.rand(batch, generator=generator, device=device)
+    return u if power == 1.0 else u.pow(1.0 / power)
 
 
 class FlowMethod(Method):

@@ -32,7 +32,7 @@ class MCCFM(FlowMethod):
     uses_target = False
 
     def loss(self, group: str, nets, target, batch: Batch, ctx: Context):
-        t = sample_times(batch.obs.shape[0], ctx.generator, batch.obs.device)
+        t = sample_times(batch.obs.shape[0], ctx.generator, batch.obs.device, self.cfg.time_power)
         x_0 = self.noise(batch.next_obs, ctx.generator)
         return mc_cfm_loss(field_fn(nets["field"], batch.cond), self.path, batch.next_obs, t, x_0)
 

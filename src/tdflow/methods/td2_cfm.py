@@ -41,7 +41,7 @@ class TD2CFM(FlowMethod):
     name = "td2-cfm"
 
     def loss(self, group: str, nets, target, batch: Batch, ctx: Context):
-        t = sample_times(batch.obs.shape[0], ctx.generator, batch.obs.device)
+        t = sample_times(batch.obs.shape[0], ctx.generator, batch.obs.device, self.cfg.time_power)
         x0_one, x0_boot = self.noise(batch.next_obs, ctx.generator), self.noise(batch.next_obs, ctx.generator)
         return td2_cfm_loss(
             field_fn(nets["field"], batch.cond, repeat=2), field_fn(target["field"], batch.next_cond),

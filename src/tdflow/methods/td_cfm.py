@@ -42,7 +42,7 @@ class TDCFM(FlowMethod):
     coupled = False
 
     def loss(self, group: str, nets, target, batch: Batch, ctx: Context):
-        t = sample_times(batch.obs.shape[0], ctx.generator, batch.obs.device)
+        t = sample_times(batch.obs.shape[0], ctx.generator, batch.obs.device, self.cfg.time_power)
         x0_one = self.noise(batch.next_obs, ctx.generator)
         x0_boot = self.noise(batch.next_obs, ctx.generator)
         x0_path = x0_boot if self.coupled else self.noise(batch.next_obs, ctx.generator)

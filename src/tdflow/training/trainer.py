@@ -16,7 +16,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from tdflow.config import TrainConfig, lr_factor
+from tdflow.config import TrainConfig, ema_at, lr_factor
 from tdflow.errors import TdflowError
 from tdflow.methods.base import Batch, Context, Method
 from tdflow.training.checkpoint import save_checkpoint
@@ -181,7 +181,8 @@ class Trainer:
             metrics.update(m)
         with torch.no_grad():
             # theta_bar <- zeta theta_bar + (1 - zeta) theta, for all parameters at once.
-            torch._foreach_lerp_(self._target_params, self._online_params, self.ema)
+            rate = ema_at(self.ema, self.cfg.ema_final, self.step, self.cfg.steps)
+            torch._foreach_lerp_(self._target_params, self._online_params, rate)
             if self._target_eval is not self.target:
                 torch._foreach_copy_(self._target_eval_params, self._target_params)
             if self.averaged is not None:
