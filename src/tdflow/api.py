@@ -23,11 +23,13 @@ from tdflow.methods import get_method
 from tdflow.methods.base import Method, make_cond
 from tdflow.models.vector_field import NetConfig
 from tdflow.seeding import seed_everything
+from tdflow.training import provenance
 from tdflow.training.checkpoint import load_checkpoint, save_checkpoint
 from tdflow.training.precision import check_amp, resolve_amp, trained_amp
 from tdflow.training.trainer import DeviceData, Trainer
 from tdflow.types import Transitions
 from tdflow.validation import (
+    check_bool,
     check_int,
     validate_checkpoint_target,
     validate_method_config,
@@ -424,19 +426,55 @@ def expected_configs(preset: str, method: str, overrides: dict[str, Any]) -> tup
     return dataclasses.asdict(cfg), dataclasses.asdict(mcfg)
 
 
-def _check_resume_configs(checkpoint: str | Path, saved: dict[str, Any], meta: dict[str, Any]) -> None:
-    """One-line error when a checkpoint was trained with other settings than the run resuming it."""
-    diff = config_difference(saved, meta["train_config"], meta["method_config"], _RESUMABLE_CHANGES)
-    if diff:
+_FORCE_HINT = "pass force_resume=True / --force-resume to resume anyway, or start a fresh run"
+
+
+def _check_resume(checkpoint: str | Path, saved: dict[str, Any], meta: dict[str, Any], force: bool) -> None:
+    """Compare a checkpoint with the run resuming it; on a match (or with ``force``) record the provenance.
+
+    What can never be resumed (another method, dims or network) is refused with one line. What a run could
+    continue from but would then not be the run it claims to be (another gamma, setting, seed, data or
+    policy) is refused with one line naming each difference unless ``force``; a forced resume says so on
+    stderr and keeps the checkpoint's provenance in ``meta["provenance_history"]``. A checkpoint written
+    before provenance was recorded resumes with a one-line notice.
+    """
+    for key in ("method", "state_dim", "action_dim", "z_dim"):
+        if saved.get(key, 0 if key == "z_dim" else None) != meta[key]:
+            raise TdflowError(f"checkpoint {checkpoint}: {key} is {saved.get(key)!r}, "
+                              f"this run has {meta[key]!r}; cannot resume")
+    old_net, new_net = saved["train_config"].get("net"), meta["train_config"]["net"]
+    if old_net != new_net:
+        raise TdflowError(f"checkpoint {checkpoint}: its network is {old_net!r}, this run's is {new_net!r}; "
+                          f"cannot resume")
+    diffs = []
+    if saved["gamma"] != meta["gamma"]:
+        diffs.append(f"gamma is {saved['gamma']!r}, this run has {meta['gamma']!r}")
+    if (diff := config_difference(saved, meta["train_config"], meta["method_config"], _RESUMABLE_CHANGES)):
         k, old, new = diff
-        raise TdflowError(f"checkpoint {checkpoint}: {k} is {old!r}, this run has {new!r}; "
-                          f"cannot resume (start a fresh run or use the checkpoint's settings)")
+        diffs.append(f"{k} is {old!r}, this run has {new!r}")
+    if "seed" in saved and saved["seed"] != meta["seed"]:
+        diffs.append(f"seed is {saved['seed']!r}, this run has {meta['seed']!r}")
+    old_prov = saved.get("provenance")
+    if isinstance(old_prov, dict):
+        diffs += provenance.differences(old_prov, meta["provenance"])
+    history = list(saved.get("provenance_history") or [])
+    if diffs and not force:
+        raise TdflowError(f"checkpoint {checkpoint}: {'; '.join(diffs)}; cannot resume ({_FORCE_HINT})")
+    if not isinstance(old_prov, dict):
+        print(f"tdflow: resuming {checkpoint}, which records no provenance (an older tdflow wrote it): its data "
+              f"and policy are not checked", file=sys.stderr, flush=True)
+        history.append({"step": int(saved.get("step", 0)), "provenance": None, "forced": diffs})
+    elif diffs:
+        print(f"tdflow: force_resume: resuming {checkpoint} although {'; '.join(diffs)}; its provenance is kept "
+              f"in meta['provenance_history']", file=sys.stderr, flush=True)
+        history.append({"step": int(saved.get("step", 0)), "provenance": old_prov, "forced": diffs})
+    meta["provenance_history"] = history
 
 
 def train(
     data: Transitions, policy: Policy, method: str = "td2-cfm", gamma: float = 0.99, steps: int | None = None,
     seed: int = 0, device: str | torch.device = "auto", *, preset: str = "cpu", log_dir: str | Path | None = None,
-    checkpoint: str | Path | None = None, resume: bool = False, progress: bool = True,
+    checkpoint: str | Path | None = None, resume: bool = False, force_resume: bool = False, progress: bool = True,
     z_sampler: Callable[[int, torch.Generator], torch.Tensor] | None = None,
     callback: Callable[[Trainer], None] | None = None, **overrides: Any,
 ) -> GHM:
@@ -458,7 +496,10 @@ def train(
         device: ``"cpu"``, ``"cuda"`` or ``"auto"``.
         preset: a name in ``tdflow.config.PRESETS`` (``"cpu"`` by default; ``"paper"`` for Table 5).
         log_dir: CSV + TensorBoard logs. checkpoint: checkpoint path; with ``resume=True`` training
-            continues from it.
+            continues from it. The checkpoint records the run's provenance (fingerprints of the data and
+            the policy, the seed and the settings: ``tdflow.training.provenance``); resuming with other ones
+            is refused with one line naming what differs, unless ``force_resume=True``, which resumes and
+            keeps the checkpoint's provenance in ``meta["provenance_history"]``.
         callback: called as ``callback(trainer)`` after every training step (e.g. to evaluate at milestones:
             ``trainer.step``, ``trainer.sampling_nets``; see ``tdflow.bench.accuracy``).
         **overrides: any field of TrainConfig, NetConfig or the method's config.
@@ -478,6 +519,8 @@ def train(
     validate_method_config(mcfg)
     check_amp(cfg.amp)
     seed = check_int("seed", seed, minimum=0)
+    check_bool("resume", resume)
+    check_bool("force_resume", force_resume)
     validate_checkpoint_target(checkpoint, cfg)
     if not callable(policy):
         raise TdflowError(f"policy must be callable, got {type(policy).__name__}")
@@ -493,15 +536,22 @@ def train(
     z_dim, next_action, next_action_fn = 0, None, None
     if z_sampler is None:
         next_action = _policy_actions(policy, data.next_obs, data.action_dim).to(dev)
+        probe = next_action[provenance.probe_index(len(data)).to(dev)]
     else:
         # with a z_sampler, `policy` is a family policy(obs, z) (checked on a probe batch by _policy_family)
         z_dim, next_action_fn = _policy_family(policy, z_sampler, data, mean.to(dev), std.to(dev), dev)  # type: ignore[arg-type]
+        probe = provenance.family_probe(policy, z_sampler, data.next_obs, dev)  # type: ignore[arg-type]
     ema = cfg.ema if cfg.ema is not None else auto_ema(gamma, cfg.steps)
     method_obj = cls(mcfg, cfg.net)
     nets = method_obj.build(data.state_dim, data.state_dim + data.action_dim + z_dim).to(dev)
     meta = {"method": method, "gamma": gamma, "state_dim": data.state_dim, "action_dim": data.action_dim,
             "z_dim": z_dim, "seed": seed, "method_config": dataclasses.asdict(mcfg),
             "train_config": dataclasses.asdict(cfg), "amp_resolved": amp, "norm": {"mean": mean, "std": std}}
+    # What this run is trained on (checked when it resumes): data, policy, seed and settings.
+    meta["provenance"] = provenance.make(
+        provenance.data_fingerprint(data.obs, data.action, data.next_obs), provenance.policy_fingerprint(probe),
+        seed, provenance.config_fingerprint(gamma, dataclasses.asdict(cfg), dataclasses.asdict(mcfg),
+                                            _RESUMABLE_CHANGES))
     dd = DeviceData(to_device((data.obs - mean) / std, dev), to_device(data.action, dev),
                     to_device((data.next_obs - mean) / std, dev), next_action, z_sampler, next_action_fn)
     run_cfg = dataclasses.replace(cfg, amp=amp)
@@ -510,11 +560,7 @@ def train(
     if resume and checkpoint is not None and Path(checkpoint).exists():
         payload = load_checkpoint(checkpoint, map_location=dev)
         check_payload(checkpoint, payload, ("nets", "target", "averaged"))
-        for key in ("method", "state_dim", "action_dim", "gamma", "z_dim"):
-            if payload["meta"].get(key) != meta[key]:
-                raise TdflowError(f"checkpoint {checkpoint}: {key} is {payload['meta'].get(key)!r}, "
-                                  f"this run has {meta[key]!r}; cannot resume")
-        _check_resume_configs(checkpoint, payload["meta"], meta)
+        _check_resume(checkpoint, payload["meta"], meta, force_resume)
         if (was := trained_amp(payload["meta"])) != amp:
             print(f"tdflow: resuming {checkpoint} (trained so far with amp={was!r}) with amp={amp!r}",
                   file=sys.stderr, flush=True)

@@ -44,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="training checkpoint file (written every --checkpoint-every steps)")
     parser.add_argument("--checkpoint-every", type=int, default=500, help="checkpoint cadence (default 500)")
     parser.add_argument("--resume", action="store_true", help="continue from --checkpoint if it exists")
+    parser.add_argument("--force-resume", action="store_true",
+                        help="with --resume: continue even if the checkpoint was trained on other data, FB model, "
+                             "seed or settings (both provenances are recorded in the GHM file)")
     parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
@@ -91,13 +94,16 @@ def run(args: argparse.Namespace) -> int:
     gamma = check_gamma(args.gamma)
     if args.resume and not args.checkpoint:
         raise TdflowError("--resume needs --checkpoint FILE")
+    if args.force_resume and not args.resume:
+        raise TdflowError("--force-resume needs --resume")
     ckpt: dict[str, Any] = {}
     if args.checkpoint:
         from tdflow.config import get_preset
 
         every = max(1, args.checkpoint_every)
         # the trainer checkpoints only on logging steps: log on a divisor of both cadences
-        ckpt = dict(checkpoint=args.checkpoint, resume=args.resume, checkpoint_every=every,
+        ckpt = dict(checkpoint=args.checkpoint, resume=args.resume, force_resume=args.force_resume,
+                    checkpoint_every=every,
                     log_every=math.gcd(get_preset(args.preset).log_every, every))
     torch.set_num_threads(max(1, args.threads))
     device = resolve_device(args.device)
