@@ -1,10 +1,15 @@
 """Memory-mapped offline datasets of ExORL episodes: ``tdflow.data.load``.
 
 On the first load of a folder the episodes are converted into contiguous ``.npy`` files in
-``<buffer>/.tdflow_cache/<key>/`` (key = hash of the episode files' names, sizes and mtimes), which are
-then opened with ``np.load(mmap_mode="r")``. Later loads open the same files instantly, and 10M
-transitions never have to fit in RAM. GHM states and relabelled rewards are derived lazily and cached
-next to them (their file names also hash the ``tdflow.envs`` sources, so a changed reward is recomputed).
+``<buffer>/.tdflow_cache/<key>/`` (key = hash of the episode files' names, sizes, mtimes and contents, see
+:func:`file_signature`), which are then opened with ``np.load(mmap_mode="r")``. Later loads open the same
+files instantly, and 10M transitions never have to fit in RAM. GHM states and relabelled rewards are
+derived lazily and cached next to them (their file names also hash the ``tdflow.envs`` sources, so a
+changed reward is recomputed).
+
+The cache heals itself: an entry whose files are missing, truncated, unreadable or of the wrong shape is
+rebuilt with a one-line notice on stderr instead of failing, and the temporary folders and files of builds
+that were killed are removed once their process is gone.
 
 Alignment (ExORL): transition ``k`` of an episode is ``(observation[k-1], action[k], observation[k])``
 with reward ``reward[k]``; the reset row's zero action is dropped, and no transition crosses an episode.
@@ -12,10 +17,12 @@ with reward ``reward[k]``; the reset row's zero action is dropped, and no transi
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import shutil
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +36,8 @@ from tdflow.data.exorl import find_buffer, list_episodes, parse_episode_name, re
 from tdflow.errors import TdflowError
 
 CACHE_DIR = ".tdflow_cache"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: the key hashes each episode file's first and last bytes too
+HEAD_BYTES, TAIL_BYTES = 4096, 16384
 CHUNK = 200_000  # rows per chunk when deriving GHM states / rewards
 # name -> (dtype, source key in the episode, row offset: 0 = s (rows 0..L-1), 1 = s' (rows 1..L))
 _FIELDS: dict[str, tuple[type, str, int]] = {
@@ -152,9 +160,7 @@ def load(path: str | Path, task: str | None = None, domain: str | None = None,
             raise TdflowError(f"task {task!r} belongs to domain {task_domain!r}, not {domain!r}")
     if domain is not None:
         ea.check_domain(domain)
-    cache = _build_cache(folder, files, progress)
-    arrays = {k: np.load(cache / f"{k}.npy", mmap_mode="r") for k in (*_FIELDS, "episode", "step")}
-    info = json.loads((cache / "info.json").read_text())
+    cache, info, arrays = _open_or_rebuild(folder, files, progress)
     dataset_domain = _resolve_domain(folder, info, domain)
     if task is not None and ea.domain_of(task) != dataset_domain:
         raise TdflowError(f"task {task!r} is not a task of this dataset's domain {dataset_domain!r} ({folder})")
@@ -173,12 +179,113 @@ def load(path: str | Path, task: str | None = None, domain: str | None = None,
     return ds
 
 
+def file_signature(path: Path) -> str:
+    """``name:size:mtime:digest`` of one episode file, ``digest`` a BLAKE2b hash of its first 4 KiB and last
+    16 KiB.
+
+    An episode is a zip archive (``.npz``) whose central directory, at the end of the file, holds the CRC-32 of
+    every member's data; its first bytes are the first member's header, with its CRC-32 too. So rewriting any
+    array of an episode changes the hashed bytes even when the size and mtime stay the same (a copy with
+    ``cp --preserve``, ``rsync -t``, a restored backup, a coarse-mtime file system), at the cost of reading
+    20 KiB per file rather than all of it.
+    """
+    st = path.stat()
+    h = hashlib.blake2b(digest_size=12)
+    with open(path, "rb") as f:
+        h.update(f.read(HEAD_BYTES))
+        if st.st_size > HEAD_BYTES:
+            f.seek(max(HEAD_BYTES, st.st_size - TAIL_BYTES))
+            h.update(f.read(TAIL_BYTES))
+    return f"{path.name}:{st.st_size}:{st.st_mtime_ns}:{h.hexdigest()}"
+
+
 def _cache_key(files: list[Path]) -> str:
     h = hashlib.sha1(f"tdflow-cache-v{CACHE_VERSION}".encode())
     for f in files:
-        st = f.stat()
-        h.update(f"{f.name}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+        h.update(f"{file_signature(f)}\n".encode())
     return h.hexdigest()[:20]
+
+
+def _notice(msg: str) -> None:
+    print(f"tdflow: {msg}", file=sys.stderr, flush=True)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True  # exists (another user's), or cannot tell: keep its files
+    return True
+
+
+def remove_stale_builds(root: Path) -> list[Path]:
+    """Delete what killed cache builds left under ``root``: ``<key>.tmp<PID>`` folders, ``<key>.bad<PID>``
+    folders and ``<name>.tmp<PID>.npy`` files of processes that are gone. Returns what was removed."""
+    removed: list[Path] = []
+    if not root.is_dir():
+        return removed
+    for p in [*root.glob("*.tmp*"), *root.glob("*.bad*"), *root.glob("*/*.tmp*.npy")]:
+        tail = p.name.rsplit(".tmp", 1)[-1] if ".tmp" in p.name else p.name.rsplit(".bad", 1)[-1]
+        pid = tail.removesuffix(".npy")
+        if not pid.isdigit() or int(pid) == os.getpid() or _pid_alive(int(pid)):
+            continue
+        try:
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+            removed.append(p)
+        except FileNotFoundError:
+            continue  # removed meanwhile by another process
+    return removed
+
+
+def _open_cache(cache: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The ``info.json`` and memory-mapped arrays of a built cache entry; ``ValueError`` naming the first
+    problem when a file is missing, truncated, unreadable or of the wrong shape or dtype."""
+    try:
+        info = json.loads((cache / "info.json").read_text())
+        n = int(info["num_transitions"])
+        dims = {"observation": int(info["obs_dim"]), "action": int(info["action_dim"]),
+                "physics": int(info["physics_dim"])}
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"info.json unreadable ({type(e).__name__})") from None
+    want: dict[str, tuple[Any, tuple[int, ...]]] = {
+        k: (dt, (n, dims[src]) if src in dims else (n,)) for k, (dt, src, _) in _FIELDS.items()}
+    want.update(episode=(np.int64, (n,)), step=(np.int32, (n,)))
+    arrays = {}
+    for k, (dt, shape) in want.items():
+        try:
+            a = np.load(cache / f"{k}.npy", mmap_mode="r")
+        except (OSError, ValueError, EOFError) as e:
+            raise ValueError(f"{k}.npy is missing, truncated or unreadable ({type(e).__name__})") from None
+        if a.shape != shape or a.dtype != np.dtype(dt):
+            raise ValueError(f"{k}.npy holds {a.dtype}{list(a.shape)}, expected {np.dtype(dt)}{list(shape)}")
+        arrays[k] = a
+    return info, arrays
+
+
+def _open_or_rebuild(folder: Path, files: list[Path], progress: bool
+                     ) -> tuple[Path, dict[str, Any], dict[str, np.ndarray]]:
+    """The cache entry of ``files`` (built on first use), checked; a damaged one is rebuilt with a notice."""
+    root = cache_root(folder)
+    remove_stale_builds(root)
+    cache = root / _cache_key(files)
+    for attempt in range(3):
+        _build_cache(folder, files, progress, cache)
+        try:
+            info, arrays = _open_cache(cache)
+            return cache, info, arrays
+        except ValueError as e:
+            if attempt == 2:
+                raise TdflowError(f"cache {cache}: still damaged after rebuilding it ({e})") from None
+            _notice(f"cache {cache}: {e}; rebuilding it")
+            bad = cache.with_name(f"{cache.name}.bad{os.getpid()}")
+            # Readers that have it open keep their (unlinked) files; another process may have moved or
+            # rebuilt it first.
+            with contextlib.suppress(OSError):
+                cache.rename(bad)
+            shutil.rmtree(bad, ignore_errors=True)
+    raise AssertionError("unreachable")
 
 
 def cache_root(folder: Path) -> Path:
@@ -191,9 +298,9 @@ def cache_root(folder: Path) -> Path:
     return base / hashlib.sha1(str(folder.resolve()).encode()).hexdigest()[:16]
 
 
-def _build_cache(folder: Path, files: list[Path], progress: bool) -> Path:
+def _build_cache(folder: Path, files: list[Path], progress: bool, cache: Path | None = None) -> Path:
     """Convert ``files`` into contiguous ``.npy`` arrays under the cache folder (once) and return it."""
-    cache = cache_root(folder) / _cache_key(files)
+    cache = cache_root(folder) / _cache_key(files) if cache is None else cache
     if (cache / "info.json").exists():
         return cache
     lengths = [parse_episode_name(f)[1] for f in files]
@@ -275,7 +382,18 @@ def _metadata_domain(folder: Path) -> str | None:
 
 
 def _derived(path: Path, n: int, fn: Any, desc: str) -> np.ndarray:
-    """A cached array of ``n`` rows computed chunk-wise by ``fn(lo, hi)``; memory-mapped once written."""
+    """A cached array of ``n`` rows computed chunk-wise by ``fn(lo, hi)``; memory-mapped once written. A
+    cached file that is truncated, unreadable or of another length is recomputed with a one-line notice."""
+    if path.exists():
+        try:
+            a = np.load(path, mmap_mode="r")
+            if a.shape[:1] == (n,):
+                return a
+            problem = f"holds {a.shape[0] if a.ndim else 0} rows, expected {n}"
+        except (OSError, ValueError, EOFError) as e:
+            problem = f"truncated or unreadable ({type(e).__name__})"
+        _notice(f"cache {path}: {problem}; recomputing it")
+        path.unlink(missing_ok=True)
     if not path.exists():
         tmp = path.with_name(f"{path.stem}.tmp{os.getpid()}.npy")
         first = np.asarray(fn(0, min(n, CHUNK)))
