@@ -70,6 +70,8 @@ def validate_net_config(net: Any) -> None:
     tf = check_int("time_freq_dim", net.time_freq_dim)
     if tf % 2:
         raise TdflowError(f"time_freq_dim must be a positive even integer, got {net.time_freq_dim!r}")
+    check_int("x_fourier", net.x_fourier, minimum=0)
+    check_number("x_fourier_scale", net.x_fourier_scale, 0.0, lo_open=True)
 
 
 def validate_train_config(cfg: TrainConfig) -> None:

@@ -65,3 +65,30 @@ def test_time_power_changes_training_and_is_validated():
         tdflow.train(toy_data(), toy_policy, steps=1, time_power=0.0, **KW)
     with pytest.raises(TdflowError, match="ema_final"):
         tdflow.train(toy_data(), toy_policy, steps=1, ema=0.1, ema_final=0.0, **KW)
+
+
+def test_fourier_input_features(tmp_path):
+    from tdflow.models.vector_field import NetConfig, VectorField
+
+    plain = VectorField(3, 5, NetConfig(widths=(16,), cond_widths=(8,), time_freq_dim=8, time_widths=(8,)))
+    assert "x_freqs" not in plain.state_dict()  # off by default: checkpoints unchanged
+    cfg = NetConfig(widths=(16,), cond_widths=(8,), time_freq_dim=8, time_widths=(8,), x_fourier=4,
+                    x_fourier_scale=2.0)
+    torch.manual_seed(0)
+    net = VectorField(3, 5, cfg)
+    x = torch.randn(6, 3)
+    feats = net.input_features(x)
+    assert feats.shape == (6, 3 + 8)
+    proj = 2 * torch.pi * x @ net.x_freqs
+    torch.testing.assert_close(feats, torch.cat([x, proj.sin(), proj.cos()], -1))
+    assert net.x_freqs.shape == (3, 4) and net.x_freqs.std() > 1.0  # drawn at scale 2 (seeded)
+    assert net(x, torch.rand(6), torch.randn(6, 5)).shape == (6, 3)
+    torch.manual_seed(0)
+    assert torch.equal(VectorField(3, 5, cfg).x_freqs, net.x_freqs)  # fixed by the seed
+    ghm = tdflow.train(toy_data(), toy_policy, steps=3, x_fourier=4, **KW)
+    assert "x_freqs" in ghm.nets["field"].state_dict()
+    ghm.save(tmp_path / "f.ghm")
+    back = tdflow.load(tmp_path / "f.ghm")
+    torch.testing.assert_close(back.nets["field"].x_freqs, ghm.nets["field"].x_freqs)
+    with pytest.raises(TdflowError, match="x_fourier"):
+        tdflow.train(toy_data(), toy_policy, steps=1, x_fourier=-1, **KW)

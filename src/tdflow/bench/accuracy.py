@@ -157,6 +157,30 @@ def with_on_policy_data(data: Any, task: str, policy: Any, num_starts: int, seed
                        torch.cat([data.next_obs, torch.as_tensor(nxt)]))
 
 
+def monte_carlo_data(task: str, policy: Any, gamma: float, num_episodes: int, seed: int = 1000) -> Any:
+    """MC-CFM's training pairs ``(s, pi(s), X)`` with ``X ~ m^pi(.|s, pi(s))`` from ``num_episodes`` on-policy
+    episodes from fresh start states (``seed`` differs from the ground truths' 0 and 1): the *oracle*
+    diagnostic. Only the first half of each episode serves as conditions, so the geometric futures are
+    almost never cut by the episode's end (``gamma^(T/2)`` of their mass; 0.7 % at gamma 0.99, T 1000)."""
+    import torch
+
+    from tdflow import envs
+    from tdflow.eval.ground_truth import rollout
+    from tdflow.methods.mc_cfm import geometric_future_pairs
+    from tdflow.types import Transitions
+
+    if envs.domain_of(task) == "quadruped":
+        raise TdflowError("the MC-CFM oracle needs GHM states that are observations (not the quadruped's)")
+    spec = envs.make(task).spec
+    traj = rollout(task, policy, num_episodes, spec.episode_len, seed=seed, progress=False)["trajectory"]
+    horizon = traj.shape[1] - 1
+    actions = np.asarray(policy(traj[:, :-1].reshape(-1, traj.shape[-1])), dtype=np.float32)
+    obs, act, fut = geometric_future_pairs(traj, actions.reshape(num_episodes, horizon, -1), gamma,
+                                           np.random.default_rng(seed))
+    keep = (np.arange(len(obs)) % horizon) < horizon // 2  # rows are episode-major, then k
+    return Transitions(torch.as_tensor(obs[keep]), torch.as_tensor(act[keep]), torch.as_tensor(fut[keep]))
+
+
 class _WithSteps:
     """A GHM whose ``sample`` integrates with a given number of ODE steps (for the sampler diagnostic)."""
 
@@ -205,7 +229,9 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
     policy = load_policy(prep.policy_path, task=task, obs_dim=spec.obs_dim, action_dim=spec.action_dim)
     gt = GroundTruth.load(prep.gt_path)
     transitions = load(prep.data_path, task=task).transitions()
-    if on_policy_starts > 0:
+    if method == "mc-cfm":  # the oracle: regress on Monte-Carlo futures instead of a TD target
+        transitions = monte_carlo_data(task, policy, variant.gamma, on_policy_starts or 256)
+    elif on_policy_starts > 0:
         transitions = with_on_policy_data(transitions, task, policy, on_policy_starts)
     ov = {**preset.row_overrides(method, variant), **overrides}
     steps = int(ov.get("steps", ghm_preset(preset.ghm_preset).steps))
@@ -339,7 +365,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/accuracy", help="folder of the JSON records")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--on-policy", type=int, default=0, metavar="N",
-                        help="add N episodes of the evaluated policy's own transitions to the data (a diagnostic)")
+                        help="add N episodes of the evaluated policy's own transitions to the data (a diagnostic); "
+                             "with --method mc-cfm, the number of on-policy episodes it trains on (default 256)")
     parser.add_argument("--diagnose", default="", metavar="K,K",
                         help="also evaluate the target network and sampling with these ODE-step counts, e.g. 5,20,40")
     parser.add_argument("--plot", nargs="*", default=None, metavar="JSON",

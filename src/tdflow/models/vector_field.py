@@ -37,6 +37,13 @@ class NetConfig:
     """Sinusoidal time-embedding dimension."""
     time_widths: tuple[int, ...] = (256, 256)
     """Time-embedding MLP widths."""
+    x_fourier: int = 0
+    """Random Fourier features of the state input ``x_t`` (vector fields only): 0 = the paper's linear input
+    layer; ``m > 0`` feeds ``[x, sin(2 pi x B), cos(2 pi x B)]`` with a fixed ``B ~ N(0, x_fourier_scale^2)`` of
+    shape ``(d, m)`` (Tancik et al. 2020: an MLP on raw low-dimensional coordinates is slow to fit sharp,
+    thin structure, e.g. a policy's path through a maze)."""
+    x_fourier_scale: float = 1.0
+    """Standard deviation of the frequencies ``B``, in cycles per unit of the normalised state."""
 
 
 class FiLMBlock(nn.Module):
@@ -65,6 +72,7 @@ class VectorField(nn.Module):
     """U-Net MLP ``v(x, t | c)``: ``(B, d), (B,), (B, cond_dim) -> (B, d)``."""
 
     film_offset: torch.Tensor  # buffer
+    x_freqs: torch.Tensor  # buffer, with cfg.x_fourier > 0
 
     def __init__(self, state_dim: int, cond_dim: int, cfg: NetConfig = NetConfig()):
         super().__init__()
@@ -72,7 +80,12 @@ class VectorField(nn.Module):
         w = list(cfg.widths)
         self.time = TimeEmbedding(cfg.time_freq_dim, cfg.time_widths)
         self.cond = mlp([cond_dim, *cfg.cond_widths])
-        self.inp = nn.Linear(state_dim, w[0])
+        in_dim = state_dim
+        if cfg.x_fourier > 0:
+            # Fixed (not trained), drawn from the module's RNG stream so a seed fixes it; saved with the weights.
+            self.register_buffer("x_freqs", torch.randn(state_dim, cfg.x_fourier) * cfg.x_fourier_scale)
+            in_dim += 2 * cfg.x_fourier
+        self.inp = nn.Linear(in_dim, w[0])
         self.down = nn.ModuleList([FiLMBlock(a, b) for a, b in zip([w[0], *w[:-1]], w)])
         self.up = nn.ModuleList([FiLMBlock(2 * b, a) for a, b in zip([w[0], *w[:-1]][::-1], w[::-1])])
         blocks = [*self.down, *self.up]
@@ -89,6 +102,13 @@ class VectorField(nn.Module):
         # ``1 + scale`` directly. Not a parameter and not saved (checkpoints are unchanged).
         offset = torch.cat([torch.cat([torch.ones(n // 2), torch.zeros(n // 2)]) for n in self._film_sizes])
         self.register_buffer("film_offset", offset, persistent=False)
+
+    def input_features(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, d) -> (B, d)``, or ``(B, d + 2m)`` with :attr:`NetConfig.x_fourier` ``= m``."""
+        if self.cfg.x_fourier <= 0:
+            return x
+        proj = (2.0 * torch.pi) * (x @ self.x_freqs.to(x.dtype))
+        return torch.cat([x, torch.sin(proj), torch.cos(proj)], dim=-1)
 
     def encode(self, cond: torch.Tensor) -> torch.Tensor:
         """Everything in the FiLM parameters but the time term, ``(B, cond_dim) -> (B, total_film)``:
@@ -119,7 +139,7 @@ class VectorField(nn.Module):
         dt = encoded.dtype
         film = torch.addmm(encoded, self.time(t).to(dt), self.film_t.weight.t().to(dt))
         film = film.split(self._film_sizes, dim=-1)
-        h = self.inp(x)
+        h = self.inp(self.input_features(x))
         skips = []
         for i, blk in enumerate(self.down):
             h = blk(h, film[i])
