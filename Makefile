@@ -9,7 +9,8 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	# torch is pinned on the same pip line as everything else, so no CUDA build is pulled in.
-	$(BIN)/python -m pip install -q -c constraints.txt torch==2.13.0 -e '.[dev]'
+	# The optional extras (parquet, minari, gym) too, so the test-suite checks those formats end to end.
+	$(BIN)/python -m pip install -q -c constraints.txt torch==2.13.0 -e '.[dev,all]'
 	touch $(STAMP)
 
 test: $(STAMP)

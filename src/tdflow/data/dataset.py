@@ -140,7 +140,8 @@ def load(path: str | Path, task: str | None = None, domain: str | None = None,
     """Load a folder of ExORL episodes (the ``buffer/`` folder or its parent) as an :class:`OfflineDataset`.
 
     Args:
-        path: folder with ``episode_XXXXXX_LEN.npz`` files, or its parent with a ``buffer/`` sub-folder.
+        path: folder with ``episode_XXXXXX_LEN.npz`` files (or URLB's ``<timestamp>_<index>_<LEN>.npz``), or its
+            parent with a ``buffer/`` sub-folder.
         task: a task of the dataset's domain (``"maze-loop"``, or ``"loop"`` once the domain is known);
             rewards are then relabelled from the stored physics (reward of ``s'`` with ctrl = 0, as
             ExORL's relabelling). Without it ``reward`` is the stored one.
@@ -348,18 +349,27 @@ def _build_cache(folder: Path, files: list[Path], progress: bool, cache: Path | 
 def _resolve_domain(folder: Path, info: dict[str, Any], domain: str | None) -> str:
     """The dataset's domain: ``domain`` if given (checked against the dims), else from metadata or dims."""
     dims = (info["obs_dim"], info["action_dim"], info["physics_dim"])
+    # URLB episodes record no physics (physics_dim 0): only the (obs, action) dims are compared.
+    no_physics = dims[2] == 0
+
+    def expected(d: str) -> tuple[int, ...]:
+        e = ea.domain_dims(d)
+        return (*e[:2], 0) if no_physics else e
+
     if domain is None:
         domain = _metadata_domain(folder)
     if domain is None:
-        matches = [d for d in ea.DOMAINS if ea.domain_dims(d) == dims]
+        matches = [d for d in ea.DOMAINS if expected(d) == dims]
         if len(matches) != 1:
             raise TdflowError(f"{folder}: cannot infer the domain from (obs, action, physics) dims {dims}; "
                               f"pass domain=")
         domain = matches[0]
-    expected = ea.domain_dims(domain)
-    if expected != dims:
+    if expected(domain) != dims:
         raise TdflowError(f"{folder}: episodes have (obs, action, physics) dims {dims} but domain "
-                          f"{domain!r} has {expected} (an episode from another domain)")
+                          f"{domain!r} has {ea.domain_dims(domain)} (an episode from another domain)")
+    if no_physics and domain == "quadruped":
+        raise TdflowError(f"{folder}: the episodes hold no physics, and quadruped GHM states need it (root "
+                          f"height and orientation); record physics with the episodes (ExORL's format)")
     return domain
 
 

@@ -11,6 +11,12 @@ One episode is one compressed ``.npz`` named ``episode_<6-digit index>_<LEN>.npz
 Transition ``k`` (``1 <= k <= LEN``) is ``(observation[k-1], action[k], reward[k], observation[k])``:
 the action stored on row ``k`` is the one that *led to* row ``k``. This is ExORL's layout; users with
 the real ExORL buffers can point tdflow at them unchanged.
+
+URLB's replay buffers (``<YYYYmmddTHHMMSS>_<index>_<LEN>.npz``, the names its replay storage writes, which
+ExORL's own loader also reads) load the same way. URLB does not record ``physics``: a URLB-named episode may
+lack it, and is then read with a ``(LEN+1, 0)`` physics array (the GHM state of the maze, walker and cheetah
+is the observation itself; the quadruped's needs the physics, so a quadruped folder without it is refused).
+An ExORL-named episode must hold every key.
 """
 
 from __future__ import annotations
@@ -33,7 +39,9 @@ DTYPES: dict[str, type] = {
     "discount": np.float32,
     "physics": np.float64,
 }
-_NAME = re.compile(r"^episode_(\d{6,})_(\d+)\.npz$")
+# ExORL: episode_<6+ digit index>_<LEN>.npz; URLB: <YYYYmmddTHHMMSS>_<index>_<LEN>.npz
+_NAME = re.compile(r"^(?:episode_(\d{6,})|(\d{8}T\d{6})_(\d+))_(\d+)\.npz$")
+_URLB_NAME = re.compile(r"^\d{8}T\d{6}_")
 
 
 @dataclass(frozen=True)
@@ -60,15 +68,28 @@ def episode_name(index: int, length: int) -> str:
 
 
 def parse_episode_name(path: str | Path) -> tuple[int, int]:
-    """Return ``(index, length)`` parsed from an ExORL episode file name."""
+    """Return ``(index, length)`` parsed from an ExORL (or URLB) episode file name."""
     name = Path(path).name
     m = _NAME.match(name)
     if m is None:
-        raise TdflowError(f"{path}: not an ExORL episode name (expected episode_<6-digit index>_<LEN>.npz)")
-    index, length = int(m.group(1)), int(m.group(2))
+        raise TdflowError(f"{path}: not an ExORL episode name (expected episode_<6-digit index>_<LEN>.npz, "
+                          f"or URLB's <YYYYmmddTHHMMSS>_<index>_<LEN>.npz)")
+    index, length = int(m.group(1) if m.group(1) is not None else m.group(3)), int(m.group(4))
     if length < 1:
         raise TdflowError(f"{path}: episode length in the name must be >= 1, got {length}")
     return index, length
+
+
+def is_urlb_name(path: str | Path) -> bool:
+    """Whether a file name is URLB's replay-buffer name (``<YYYYmmddTHHMMSS>_<index>_<LEN>.npz``)."""
+    return _NAME.match(Path(path).name) is not None and _URLB_NAME.match(Path(path).name) is not None
+
+
+def is_episode_file(path: str | Path) -> bool:
+    """Whether ``path`` is named as an episode (ExORL's ``episode_*`` or a URLB name); a badly formed
+    ``episode_*`` name counts, so that :func:`list_episodes` reports it instead of skipping it."""
+    name = Path(path).name
+    return name.endswith(".npz") and (name.startswith("episode_") or _NAME.match(name) is not None)
 
 
 def make_episode(
@@ -115,10 +136,12 @@ def read_episode(path: str | Path) -> Episode:
     _, length = parse_episode_name(path)
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in KEYS if k not in z.files]
+            # URLB's storage records no physics: such an episode gets a (LEN+1, 0) physics array.
+            optional = ("physics",) if is_urlb_name(path) else ()
+            missing = [k for k in KEYS if k not in z.files and k not in optional]
             if missing:
                 raise TdflowError(f"{path}: missing key {missing[0]!r} (has {sorted(z.files)})")
-            arrays = {k: z[k] for k in KEYS}
+            arrays = {k: z[k] if k in z.files else np.zeros((length + 1, 0), DTYPES[k]) for k in KEYS}
     except TdflowError:
         raise
     except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as e:
@@ -154,17 +177,18 @@ def find_buffer(path: str | Path) -> Path:
         raise TdflowError(f"{p}: dataset folder does not exist")
     if not p.is_dir():
         raise TdflowError(f"{p}: dataset path is not a folder")
-    if not any(p.glob("episode_*.npz")) and (p / "buffer").is_dir():
+    if not any(is_episode_file(f) for f in p.glob("*.npz")) and (p / "buffer").is_dir():
         return p / "buffer"
     return p
 
 
 def list_episodes(folder: str | Path) -> list[Path]:
-    """Episode files of ``folder`` sorted by (index, name); raises if there are none."""
+    """Episode files of ``folder`` (ExORL or URLB names) sorted by (index, name); raises if there are none."""
     folder = Path(folder)
-    files = [f for f in folder.glob("episode_*.npz") if f.is_file()]
+    files = [f for f in folder.glob("*.npz") if f.is_file() and is_episode_file(f)]
     if not files:
-        raise TdflowError(f"{folder}: no ExORL episodes (episode_XXXXXX_LEN.npz) found")
+        raise TdflowError(f"{folder}: no ExORL episodes (episode_XXXXXX_LEN.npz, or URLB's "
+                          f"YYYYmmddTHHMMSS_INDEX_LEN.npz) found")
     keyed = sorted((parse_episode_name(f)[0], f.name, f) for f in files)
     for (i, _, a), (j, _, b) in zip(keyed, keyed[1:]):
         if i == j:
