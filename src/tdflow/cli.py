@@ -4,6 +4,10 @@ Each subcommand lives next to the code it drives, in a module that defines
 ``add_arguments(parser)`` and ``run(args) -> int``. This file only holds the table below and the
 error handling, so adding a command never touches another area's code, and ``tdflow --help`` stays
 fast because modules are imported only when their command runs.
+
+Bad input never ends in a traceback: a bad flag value (``tdflow.cliargs``: every numeric flag has a checked
+type) is one usage line with exit status 2, a ``TdflowError`` is ``tdflow: error: <message>`` with status 2,
+and an operating-system error (a file that cannot be read or written) is one line with status 1.
 """
 
 from __future__ import annotations
@@ -57,15 +61,23 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     name = argv[0]
     module_name, help_ = COMMANDS[name]
+    from tdflow.cliargs import OneLineParser, harden
+
     module = importlib.import_module(module_name)
-    parser = argparse.ArgumentParser(prog=f"tdflow {name}", description=help_)
+    parser = OneLineParser(prog=f"tdflow {name}", description=help_)
     module.add_arguments(parser)
-    args = parser.parse_args(argv[1:])
+    try:
+        args = harden(parser).parse_args(argv[1:])
+    except SystemExit as e:  # --help, or a bad flag (one line already printed): the status, not an exit
+        return e.code if isinstance(e.code, int) else 2
     try:
         return int(module.run(args) or 0)
     except TdflowError as e:
         print(f"tdflow: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        print(f"tdflow: error: {' '.join(str(e).split()) or type(e).__name__}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("tdflow: interrupted", file=sys.stderr)
         return 130

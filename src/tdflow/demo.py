@@ -27,6 +27,8 @@ from typing import Any
 
 import torch
 
+from tdflow.cliargs import nonneg_int, out_dir, positive_int
+
 # 150k maze steps: ~4 min on an idle core. Measured on one RND run (seed 0): at 30k steps the bottom-right
 # room is 1% covered and TD3 cannot learn loops; at 150k every room is >= 94% covered (200k: >= 95%).
 DEFAULT_STEPS = 150_000
@@ -185,14 +187,14 @@ STEPS: list[tuple[str, Callable[[DemoState], None]]] = [
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", default="demo", help="output folder (default demo/)")
-    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS,
+    parser.add_argument("--out", type=out_dir, default="demo", help="output folder (default demo/)")
+    parser.add_argument("--steps", type=positive_int, default=DEFAULT_STEPS,
                         help=f"maze steps to collect (default {DEFAULT_STEPS})")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=nonneg_int, default=0)
     parser.add_argument("--fresh", action="store_true", help="recollect even if demo/data exists (and retrain)")
     parser.add_argument("--preset", default="cpu", choices=("cpu", "tiny"),
                         help="cpu (default, <= 15 min on 2 cores) or tiny (seconds; tests)")
-    parser.add_argument("--jobs", type=int, default=2, help="GHMs trained in parallel (default 2)")
+    parser.add_argument("--jobs", type=positive_int, default=2, help="GHMs trained in parallel (default 2)")
 
 
 def run(args: argparse.Namespace) -> int:

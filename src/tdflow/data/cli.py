@@ -9,6 +9,7 @@ from typing import Any
 
 import torch
 
+from tdflow.cliargs import nonneg_int, out_dir, positive_int
 from tdflow.data import envs_adapter as ea
 from tdflow.data.collect import ALGOS, CollectConfig, collect
 from tdflow.data.rnd import PRESETS, RNDConfig
@@ -18,15 +19,15 @@ from tdflow.errors import TdflowError
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("domain", choices=ea.DOMAINS, help="environment domain")
     parser.add_argument("--algo", choices=ALGOS, default="rnd", help="explorer (default rnd)")
-    parser.add_argument("--steps", type=int, default=200_000, help="environment steps (default 200000)")
-    parser.add_argument("--out", default=None, help="output folder (default datasets/DOMAIN/ALGO)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=positive_int, default=200_000, help="environment steps (default 200000)")
+    parser.add_argument("--out", type=out_dir, default=None, help="output folder (default datasets/DOMAIN/ALGO)")
+    parser.add_argument("--seed", type=nonneg_int, default=0)
     parser.add_argument("--preset", choices=tuple(PRESETS), default="cpu",
                         help="rnd settings: cpu (scaled for 2 CPU cores) or urlb (URLB's, for a GPU)")
     parser.add_argument("--device", default="auto", help="torch device for rnd (default: cuda if available)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                         help="override one RNDConfig field of the preset, e.g. --set lr=3e-4 (repeatable)")
-    parser.add_argument("--threads", type=int, default=1,
+    parser.add_argument("--threads", type=positive_int, default=1,
                         help="torch CPU threads (default 1: the simulator runs in between, on the same core)")
 
 

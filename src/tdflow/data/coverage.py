@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tdflow.cliargs import out_file, positive_float
 from tdflow.errors import TdflowError
 
 HALF = 0.3  # outer box half-size
@@ -119,8 +120,8 @@ def format_fractions(fractions: dict[str, float]) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dir", help="maze dataset folder (the buffer/ folder or its parent)")
-    parser.add_argument("--out", default=None, help="figure path (PNG); default DIR/coverage.png")
-    parser.add_argument("--cell", type=float, default=0.02, help="grid cell size in metres (default 0.02)")
+    parser.add_argument("--out", type=out_file, default=None, help="figure path (PNG); default DIR/coverage.png")
+    parser.add_argument("--cell", type=positive_float, default=0.02, help="grid cell size in metres (default 0.02)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -22,6 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from tdflow.cliargs import nonneg_int, positive_int
 from tdflow.errors import TdflowError  # noqa: E402
 
 MAZE_MAX_GAP = 1e-5  # the maze rewards are closed forms of the observation; float32 rounding only
@@ -31,10 +32,10 @@ DMC_MAX_GAP64 = 1e-9  # float64 observations: forward kinematics must reproduce 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--check", action="store_true",
                         help="compare the batched reward functions with the simulator's rewards")
-    parser.add_argument("--steps", type=int, default=2000, help="random-policy steps per task (default 2000)")
-    parser.add_argument("--episode-steps", type=int, default=200,
+    parser.add_argument("--steps", type=positive_int, default=2000, help="random-policy steps per task (default 2000)")
+    parser.add_argument("--episode-steps", type=positive_int, default=200,
                         help="steps per episode within --steps (default 200; at most 1000)")
-    parser.add_argument("--seed", type=int, default=0, help="env and policy seed (default 0)")
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="env and policy seed (default 0)")
     parser.add_argument("--tasks", nargs="*", default=None, help="only these task names")
 
 

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from tdflow.cliargs import discount, nonneg_int, out_dir, positive_int
 from tdflow.errors import TdflowError
 from tdflow.eval.ground_truth import DEFAULT_CACHE_DIR, ground_truth
 
@@ -68,14 +69,15 @@ def resolve_policy(spec: str, task: str, seed: int) -> tuple[Callable[[Any], Any
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("task", help="task name, e.g. maze-loop (see `tdflow tasks`)")
-    parser.add_argument("--gamma", type=float, required=True, help="discount in (0, 1), e.g. 0.99")
+    parser.add_argument("--gamma", type=discount, required=True, help="discount in (0, 1), e.g. 0.99")
     parser.add_argument("--policy", default="zero",
                         help="zero | random | const:a1,a2,... | path to a trained policy file (default zero)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the start-state draw (default 0)")
-    parser.add_argument("--cache", default=str(DEFAULT_CACHE_DIR), help=f"cache directory (default {DEFAULT_CACHE_DIR})")
-    parser.add_argument("--num-starts", type=int, default=64, help="start states (paper: 64)")
-    parser.add_argument("--num-samples", type=int, default=2048, help="samples per start (paper: 2048)")
-    parser.add_argument("--horizon", type=int, default=1000, help="rollout steps (paper: 1000)")
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="seed of the start-state draw (default 0)")
+    parser.add_argument("--cache", type=out_dir, default=str(DEFAULT_CACHE_DIR),
+                        help=f"cache directory (default {DEFAULT_CACHE_DIR})")
+    parser.add_argument("--num-starts", type=positive_int, default=64, help="start states (paper: 64)")
+    parser.add_argument("--num-samples", type=positive_int, default=2048, help="samples per start (paper: 2048)")
+    parser.add_argument("--horizon", type=positive_int, default=1000, help="rollout steps (paper: 1000)")
     parser.add_argument("--no-trajectory", action="store_true", help="do not store the per-step rollout states")
 
 

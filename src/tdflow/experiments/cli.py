@@ -6,6 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
+from tdflow.cliargs import out_dir, positive_int
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import EXPERIMENTS, PRESETS, get_preset
 
@@ -27,15 +28,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--domains", default=None, help="comma list, e.g. maze,walker (default: the preset's)")
     parser.add_argument("--tasks", default=None, help="comma list of tasks (default: the preset's)")
     parser.add_argument("--methods", default="all", help="comma list of methods, or 'all' (the preset's)")
-    parser.add_argument("--seeds", type=int, default=None, help="number of seeds 0..N-1 (default: the preset's)")
-    parser.add_argument("--out", default=None, help="run folder (default runs/<experiment>-<preset>)")
-    parser.add_argument("--cache", default=None, help="data/policy/ground-truth cache (default $TDFLOW_CACHE or runs/cache)")
+    parser.add_argument("--seeds", type=positive_int, default=None, help="number of seeds 0..N-1 (default: the preset's)")
+    parser.add_argument("--out", type=out_dir, default=None, help="run folder (default runs/<experiment>-<preset>)")
+    parser.add_argument("--cache", type=out_dir, default=None,
+                        help="data/policy/ground-truth cache (default $TDFLOW_CACHE or runs/cache)")
     parser.add_argument("--data", action="append", default=[], metavar="DOMAIN=DIR",
                         help="use an existing dataset for a domain (e.g. ExORL's), repeatable")
-    parser.add_argument("--jobs", type=int, default=None, help="parallel rows (default: available cores)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per job (default 1)")
+    parser.add_argument("--jobs", type=positive_int, default=None, help="parallel rows (default: available cores)")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads per job (default 1)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (rows spread over the GPUs)")
-    parser.add_argument("--episodes", type=int, default=10, help="episodes for the TD3 policy's return")
+    parser.add_argument("--episodes", type=positive_int, default=10, help="episodes for the TD3 policy's return")
     parser.add_argument("--list", action="store_true", help="print the planned rows and exit")
     add_reuse_argument(parser)
 

@@ -22,9 +22,11 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from tdflow.cliargs import out_dir, positive_int
 from tdflow.errors import TdflowError
 from tdflow.experiments.paper_numbers import SOURCE, lookup
 from tdflow.experiments.presets import SINGLE_POLICY_TASKS
+from tdflow.experiments.runner import check_row_shape
 from tdflow.experiments.stats import CI, bootstrap_ci, stratified_bootstrap_ci
 
 METRICS: tuple[str, ...] = ("emd_euclidean", "emd_sqeuclidean", "nll", "nll_standardized", "mse_v")
@@ -52,6 +54,7 @@ def load_rows(run_dir: str | Path) -> list[dict[str, Any]]:
             row = json.loads(p.read_text())
         except ValueError as e:
             raise TdflowError(f"{p}: corrupt row file ({e}); delete it and rerun the experiment") from None
+        check_row_shape(row, p)
         backfill_standardized_nll(row, Path(run_dir) / "models" / f"{p.stem}.pt")
         rows.append(row)
     if not rows:
@@ -233,8 +236,8 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, reps: int =
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dir", help="a folder written by `tdflow run` (holds rows/)")
-    parser.add_argument("--out", default=None, help="output folder (default RUN_DIR/report)")
-    parser.add_argument("--reps", type=int, default=2000, help="bootstrap replicates (default 2000)")
+    parser.add_argument("--out", type=out_dir, default=None, help="output folder (default RUN_DIR/report)")
+    parser.add_argument("--reps", type=positive_int, default=2000, help="bootstrap replicates (default 2000)")
     parser.add_argument("--no-figures", action="store_true", help="tables only")
 
 

@@ -28,6 +28,7 @@ from tdflow.experiments.runner import (
     Prepared,
     RowKey,
     atomic_write_json,
+    check_row_shape,
     data_tag,
     versions,
 )
@@ -67,10 +68,12 @@ def read_row(path: Path, key: RowKey) -> dict[str, Any] | None:
         row = json.loads(path.read_text())
     except ValueError as e:
         raise TdflowError(f"{path}: corrupt row file ({e}); delete it to recompute the row") from None
+    if not isinstance(row, dict):
+        check_row_shape(row, path)  # raises: not an object
     if row.get("format") != ROW_FORMAT or row.get("key") != dataclasses.asdict(key):
         raise TdflowError(f"{path}: holds row {row.get('key')}, expected {dataclasses.asdict(key)}; "
                           "use another --out for another preset")
-    return row
+    return check_row_shape(row, path)
 
 
 def run_row(job: RowJob) -> dict[str, Any]:

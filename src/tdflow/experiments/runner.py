@@ -33,6 +33,23 @@ from tdflow.errors import TdflowError
 from tdflow.experiments.presets import DataSpec, EvalSpec, ExperimentPreset, PolicySpec, Variant
 
 ROW_FORMAT = 1
+# What every reader of a row (the runner's skip check, the report) relies on, with its JSON type.
+ROW_FIELDS: dict[str, type] = {"experiment": str, "variant": str, "domain": str, "task": str, "method": str,
+                               "seed": int, "metrics": dict, "eval": dict}
+
+
+def check_row_shape(row: Any, path: Path) -> dict[str, Any]:
+    """``row`` (parsed from ``path``) if it has the shape of a row, an object with :data:`ROW_FIELDS` of their
+    types; else a one-line error naming the file and the field."""
+    hint = "delete it to recompute the row"
+    if not isinstance(row, dict):
+        raise TdflowError(f"{path}: not a row (a JSON {type(row).__name__}, expected an object); {hint}")
+    for k, t in ROW_FIELDS.items():
+        v = row.get(k)
+        if not isinstance(v, t) or (t is int and isinstance(v, bool)):
+            got = "missing" if k not in row else f"a {type(v).__name__}"
+            raise TdflowError(f"{path}: row field {k!r} is {got}, expected a {t.__name__}; {hint}")
+    return row
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tdflow.cliargs import nonneg_int, out_file, positive_int
 from tdflow.errors import TdflowError
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
 
@@ -30,23 +31,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
                         "datasets/<domain>/rnd, where `tdflow collect` writes by default)")
     parser.add_argument("--preset", default="cpu", help="FB preset: cpu, paper or tiny (default cpu)")
-    parser.add_argument("--steps", type=int, default=None, help="gradient steps (overrides the preset)")
-    parser.add_argument("--batch-size", type=int, default=None, help="minibatch size (overrides the preset)")
+    parser.add_argument("--steps", type=positive_int, default=None, help="gradient steps (overrides the preset)")
+    parser.add_argument("--batch-size", type=positive_int, default=None, help="minibatch size (overrides the preset)")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="any other FBConfig field, e.g. --set lr_f=3e-4 (repeatable)")
-    parser.add_argument("--out", default=None,
+    parser.add_argument("--out", type=out_file, default=None,
                         help="model file (default: policies/fb-<domain>_s<seed>.safetensors)")
-    parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
-    parser.add_argument("--episodes", type=int, default=10,
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="training seed (default 0)")
+    parser.add_argument("--episodes", type=nonneg_int, default=10,
                         help="evaluation episodes per task (default 10; 0 = skip)")
-    parser.add_argument("--eval-seed", type=int, default=1000,
+    parser.add_argument("--eval-seed", type=nonneg_int, default=1000,
                         help="env seed of the first evaluation episode")
     parser.add_argument("--tasks", default=None,
                         help="comma-separated subset of the domain's tasks (default all)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--json", default=None,
+    parser.add_argument("--json", type=out_file, default=None,
                         help="also write the results (returns, timings) to this JSON file")
 
 

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tdflow.cliargs import nonneg_int, out_file, positive_float, positive_int
 from tdflow.errors import TdflowError
 from tdflow.planning.train_ghm import file_sha256, load_fb_file, resolve_data_dir
 from tdflow.policies.cli import DATA_ENV_VAR
@@ -40,28 +41,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--candidates", default=None, choices=("random", "local", "train"),
                         help="candidate distribution D(W) (default: the preset's, train)")
     parser.add_argument("--preset", default="cpu", help="planner preset: cpu, paper or tiny (default cpu)")
-    parser.add_argument("--episodes", type=int, default=None, help="simulator episodes (default: preset's)")
-    parser.add_argument("--num-candidates", type=int, default=None, help="K, w_r included (overrides preset)")
-    parser.add_argument("--num-samples", type=int, default=None, help="GHM samples per candidate (gpi)")
-    parser.add_argument("--num-outer", type=int, default=None, help="switching: γβ-GHM samples per z1")
-    parser.add_argument("--num-inner", type=int, default=None, help="switching: γ-GHM samples per outer one")
-    parser.add_argument("--replan-every", type=int, default=None, help="plan every k env steps, holding z*")
-    parser.add_argument("--local-scale", type=float, default=None, help="σ of the local U[-σ,σ]^d")
+    parser.add_argument("--episodes", type=positive_int, default=None, help="simulator episodes (default: preset's)")
+    parser.add_argument("--num-candidates", type=positive_int, default=None, help="K, w_r included (overrides preset)")
+    parser.add_argument("--num-samples", type=positive_int, default=None, help="GHM samples per candidate (gpi)")
+    parser.add_argument("--num-outer", type=positive_int, default=None, help="switching: γβ-GHM samples per z1")
+    parser.add_argument("--num-inner", type=positive_int, default=None, help="switching: γ-GHM samples per outer one")
+    parser.add_argument("--replan-every", type=positive_int, default=None, help="plan every k env steps, holding z*")
+    parser.add_argument("--local-scale", type=positive_float, default=None, help="σ of the local U[-σ,σ]^d")
     parser.add_argument("--no-redraw", action="store_true", help="draw the candidates once per episode")
     parser.add_argument("--common-noise", action="store_true",
                         help="gpi: score a state's candidates with the same GHM noise draws (common random numbers)")
-    parser.add_argument("--reward-samples", type=int, default=None, help="transitions for w_r (overrides)")
+    parser.add_argument("--reward-samples", type=positive_int, default=None, help="transitions for w_r (overrides)")
     parser.add_argument("--data", default=None,
                         help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
                         "datasets/<domain>/rnd)")
-    parser.add_argument("--seed", type=int, default=0, help="planner seed: candidates, GHM noise, w_r subset")
-    parser.add_argument("--eval-seed", type=int, default=1000, help="env seed of the first episode (1000)")
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="planner seed: candidates, GHM noise, w_r subset")
+    parser.add_argument("--eval-seed", type=nonneg_int, default=1000, help="env seed of the first episode (1000)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--latency-steps", type=int, default=None,
+    parser.add_argument("--latency-steps", type=positive_int, default=None,
                         help="only time this many env steps from the episodes' start states (no returns)")
-    parser.add_argument("--json", default=None, help="also write the results (returns, latency, config) here")
+    parser.add_argument("--json", type=out_file, default=None, help="also write the results (returns, latency, config) here")
 
 
 def _config(args: argparse.Namespace) -> Any:

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tdflow.cliargs import out_dir, positive_int
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import DataSpec
 
@@ -454,14 +455,14 @@ def write_report(out: Path) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("domain", help=f"one of {', '.join(GPI_TASKS)}")
     parser.add_argument("--preset", default="cpu", help="paper, cpu or tiny (default cpu)")
-    parser.add_argument("--seeds", type=int, default=None, help="number of seeds 0..N-1 (default: the preset's)")
-    parser.add_argument("--out", default=None, help="study folder (default runs/gpi-<domain>-<preset>)")
-    parser.add_argument("--cache", default=None, help="data cache (default $TDFLOW_CACHE or runs/cache)")
+    parser.add_argument("--seeds", type=positive_int, default=None, help="number of seeds 0..N-1 (default: the preset's)")
+    parser.add_argument("--out", type=out_dir, default=None, help="study folder (default runs/gpi-<domain>-<preset>)")
+    parser.add_argument("--cache", type=out_dir, default=None, help="data cache (default $TDFLOW_CACHE or runs/cache)")
     parser.add_argument("--data", default=None, help="use this dataset folder instead of collecting one")
     parser.add_argument("--planners", default=None,
                         help=f"comma list of planners to run (default all: {','.join(PLANNER_KINDS)})")
-    parser.add_argument("--jobs", type=int, default=1, help="seeds run in parallel (default 1)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per job (default 1)")
+    parser.add_argument("--jobs", type=positive_int, default=1, help="seeds run in parallel (default 1)")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads per job (default 1)")
     parser.add_argument("--report-only", action="store_true", help="only write report.md/report.csv from the rows")
 
 

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tdflow.cliargs import discount, nonneg_int, out_file, positive_int
 from tdflow.errors import TdflowError
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
 
@@ -34,22 +35,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
                         "datasets/<domain>/rnd)")
     parser.add_argument("--method", default="td2-cfm", help="GHM method (default td2-cfm)")
-    parser.add_argument("--gamma", type=float, default=0.99, help="GHM discount (default 0.99)")
+    parser.add_argument("--gamma", type=discount, default=0.99, help="GHM discount (default 0.99)")
     parser.add_argument("--preset", default="cpu",
                         help="GHM training preset: cpu, tiny, paper or paper-multi (Table 5 multi-policy)")
-    parser.add_argument("--steps", type=int, default=None, help="gradient steps (overrides the preset)")
-    parser.add_argument("--out", default=None,
+    parser.add_argument("--steps", type=positive_int, default=None, help="gradient steps (overrides the preset)")
+    parser.add_argument("--out", type=out_file, default=None,
                         help="GHM file (default: models/ghm-<domain>_<method>_g<gamma>_s<seed>.pt)")
-    parser.add_argument("--checkpoint", default=None,
+    parser.add_argument("--checkpoint", type=out_file, default=None,
                         help="training checkpoint file (written every --checkpoint-every steps)")
-    parser.add_argument("--checkpoint-every", type=int, default=500, help="checkpoint cadence (default 500)")
+    parser.add_argument("--checkpoint-every", type=positive_int, default=500, help="checkpoint cadence (default 500)")
     parser.add_argument("--resume", action="store_true", help="continue from --checkpoint if it exists")
     parser.add_argument("--force-resume", action="store_true",
                         help="with --resume: continue even if the checkpoint was trained on other data, FB model, "
                              "seed or settings (both provenances are recorded in the GHM file)")
-    parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="training seed (default 0)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

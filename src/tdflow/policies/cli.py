@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tdflow.cliargs import int_list, nonneg_float, nonneg_int, out_file, positive_int
 from tdflow.errors import TdflowError
 
 DATA_ENV_VAR = "TDFLOW_DATA"
@@ -30,19 +31,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reward", default="online", choices=("online", "exorl"),
                         help="online: r(s', a) with the recorded action (default); exorl: ctrl = 0 relabelling")
     parser.add_argument("--preset", default="cpu", help="TD3 preset: cpu or paper (default cpu)")
-    parser.add_argument("--steps", type=int, default=None, help="gradient steps (overrides the preset)")
-    parser.add_argument("--bc", type=float, default=None, help="alpha_bc, the BC weight (0 = plain TD3)")
-    parser.add_argument("--batch-size", type=int, default=None, help="minibatch size (overrides the preset)")
-    parser.add_argument("--hidden", type=str, default=None, help="MLP widths, e.g. 256,256 (overrides)")
-    parser.add_argument("--out", default=None, help="policy file (default: policies/<task>_s<seed>.safetensors)")
-    parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes (default 10; 0 = skip)")
-    parser.add_argument("--eval-seed", type=int, default=1000, help="env seed of the first evaluation episode")
+    parser.add_argument("--steps", type=positive_int, default=None, help="gradient steps (overrides the preset)")
+    parser.add_argument("--bc", type=nonneg_float, default=None, help="alpha_bc, the BC weight (0 = plain TD3)")
+    parser.add_argument("--batch-size", type=positive_int, default=None, help="minibatch size (overrides the preset)")
+    parser.add_argument("--hidden", type=int_list(), default=None, help="MLP widths, e.g. 256,256 (overrides)")
+    parser.add_argument("--out", type=out_file, default=None, help="policy file (default: policies/<task>_s<seed>.safetensors)")
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="training seed (default 0)")
+    parser.add_argument("--episodes", type=nonneg_int, default=10, help="evaluation episodes (default 10; 0 = skip)")
+    parser.add_argument("--eval-seed", type=nonneg_int, default=1000, help="env seed of the first evaluation episode")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
-    parser.add_argument("--threads", type=int, default=1,
+    parser.add_argument("--threads", type=positive_int, default=1,
                         help="torch CPU threads (default 1: small MLPs gain little, and shared cores lose a lot)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.add_argument("--json", default=None, help="also write the results (returns, timings) to this JSON file")
+    parser.add_argument("--json", type=out_file, default=None, help="also write the results (returns, timings) to this JSON file")
 
 
 def default_data_dir(domain: str) -> Path:
@@ -62,10 +63,7 @@ def _config(args: argparse.Namespace) -> Any:
     if args.batch_size is not None:
         overrides["batch_size"] = args.batch_size
     if args.hidden is not None:
-        try:
-            overrides["hidden"] = tuple(int(h) for h in args.hidden.split(","))
-        except ValueError:
-            raise TdflowError(f"--hidden: expected comma-separated integers, got {args.hidden!r}") from None
+        overrides["hidden"] = tuple(args.hidden)
     return preset(args.preset, **overrides)
 
 
