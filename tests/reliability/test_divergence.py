@@ -1,8 +1,9 @@
-"""A diverging run keeps a checkpoint whose weights are all finite, and its error names that checkpoint's step.
+"""A diverging run keeps a checkpoint with finite weights and samples, and its error names that checkpoint's step.
 
 The Trainer checks the losses of a logged step, which were computed *before* that step's update; the weights
 a checkpoint saves are the ones *after* it, so they are checked as well (online, target and the sampling
-average).
+average), and so is a small sample of the sampling networks: finite weights can still define a sampler whose
+ODE blows up.
 """
 
 from __future__ import annotations
@@ -72,3 +73,48 @@ def test_weights_poisoned_after_a_finite_loss_are_not_saved(tmp_path, world, whi
     assert f"non-finite {which} weights after step 30" in msg
     assert "(step 20)" in msg and str(ckpt) in msg
     _assert_finite_checkpoint(ckpt, 20)
+
+
+def _samples_finite(path) -> bool:
+    ghm = tdflow.load(path)
+    obs, act = torch.zeros(8, ghm.state_dim), torch.zeros(8, ghm.action_dim)
+    return bool(torch.isfinite(ghm.sample(obs, act, 4, seed=0)).all())
+
+
+def test_finite_weights_with_nan_samples_stop_before_any_checkpoint(tmp_path, world):
+    """td2-cfm at lr = 0.1: the weights stay finite for ~40 steps but the sampler they define gives NaN from the
+    first logged step on. The step must not count as good: no checkpoint that samples NaN is written."""
+    w, d = world
+    ckpt = tmp_path / "div.ckpt"
+    with pytest.raises(tdflow.TdflowError) as e:
+        tdflow.train(d, w.policy, method="td2-cfm", preset="tiny", steps=300, lr=0.1, checkpoint=ckpt,
+                     checkpoint_every=10, log_every=10, progress=False, device="cpu")
+    msg = str(e.value)
+    assert "\n" not in msg and "non-finite samples after step 10" in msg and "the weights are finite" in msg, msg
+    assert "no checkpoint had been written yet" in msg
+    assert not ckpt.exists() or _samples_finite(ckpt)
+
+
+def test_nan_samples_keep_the_last_checkpoint_that_samples_finitely(tmp_path, world):
+    """td2-cfm at lr = 0.05: samples turn NaN at step 80 while the weights are still finite; the checkpoint of
+    step 70 is kept, named, and samples finitely."""
+    w, d = world
+    ckpt = tmp_path / "div.ckpt"
+    with pytest.raises(tdflow.TdflowError) as e:
+        tdflow.train(d, w.policy, method="td2-cfm", preset="tiny", steps=300, lr=0.05, checkpoint=ckpt,
+                     checkpoint_every=10, log_every=10, progress=False, device="cpu")
+    msg = str(e.value)
+    assert "\n" not in msg and "non-finite samples after step 80" in msg and "(step 70)" in msg, msg
+    _assert_finite_checkpoint(ckpt, 70)
+    assert _samples_finite(ckpt)
+
+
+def test_the_sample_check_leaves_training_unchanged(world):
+    """The check draws from a generator of its own: a run logged (and so checked) every step ends with the same
+    weights, bit for bit, as one logged only at its end."""
+    w, d = world
+    kw = dict(method="td2-cfm", preset="tiny", steps=6, progress=False, device="cpu")
+    a = tdflow.train(d, w.policy, log_every=1, **kw)
+    b = tdflow.train(d, w.policy, log_every=6, **kw)
+    for pa, pb in zip(a.nets.parameters(), b.nets.parameters()):
+        assert torch.equal(pa, pb)

@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 
 from tdflow.config import TrainConfig, ema_at, lr_factor
 from tdflow.errors import TdflowError
-from tdflow.methods.base import Batch, Context, Method
+from tdflow.methods.base import Batch, Context, Method, make_cond
 from tdflow.training.checkpoint import save_checkpoint
 from tdflow.training.logging import Logger
 
@@ -209,6 +209,7 @@ class Trainer:
                     # The losses were computed before this step's update: the weights after it are what a
                     # checkpoint saves, so they are checked too before the step counts as good.
                     self._check_finite_weights()
+                    self._check_finite_samples()
                     sps = (self.step - s0) / max(1e-9, time.perf_counter() - t0)
                     bar.set_postfix(loss=f"{values[f'loss_{self.method.groups[0]}']:.4g}", sps=f"{sps:.1f}")
                     self.logger.log(self.step, {**values, "steps_per_s": sps})
@@ -247,6 +248,19 @@ class Trainer:
             which = next(name for name, ok in zip(sets, flags.tolist()) if not ok)
             raise TdflowError(f"non-finite {which} weights after step {self.step}; training stopped, "
                               f"{self._kept()}")
+
+    def _check_finite_samples(self, rows: int = 16) -> None:
+        """Raise when samples of the sampling networks at the first ``rows`` training conditions are NaN or inf:
+        finite weights can still define a sampler that blows up. Drawn with a fixed generator of its own, so
+        the training's random stream (and a resumed run's) is untouched."""
+        k = min(rows, self.data.obs.shape[0])
+        g = torch.Generator(device=self.device).manual_seed(0)
+        z = None if self.data.z_sampler is None else self.data.z_sampler(k, g)
+        with torch.no_grad():
+            x = self.method.sample(self.sampling_nets, make_cond(self.data.obs[:k], self.data.action[:k], z), g)
+        if not bool(torch.isfinite(x).all()):
+            raise TdflowError(f"non-finite samples after step {self.step} (the weights are finite); training "
+                              f"stopped, {self._kept()}")
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict[str, Any]:
