@@ -45,13 +45,15 @@ def test_table1_layout_csv_and_ratios(tmp_path: Path) -> None:
     rows += [_row("table1", "maze-loop", "td-cfm", s, mse_v=20.0, nll_standardized=1.8) for s in range(3)]
     rows += [_row("table1", "maze-loop", "gan", s, nll=None) for s in range(3)]
     _write(run, rows)
-    paths = write_report(run, reps=4000)  # P(all three resamples = 1) = 1/27 > 2.5 %: the bound is exactly 1
+    paths = write_report(run, reps=4000)  # BCa of (1, 2, 3): the bounds are the extremes 1 and 3
     md = paths["markdown"].read_text()
-    # Table 1 layout: the domain is printed once, methods in the paper's order, the paper next to ours
-    assert ("| maze | TD-CFM | 0.03 [0.03, 0.03] | 0.001 [0.001, 0.001] | -0.5 [-0.5, -0.5] | 1.8 [1.8, 1.8] | "
-            "20 [20, 20] |") in md
-    assert ("|  | TD²-CFM | 0.03 [0.03, 0.03] | 0.001 [0.001, 0.001] | -0.5 [-0.5, -0.5] | 1.8 [1.8, 1.8] | "
+    # Table 1 layout: the domain is printed once, methods in the paper's order, n, the paper next to ours;
+    # equal scores say so instead of a zero-width interval
+    assert ("| maze | TD-CFM | 3 | 0.03 (all equal) | 0.001 (all equal) | -0.5 (all equal) | 1.8 (all equal) | "
+            "20 (all equal) |") in md
+    assert ("|  | TD²-CFM | 3 | 0.03 (all equal) | 0.001 (all equal) | -0.5 (all equal) | 1.8 (all equal) | "
             "2 [1, 3] | 0.021 (0) | -0.843 (0.027) | 8.74 (2.09) |") in md
+    assert "| Domain | Method | n |" in md and "95 % BCa bootstrap" in md and "[0.03, 0.03]" not in md
     assert "|  | TD²-CFM |" in md and "| 2 [1, 3] | 0.02 (0.001) | -0.674 (0.072) | 1.75 (0.13) |" in md
     assert "| maze-loop | TD-CFM | 1× | 1× | +0.000 | 10× |" in md  # ratio to TD²-CFM
     assert "| GAN |" in md and "1 of the paper's 5 tasks" in md and "fewer than the paper's" in md
@@ -59,6 +61,7 @@ def test_table1_layout_csv_and_ratios(tmp_path: Path) -> None:
         recs = list(csv.DictReader(f))
     got = [r for r in recs if r["task"] == "maze-loop" and r["method"] == "td2-cfm" and r["metric"] == "mse_v"]
     assert len(got) == 1 and float(got[0]["mean"]) == 2.0 and got[0]["paper_table"] == "table11"
+    assert got[0]["ci_method"] == "BCa" and got[0]["n"] == "3"
     gan_nll = [r for r in recs if r["method"] == "gan" and r["metric"] == "nll" and r["task"]]
     assert gan_nll[0]["n"] == "0"
 
@@ -74,13 +77,18 @@ def test_horizon_ode_and_curved_sections(tmp_path: Path) -> None:
     _write(run, rows)
     paths = write_report(run, reps=200)
     md = paths["markdown"].read_text()
-    assert "| TD²-CFM | 1 [1, 1] | 2.5 [2.5, 2.5] |" in md and "grows 2.5× from H=5 to H=100" in md
+    # 2 seeds: the values, no interval, and the caption says n
+    assert "| TD²-CFM | 1, 1 (mean 1; no interval) | 2.5, 2.5 (mean 2.5; no interval) |" in md
+    assert "n = 2 seeds per cell; 95 % BCa bootstrap intervals, none with fewer than 3" in md
+    assert "grows 2.5× from H=5 to H=100" in md and "n = 1 seed per cell" in md  # the ODE table: one seed
     assert "MSE(V)·(1−γ)²" in md and "it changes 0.00625×" in md  # 2.5·0.01² / (1·0.2²)
     assert "relative value error" in md and "| TD²-CFM | 0.5 | 0.0316 |" in md  # √1/2, √2.5/50
     assert paths["horizon"].stat().st_size > 1000
     assert "| maze-loop | TD²-CFM | 2 |" in md and "| -0.48 (0.21) | 0.076 (0.003) | 379.52 (81.75) |" in md
-    assert "| maze-loop | TD-CFM(C) | MSE(V) ↓ | 10 [10, 10] | 11.5 [11, 12] | 1.5 [1, 2] | +1.34e+03 |" in md
-    assert "| TD-CFM(C) | EMD (W1) ↓ | 0 [0, 0] | 14.08 (12.42) |" in md
+    assert ("| maze-loop | TD-CFM(C) | MSE(V) ↓ | 10, 10 (mean 10; no interval) | 11, 12 (mean 11.5; no interval) "
+            "| 1, 2 (mean 1.5; no interval) | +1.34e+03 |") in md
+    assert "| TD-CFM(C) | EMD (W1) ↓ | 0, 0 (mean 0; no interval) | 14.08 (12.42) |" in md
+    assert "n = 2 paired seeds (over all tasks) per cell" in md
 
 
 def test_precision_section_pairs_bf16_with_fp32_by_seed(tmp_path: Path) -> None:
@@ -90,7 +98,8 @@ def test_precision_section_pairs_bf16_with_fp32_by_seed(tmp_path: Path) -> None:
     _write(run, rows)
     md = write_report(run, reps=200, figures=False)["markdown"].read_text()
     assert "## Precision: fp32 against bf16 autocast" in md
-    assert "| maze-loop | TD²-CFM | EMD (W1) ↓ | 0.11 [0.1, 0.12] | 0.12 [0.11, 0.13] | 0.01 [0.01, 0.01] |" in md
+    assert "| maze-loop | TD²-CFM | EMD (W1) ↓ | 0.11 [0.1, 0.12] | 0.12 [0.11, 0.13] | 0.01 (all equal) |" in md
+    assert "n = 3 seeds per cell" in md
     assert "single-policy results" not in md  # not shown as a Table-1 layout of one variant
 
 
@@ -135,7 +144,8 @@ def test_quality_bench_table_ratios_and_goals(tmp_path: Path) -> None:
     rows += [_row("quality", "maze-loop", "vae", s, mse_v=10.0, emd_euclidean=0.4, nll=None) for s in range(3)]
     recs = cells(rows, reps=200)
     table = "\n".join(quality_table(recs))
-    assert "| TD-CFM | 0.05 [0.05, 0.05] |" in table and "| 2.5× | 1× | +0.000 (diff) | 15× |" in table
+    assert "| method | n |" in table and "| TD-CFM | 3 | 0.05 (all equal) |" in table
+    assert "| 2.5× | 1× | +0.000 (diff) | 15× |" in table
     goals = goal_lines(recs)
     assert "goal MSE(V) TD-CFM / TD²-CFM = 15 (≥ 10: met)" in goals
     assert "goal MSE(V) VAE / TD²-CFM = 5 (≥ 10: NOT met)" in goals

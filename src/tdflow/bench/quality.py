@@ -1,7 +1,7 @@
 """``tdflow bench quality --preset cpu``: maze loop, γ = 0.99, the 7 methods of Table 1, 3 seeds.
 
 Runs the ``quality`` experiment through the runner (restartable: finished rows are skipped), then
-prints each method's EMD (both costs), NLL and MSE(V) as mean and 95 % bootstrap CI over seeds, the
+prints each method's EMD (both costs), NLL and MSE(V) as mean and 95 % BCa bootstrap interval over seeds, the
 ratio of each method's mean to TD²-CFM's (NLL: the difference, since NLLs can be negative), and the
 issue's goal checks (TD²-CFM's MSE(V) ≥ 10× lower than TD-CFM's, the GAN's and the VAE's; TD²-CFM
 has the lowest EMD).
@@ -24,7 +24,9 @@ from tdflow.experiments.report import (
     _method_key,
     cells,
     load_rows,
+    n_cell,
 )
+from tdflow.experiments.stats import MIN_N
 
 REF = "td2-cfm"
 
@@ -49,12 +51,13 @@ def quality_table(recs: list[dict[str, Any]]) -> list[str]:
     sel = {(r["method"], r["metric"]): r for r in recs if r["task"] == "maze-loop"}
     methods = sorted({m for m, _ in sel}, key=_method_key)
     short = {"emd_euclidean": "W1", "emd_sqeuclidean": "EMD sq.", "nll": "NLL", "mse_v": "MSE(V)"}
-    head = ["method", *[LABELS[m] for m in METRICS], *[f"{short[m]} / TD²-CFM" for m in COMPARED_METRICS]]
+    head = ["method", "n", *[LABELS[m] for m in METRICS], *[f"{short[m]} / TD²-CFM" for m in COMPARED_METRICS]]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m in methods:
-        cis = [sel[(m, x)]["ci"].format() for x in METRICS]
+        cis = [sel[(m, x)]["ci"] for x in METRICS]
         ratios = [_ratio(sel.get((m, x)), sel.get((REF, x)), x) for x in COMPARED_METRICS]
-        lines.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cis + ratios) + " |")
+        lines.append(f"| {METHOD_NAMES.get(m, m)} | {n_cell(cis)} | "
+                     + " | ".join([c.format(with_n=False) for c in cis] + ratios) + " |")
     return lines
 
 
@@ -109,7 +112,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"\nquality bench ({preset.name}): maze-loop, gamma 0.99, {len({r['seed'] for r in rows})} seeds, "
           f"{ev['num_starts']} starts x {ev['num_samples']} samples"
           + ("" if ev["paper_protocol"] else " (fewer than the paper's 64 x 2048)"))
-    print("mean [95% bootstrap CI over seeds]\n")
+    print(f"mean [95 % BCa bootstrap interval over the n seeds; with fewer than {MIN_N} seeds the values and no "
+          f"interval]\n")
     print("\n".join(quality_table(recs)))
     print()
     print("\n".join(goal_lines(recs)))

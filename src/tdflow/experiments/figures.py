@@ -89,8 +89,10 @@ def horizon_figure(recs: list[dict[str, Any]], path: Path) -> Path | None:
         pts = sorted(((1.0 / (1.0 - float(r["variant"][1:])), r) for r in sel if r["method"] == m), key=lambda x: x[0])
         h = np.array([p[0] for p in pts])
         mean = np.array([p[1]["mean"] for p in pts])
-        lo = np.array([p[1]["ci_lo"] for p in pts])
-        hi = np.array([p[1]["ci_hi"] for p in pts])
+        lo = np.array([p[1]["ci_lo"] for p in pts], np.float64)
+        hi = np.array([p[1]["ci_hi"] for p in pts], np.float64)
+        # no interval (fewer than 3 seeds): the point without an error bar
+        lo, hi = np.where(np.isnan(lo), mean, lo), np.where(np.isnan(hi), mean, hi)
         ax.errorbar(h, mean, yerr=[np.maximum(mean - lo, 0), np.maximum(hi - mean, 0)], marker="o", ms=3,
                     capsize=2, label=METHOD_NAMES.get(m, m))
     ax.set_xscale("log")

@@ -1,7 +1,8 @@
-"""``tdflow report RUN_DIR``: Markdown and CSV tables (mean and 95 % bootstrap CI over seeds) next to
-the paper's own numbers, plus the figures.
+"""``tdflow report RUN_DIR``: Markdown and CSV tables (mean and 95 % BCa bootstrap interval over seeds, and n)
+next to the paper's own numbers, plus the figures.
 
-* per task: percentile bootstrap over seeds; compared with Table 11 (per task);
+* per task: BCa bootstrap over seeds (``scipy.stats.bootstrap``); with fewer than 3 seeds the values and no
+  interval; compared with Table 11 (per task);
 * per domain: stratified bootstrap over (task, seed) — seeds resampled within each task, the mean of
   per-task means — compared with Table 1 (only a like-for-like comparison when every paper task of
   the domain is in the run; the table says how many are);
@@ -27,7 +28,7 @@ from tdflow.errors import TdflowError
 from tdflow.experiments.paper_numbers import SOURCE, lookup
 from tdflow.experiments.presets import SINGLE_POLICY_TASKS
 from tdflow.experiments.runner import check_row_shape
-from tdflow.experiments.stats import CI, bootstrap_ci, stratified_bootstrap_ci
+from tdflow.experiments.stats import CI, MIN_N, bootstrap_ci, stratified_bootstrap_ci
 
 METRICS: tuple[str, ...] = ("emd_euclidean", "emd_sqeuclidean", "nll", "nll_standardized", "mse_v")
 # What comparisons between models (ratios, paired deltas) show: the two NLLs of one dataset differ by the
@@ -40,7 +41,7 @@ METHOD_NAMES = {"td-dd": "TD-DD", "td2-dd": "TD²-DD", "td-cfm": "TD-CFM", "td-c
                 "td2-cfm": "TD²-CFM", "gan": "GAN", "vae": "VAE", "mc-cfm": "MC-CFM"}
 METHOD_ORDER = list(METHOD_NAMES)
 CSV_FIELDS = ("experiment", "variant", "domain", "task", "method", "metric", "n", "mean", "ci_lo", "ci_hi",
-              "paper_table", "paper_mean", "paper_std")
+              "ci_method", "paper_table", "paper_mean", "paper_std")
 
 
 def load_rows(run_dir: str | Path) -> list[dict[str, Any]]:
@@ -125,7 +126,7 @@ def cells(rows: list[dict[str, Any]], reps: int = 2000) -> list[dict[str, Any]]:
 def _record(exp: str, var: str, dom: str, task: str, meth: str, metric: str, ci: CI) -> dict[str, Any]:
     table, paper = _paper(task, dom, meth, metric) if var == "g0.99" or var == "linear" else ("", None)
     return {"experiment": exp, "variant": var, "domain": dom, "task": task, "method": meth, "metric": metric,
-            "n": ci.n, "mean": ci.point, "ci_lo": ci.lo, "ci_hi": ci.hi, "ci": ci,
+            "n": ci.n, "mean": ci.point, "ci_lo": ci.lo, "ci_hi": ci.hi, "ci_method": ci.method, "ci": ci,
             "paper_table": table if paper else "", "paper_mean": paper[0] if paper else None,
             "paper_std": paper[1] if paper else None}
 
@@ -144,22 +145,30 @@ def _paper_str(rec: dict[str, Any]) -> str:
     return f"{rec['paper_mean']:g}" + ("" if std is None else f" ({std:g})")
 
 
+def n_cell(cis: list[CI]) -> str:
+    """A table's ``n`` cell: the scores behind the row (the most any of its metrics has; ``x tasks`` per domain)."""
+    best = max(cis, key=lambda c: c.n)
+    return f"{best.n} ({best.strata} tasks)" if best.strata > 1 else str(best.n)
+
+
 def results_table(recs: list[dict[str, Any]], exp: str, var: str, per_task: bool) -> list[str]:
     """Table 1 layout: Domain (or task) | Method | our metrics with CIs | the paper's numbers."""
     sel = [r for r in recs if r["experiment"] == exp and r["variant"] == var and bool(r["task"]) == per_task]
     if not sel:
         return []
     idx = {(r["domain"], r["task"], r["method"], r["metric"]): r for r in sel}
-    head = ["Task" if per_task else "Domain", "Method", *[LABELS[m] for m in METRICS],
+    head = ["Task" if per_task else "Domain", "Method", "n", *[LABELS[m] for m in METRICS],
             "paper EMD", "paper NLL", "paper MSE(V)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     keys = sorted({(r["domain"], r["task"], r["method"]) for r in sel}, key=lambda k: (k[0], k[1], _method_key(k[2])))
     last = None
     for dom, task, meth in keys:
         where = task if per_task else dom
-        ours = [idx[(dom, task, meth, m)]["ci"].format() for m in METRICS]
+        cis = [idx[(dom, task, meth, m)]["ci"] for m in METRICS]
+        ours = [c.format(with_n=False) for c in cis]
         paper = [_paper_str(idx[(dom, task, meth, m)]) for m in PAPER_METRIC]
-        lines.append("| " + " | ".join([where if where != last else "", METHOD_NAMES.get(meth, meth), *ours, *paper]) + " |")
+        lines.append("| " + " | ".join([where if where != last else "", METHOD_NAMES.get(meth, meth), n_cell(cis),
+                                         *ours, *paper]) + " |")
         last = where
     return lines
 
@@ -182,8 +191,10 @@ def protocol_lines(rows: list[dict[str, Any]]) -> list[str]:
         flag = "the paper's protocol" if paper else "**fewer than the paper's 64 starts x 2,048 samples**"
         out.append(f"* preset `{name}`: {s} start states x {n} samples, rollouts of {h} steps ({flag}). {note}")
     seeds = sorted({r["seed"] for r in rows})
-    out.append(f"* seeds: {', '.join(map(str, seeds))}; intervals: 95 % percentile bootstrap over seeds "
-               "(per domain: stratified over tasks, rliable's method), 2,000 replicates")
+    out.append(f"* seeds: {', '.join(map(str, seeds))}; intervals: 95 % BCa bootstrap over seeds (scipy.stats.bootstrap; "
+               "per domain: stratified over tasks, rliable's resampling), 2,000 replicates; n = the scores of a cell "
+               f"(seeds, or seeds x tasks); with fewer than {MIN_N} seeds (per task) a cell gives the values and no "
+               "interval, and \"all equal\" where every score is one value")
     return out
 
 
@@ -206,7 +217,7 @@ def build_markdown(run_dir: Path, rows: list[dict[str, Any]], recs: list[dict[st
 
     lines = [f"# tdflow report: {run_dir}", "", "## Protocol", "", *protocol_lines(rows), "",
              f"Paper numbers: {SOURCE}. Paper EMD = our `emd_euclidean` (docs/evaluation.md §3); "
-             "the paper's parentheses are its spread over 3 seeds; ours are 95 % bootstrap intervals.", ""]
+             "the paper's parentheses are its spread over 3 seeds; ours are 95 % BCa bootstrap intervals.", ""]
     pol = policy_lines(run_dir)
     if pol:
         lines += ["## Evaluation policies (TD3, undiscounted return over simulator episodes)", "", *pol, ""]

@@ -18,7 +18,15 @@ from tdflow.experiments.report import (
     domain_coverage,
     results_table,
 )
-from tdflow.experiments.stats import bootstrap_ci, stratified_bootstrap_ci
+from tdflow.experiments.stats import CI, MIN_N, bootstrap_ci, describe_n, stratified_bootstrap_ci
+
+
+def _n_line(cis: list[CI | None], unit: str = "seeds") -> list[str]:
+    """The caption under a table of intervals: its n, and what a cell without an interval means."""
+    n = describe_n(cis, unit)
+    if not n:
+        return []
+    return ["", f"{n}; 95 % BCa bootstrap intervals, none with fewer than {MIN_N} (the values are shown instead)."]
 
 
 def experiment_sections(rows: list[dict[str, Any]], recs: list[dict[str, Any]], figures: dict[str, str]) -> list[str]:
@@ -87,7 +95,9 @@ def table1_section(exp: str, rows: list[dict[str, Any]], recs: list[dict[str, An
     lines = [f"## {exp}: single-policy results (γ = 0.99), layout of the paper's Table 1", "",
              "Per domain (mean over the run's tasks; compare with Table 1 only where all the paper's tasks are in):",
              "", *domain_coverage(rows), "", *results_table(recs, exp, var, per_task=False), "",
-             "Per task (paper: Table 11):", "", *results_table(recs, exp, var, per_task=True), ""]
+             "Per task (paper: Table 11):", "", *results_table(recs, exp, var, per_task=True), "",
+             f"n: the scores behind a row (seeds; per domain, seeds over its tasks). Cells: mean and 95 % BCa "
+             f"bootstrap interval; with fewer than {MIN_N} seeds (per task) the values and no interval.", ""]
     lines += ratio_lines(recs, exp, var)
     if "samples" in figures:
         lines += ["", "Model samples (x, y) against ground-truth samples for one start state, per method:", "",
@@ -130,10 +140,13 @@ def horizon_section(rows: list[dict[str, Any]], recs: list[dict[str, Any]], figu
         for metric in ("mse_v", "emd_euclidean", "nll"):
             head = ["Method", *[f"H={1 / (1 - g):.0f}" for _, g in gammas]]
             lines += [f"{task}, {LABELS[metric]}:", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+            shown: list[CI | None] = []
             for m in sorted({r["method"] for r in rows}, key=_method_key):
-                cells = [by[(task, v, m, metric)].format() if (task, v, m, metric) in by else "—" for v, _ in gammas]
+                cis = [by.get((task, v, m, metric)) for v, _ in gammas]
+                shown += cis
+                cells = ["—" if c is None else c.format(with_n=False) for c in cis]
                 lines.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cells) + " |")
-            lines.append("")
+            lines += [*_n_line(shown), ""]
         growth = _growth(by, task, gammas)
         if growth:
             lines += [growth, ""]
@@ -185,24 +198,28 @@ def ode_section(rows: list[dict[str, Any]], recs: list[dict[str, Any]]) -> list[
              "| Task | Method | k | Norm NLL (raw) ↓ | Norm NLL (std.) ↓ | EMD (W1) ↓ | EMD (sq.) ↓ | MSE(V) ↓ "
              "| paper NLL | paper EMD | paper MSE(V) |", "|" + "---|" * 11]
     variants = sorted({r["variant"] for r in rows}, key=lambda v: int(v.replace("ode", "")))
+    shown: list[CI | None] = []
     for task in sorted({r["task"] for r in rows}):
         for m in sorted({r["method"] for r in rows}, key=_method_key):
             for v in variants:
                 k = v.replace("ode", "")
-                ours = [by[(task, v, m, x)].format() if (task, v, m, x) in by else "—"
-                        for x in ("nll", "nll_standardized", "emd_euclidean", "emd_sqeuclidean", "mse_v")]
+                cis = [by.get((task, v, m, x))
+                       for x in ("nll", "nll_standardized", "emd_euclidean", "emd_sqeuclidean", "mse_v")]
+                shown += cis
+                ours = ["—" if c is None else c.format(with_n=False) for c in cis]
                 paper = []
                 for x in ("nll", "emd", "mse_v"):
                     p = lookup("table10", "maze", "loop", "td2-cfm", f"{x}@ode{k}") if task == "maze-loop" else None
                     paper.append("—" if p is None else f"{p[0]:g} ({p[1]:g})")
                 lines.append(f"| {task} | {METHOD_NAMES.get(m, m)} | {k} | " + " | ".join(ours + paper) + " |")
-    return lines + [""]
+    return lines + _n_line(shown) + [""]
 
 
 def paired_deltas(rows: list[dict[str, Any]], base: str, alt: str, paper: Any = None
-                  ) -> tuple[list[str], dict[tuple[str, str], list[list[float]]]]:
+                  ) -> tuple[list[str], dict[tuple[str, str], list[list[float]]], list[CI]]:
     """Per (task, method, metric) table rows of variant ``base``, variant ``alt`` and Δ = alt − base paired
-    by seed (95 % bootstrap CIs), and the per-task Δ lists for an overall stratified interval.
+    by seed (95 % BCa bootstrap intervals), the per-task Δ lists for an overall stratified interval, and the
+    intervals shown (for the table's n).
     ``paper(task, method, metric) -> str`` adds a last column (the curved ablation's paper Δ)."""
     lines: list[str] = []
     vals: dict[tuple[str, str, str, str], dict[int, float]] = defaultdict(dict)
@@ -210,6 +227,7 @@ def paired_deltas(rows: list[dict[str, Any]], base: str, alt: str, paper: Any = 
         for metric in COMPARED_METRICS:
             vals[(r["task"], r["method"], r["variant"], metric)][r["seed"]] = _value(r, metric)
     deltas: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
+    shown: list[CI] = []
     for task in sorted({r["task"] for r in rows}):
         for m in sorted({r["method"] for r in rows}, key=_method_key):
             for metric in COMPARED_METRICS:
@@ -217,34 +235,38 @@ def paired_deltas(rows: list[dict[str, Any]], base: str, alt: str, paper: Any = 
                 d = [c[k] - s[k] for k in sorted(set(s) & set(c))]
                 deltas[(m, metric)].append(d)
                 extra = f" {paper(task, m, metric)} |" if paper is not None else ""
+                cis = [bootstrap_ci(list(s.values())), bootstrap_ci(list(c.values())), bootstrap_ci(d)]
+                shown += cis
                 lines.append(f"| {task} | {METHOD_NAMES.get(m, m)} | {LABELS[metric]} | "
-                             f"{bootstrap_ci(list(s.values())).format()} | {bootstrap_ci(list(c.values())).format()} | "
-                             f"{bootstrap_ci(d).format()} |{extra}")
-    return lines, deltas
+                             + " | ".join(ci.format(with_n=False) for ci in cis) + f" |{extra}")
+    return lines, deltas, shown
 
 
 def curved_section(rows: list[dict[str, Any]]) -> list[str]:
     """Table 2/12/13: straight vs curved path and the difference curved − straight (paired by seed)."""
-    body, deltas = paired_deltas(rows, "linear", "cosine", _paper_delta)
+    body, deltas, shown = paired_deltas(rows, "linear", "cosine", _paper_delta)
     lines = ["## Curved-path ablation (Tables 2, 12, 13): Δ = curved − straight, paired by seed", "",
              "| Task | Method | metric | straight | curved | Δ | paper Δ (Table 13 − Table 11) |", "|" + "---|" * 7,
-             *body]
+             *body, *_n_line(list(shown))]
+    overall: list[CI | None] = []
     lines += ["", "Overall Δ (stratified over tasks; paper: Table 2, averaged over domains):", "",
               "| Method | metric | Δ | paper Δ |", "|---|---|---|---|"]
     for (m, metric), ds in sorted(deltas.items(),
                                   key=lambda x: (_method_key(x[0][0]), COMPARED_METRICS.index(x[0][1]))):
         pm = {"emd_euclidean": "emd", "nll": "nll", "mse_v": "mse_v"}.get(metric)
         p = lookup("table2", "all", "", m, f"delta_{pm}") if pm else None
-        lines.append(f"| {METHOD_NAMES.get(m, m)} | {LABELS[metric]} | {stratified_bootstrap_ci(ds).format()} | "
+        ci = stratified_bootstrap_ci(ds)
+        overall.append(ci)
+        lines.append(f"| {METHOD_NAMES.get(m, m)} | {LABELS[metric]} | {ci.format(with_n=False)} | "
                      f"{'—' if p is None else f'{p[0]:g} ({p[1]:g})'} |")
-    return lines + [""]
+    return lines + _n_line(overall, "paired seeds (over all tasks)") + [""]
 
 
 def precision_section(rows: list[dict[str, Any]]) -> list[str]:
     """fp32 against bf16 autocast on the same seeds (bf16 only where accuracy holds)."""
-    body, _ = paired_deltas(rows, "fp32", "bf16")
+    body, _, shown = paired_deltas(rows, "fp32", "bf16")
     return ["## Precision: fp32 against bf16 autocast, Δ = bf16 − fp32 paired by seed", "",
-            "| Task | Method | metric | fp32 | bf16 | Δ |", "|" + "---|" * 6, *body, ""]
+            "| Task | Method | metric | fp32 | bf16 | Δ |", "|" + "---|" * 6, *body, *_n_line(list(shown)), ""]
 
 
 def _paper_delta(task: str, method: str, metric: str) -> str:

@@ -181,9 +181,11 @@ def run(args: argparse.Namespace) -> int:
                               progress=not args.no_progress)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     lat, choice = planner.latency_summary(), planner.choice_summary()
-    ci = bootstrap_ci(np.asarray(returns, np.float64))  # 95 % percentile bootstrap of the mean over episodes
+    ci = bootstrap_ci(np.asarray(returns, np.float64))  # 95 % BCa bootstrap of the mean over episodes
+    interval = (f"95 % BCa interval of the mean [{ci.lo:.1f}, {ci.hi:.1f}] (n = {ci.n} episodes)" if ci.has_interval
+                else f"no interval of the mean (n = {ci.n} episodes{', all equal' if ci.method == 'equal' else ''})")
     print(f"return over {cfg.episodes} episodes (env seeds {args.eval_seed}..): {format_returns(returns)}, "
-          f"95% CI of the mean [{ci.lo:.1f}, {ci.hi:.1f}]  ({wall:.0f} s wall, {cpu:.0f} s CPU)")
+          f"{interval}  ({wall:.0f} s wall, {cpu:.0f} s CPU)")
     print(_latency_line(lat) + (f"; w_r chosen {choice['frac_w_r']:.0%} of the time" if choice else ""))
     if args.json:
         result = {"task": args.task, "planner": args.planner, "preset": args.preset,
@@ -191,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
                   "ghm_switch": args.ghm_switch, "data": str(data_dir), "reward_samples": n,
                   "seed": args.seed, "eval_seed": args.eval_seed, "returns": np.asarray(returns).tolist(),
                   "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
-                  "return_ci95": [ci.lo, ci.hi],
+                  "return_ci95": [ci.lo, ci.hi] if ci.has_interval else None, "return_ci_method": ci.method,
                   "latency": lat, "choices": choice, "eval_seconds": {"wall": wall, "cpu": cpu},
                   "w_r": torch.as_tensor(w_r).tolist()}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

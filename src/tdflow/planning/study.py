@@ -397,7 +397,7 @@ def study_tables(rows: list[dict[str, Any]], reps: int = 2000) -> tuple[list[str
         for lab in labels:
             vals = [by[(t, lab, s)] for s in seeds if (t, lab, s) in by]
             ci = bootstrap_ci(vals, reps=reps) if vals else None
-            cells.append("—" if ci is None else f"{ci.format(4)} (n={ci.n})")
+            cells.append("—" if ci is None else ci.format(4, with_n=True))
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
     # Domain mean per seed (tasks complete for that seed only), then % improvement over FB per seed.
     dom: dict[str, dict[int, float]] = {}
@@ -411,14 +411,18 @@ def study_tables(rows: list[dict[str, Any]], reps: int = 2000) -> tuple[list[str
     for lab in labels:
         d = dom.get(lab, {})
         ci = bootstrap_ci(list(d.values()), reps=reps) if d else None
-        mean_cells.append("—" if ci is None else ci.format(4))
+        mean_cells.append("—" if ci is None else ci.format(4, with_n=True))
         common = [s for s in d if s in fb and fb[s] != 0]
         if lab == "fb" or not common:
             imp_cells.append("—")
         else:
             imp = [100.0 * (d[s] - fb[s]) / abs(fb[s]) for s in common]
             c = bootstrap_ci(imp, reps=reps)
-            imp_cells.append(f"{c.point:+.1f} % [{c.lo:+.1f}, {c.hi:+.1f}]")
+            if c.has_interval:
+                imp_cells.append(f"{c.point:+.1f} % [{c.lo:+.1f}, {c.hi:+.1f}] (n = {c.n})")
+            else:  # too few seeds, or all equal: the values (or the point), never a zero-width interval
+                shown = ", ".join(f"{v:+.1f}" for v in c.values) if c.values else f"{c.point:+.1f}"
+                imp_cells.append(f"{shown} % (n = {c.n}; {'all equal' if c.method == 'equal' else 'no interval'})")
     lines.append("| **domain mean** | " + " | ".join(mean_cells) + " |")
     lines.append("| **% over FB** | " + " | ".join(imp_cells) + " |")
     return lines, csv
@@ -437,7 +441,8 @@ def write_report(out: Path) -> Path:
              f"* {preset.get('note', '')}",
              f"* seeds: {', '.join(map(str, seeds))}; each cell: mean over seeds of the mean return over "
              f"{rows[0]['episodes']} episodes (env seeds {rows[0]['env_seeds'][0]}..{rows[0]['env_seeds'][1]}, the same "
-             "for every planner), 95 % percentile bootstrap interval over seeds, n = seeds",
+             "for every planner), 95 % BCa bootstrap interval over the n seeds (with fewer than 3 seeds, the values "
+             "and no interval)",
              "* % over FB: per seed, 100 × (domain mean − FB's domain mean) / |FB's|, then mean and interval over seeds",
              "", *table, "",
              "CPU time per planning call and episode (mean over rows; this machine, one thread):", "",
