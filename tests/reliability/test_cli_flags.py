@@ -200,13 +200,13 @@ def test_an_os_error_during_a_command_is_one_line(monkeypatch, capsys) -> None:
     import tdflow.envs.cli as envs_cli
 
     def run(args):
-        raise PermissionError(13, "Permission denied", "/data/some/file")
+        raise PermissionError(13, "Permission denied", "data/some/file")
 
     monkeypatch.setattr(envs_cli, "run", run)
     capsys.readouterr()
     assert main(["tasks"]) == 1
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "Permission denied" in err and "/data/some/file" in err and "Traceback" not in err
+    assert err.count("\n") == 1 and "Permission denied" in err and "data/some/file" in err and "Traceback" not in err
 
 
 def test_help_and_good_flags_still_work(capsys) -> None:
