@@ -25,7 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-policy": ("tdflow.policies.cli", "train an offline TD3(+BC) evaluation policy for a task"),
     "train-fb": ("tdflow.fb.cli", "pre-train a Forward-Backward representation; zero-shot returns per task"),
     "ground-truth": ("tdflow.eval.cli", "compute and cache Monte-Carlo successor-measure ground truth"),
-    "bench": ("tdflow.bench", "benchmarks: exact (toy worlds), quality, speed, horizon"),
+    "bench": ("tdflow.bench", "benchmarks: exact, speed, horizon, gradvar, plan-latency, accuracy, quality"),
     "demo": ("tdflow.demo", "the main job: data, TD3, TD²-CFM and TD-CFM on maze loop, report and figure"),
     "run": ("tdflow.experiments.cli", "run an experiment's rows (table1, horizon, ode-steps, curved) at a preset"),
     "gpi-study": ("tdflow.planning.study", "the planning study (Table 15/17, Fig. 3): FB, FB-GPI, GHM-GPI, switching, MPPI"),
@@ -37,8 +37,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def _version() -> str:
+    from tdflow import __version__
+
+    return f"tdflow {__version__}"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tdflow", description="Temporal Difference Flows.")
+    parser.add_argument("-V", "--version", action="version", version=_version(), help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_) in COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=help_)
@@ -48,11 +55,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``tdflow ARGV``; returns the exit status. Output cut short by its reader (``tdflow run ... --list |
+    head``) ends quietly with status 141, as a command killed by SIGPIPE would, instead of a traceback."""
+    try:
+        status = _main(argv)
+        sys.stdout.flush()  # inside the try: a reader gone by now is the same quiet end
+        return status
+    except BrokenPipeError:
+        _discard_stdout()
+        return 141
+
+
+def _discard_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's last flush of a closed pipe raises nothing."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # no real stdout (a test's capture): nothing will be flushed to a pipe
+        pass
+
+
+def _main(argv: list[str] | None) -> int:
     os.environ.setdefault("MUJOCO_GL", "disable")  # never open a window; rendering is not used
     argv = sys.argv[1:] if argv is None else argv
     from tdflow.errors import TdflowError
 
     top = build_parser()
+    if argv and argv[0] in ("-V", "--version"):
+        print(_version())
+        return 0
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
         if argv and argv[0] not in ("-h", "--help"):
             top.print_usage(sys.stderr)
@@ -77,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     except TdflowError as e:
         print(f"tdflow: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        raise  # the reader of stdout went away: main() ends quietly
     except OSError as e:
         print(f"tdflow: error: {' '.join(str(e).split()) or type(e).__name__}", file=sys.stderr)
         return 1

@@ -190,7 +190,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=out_dir, default="demo", help="output folder (default demo/)")
     parser.add_argument("--steps", type=positive_int, default=DEFAULT_STEPS,
                         help=f"maze steps to collect (default {DEFAULT_STEPS})")
-    parser.add_argument("--seed", type=nonneg_int, default=0)
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="seed of the data, policy and GHMs (default 0)")
     parser.add_argument("--fresh", action="store_true", help="recollect even if demo/data exists (and retrain)")
     parser.add_argument("--preset", default="cpu", choices=("cpu", "tiny"),
                         help="cpu (default, <= 15 min on 2 cores) or tiny (seconds; tests)")

@@ -17,8 +17,21 @@ BENCHES: dict[str, tuple[str, str]] = {
 }
 
 
+# Help for flags a benchmark declares without one, by (bench, flag): used only while the flag has none.
+FALLBACK_HELP: dict[tuple[str, str], str] = {
+    ("accuracy", "--task"): "the task (default maze-loop)",
+    ("accuracy", "--method"): "the GHM training method (default td2-cfm)",
+    ("accuracy", "--starts"): "start states of the validation ground truth (default 32)",
+    ("accuracy", "--samples"): "ground-truth and model samples per start (default 1024)",
+    ("accuracy", "--cache"): "cache folder of the data, policy and ground truth (default runs/cache)",
+    ("accuracy", "--threads"): "torch CPU threads (default 1)",
+}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    # `tdflow bench --help` lists every benchmark with its line below
+    sub = parser.add_subparsers(dest="bench", metavar="BENCH", required=True,
+                                help="the benchmark (`tdflow bench BENCH --help` for its flags):")
     for name, (module, help_) in BENCHES.items():
         p = sub.add_parser(name, help=help_, description=help_)
         p.set_defaults(_bench_module=module)
@@ -28,6 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             if e.name != module:
                 raise
             p.set_defaults(_bench_missing=True)
+        for action in p._actions:
+            if action.help is None and action.option_strings:
+                action.help = FALLBACK_HELP.get((name, action.option_strings[-1]))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -121,14 +121,17 @@ def format_table(result: dict) -> str:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     d = ExactBenchConfig()
-    p.add_argument("--world", default=d.world, choices=["linear-gaussian", "ring"])
-    p.add_argument("--gamma", type=float, default=d.gamma)
-    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--world", default=d.world, choices=["linear-gaussian", "ring"],
+                   help=f"the exact world (default {d.world})")
+    p.add_argument("--gamma", type=float, default=d.gamma, help=f"discount in (0, 1) (default {d.gamma})")
+    p.add_argument("--steps", type=int, default=d.steps, help=f"training steps per method (default {d.steps})")
     p.add_argument("--methods", default="all", help="comma-separated names, or 'all' (mc-cfm excluded: needs MC data)")
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--preset", default=d.preset)
-    p.add_argument("--eval-points", type=int, default=d.eval_points)
-    p.add_argument("--eval-samples", type=int, default=d.eval_samples)
+    p.add_argument("--seed", type=int, default=d.seed, help=f"seed of the data, training and evaluation (default {d.seed})")
+    p.add_argument("--preset", default=d.preset, help=f"tdflow.config preset the methods train with (default {d.preset})")
+    p.add_argument("--eval-points", type=int, default=d.eval_points,
+                   help=f"(s, a) conditions the exact successor measure is compared at (default {d.eval_points})")
+    p.add_argument("--eval-samples", type=int, default=d.eval_samples,
+                   help=f"model and exact samples per condition (default {d.eval_samples})")
     p.add_argument("--amp", default="auto", choices=["auto", "none", "bf16"],
                    help="training precision (TrainConfig.amp; auto = bf16 where the hardware runs it faster)")
     p.add_argument("--ema", type=float, default=None, help="target rate (default: auto_ema)")

@@ -137,7 +137,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=1000, help="TD²-CFM training steps (tiny preset)")
     parser.add_argument("--train-gamma", type=float, default=0.9,
                         help="discount the checkpoint is trained with")
-    parser.add_argument("--gammas", type=float, nargs="+", default=[0.5, 0.8, 0.9, 0.95, 0.99])
+    parser.add_argument("--gammas", type=float, nargs="+", default=[0.5, 0.8, 0.9, 0.95, 0.99],
+                        help="discounts the gradient variance is measured at (default 0.5 0.8 0.9 0.95 0.99)")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), help="registry names (flow/diffusion)")
     parser.add_argument("--train-method", default="td2-cfm",
                         help="method that trains the fixed checkpoint (td2-dd for the diffusion losses)")
@@ -149,7 +150,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="noise draws per transition; > 1 also reports the algorithm-noise variance")
     parser.add_argument("--per-gamma", action="store_true",
                         help="train one checkpoint per gamma (at that gamma) instead of one at --train-gamma")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of training and the batches (default 0)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--out", default=None, help="PNG figure of sigma² vs gamma")
 

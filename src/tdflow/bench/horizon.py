@@ -30,11 +30,11 @@ from typing import Any
 
 import torch
 from torch import nn
-from tqdm.auto import tqdm
 
 import tdflow
 from tdflow.envs.toy import LinearGaussianWorld
 from tdflow.errors import TdflowError, check_gamma
+from tdflow.progress import progress_bar
 
 
 @dataclass(frozen=True)
@@ -90,7 +90,7 @@ def train_dynamics(data: tdflow.Transitions, steps: int, width: int, batch_size:
     model = GaussianDynamics(data.state_dim, data.action_dim, width)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     g = torch.Generator().manual_seed(seed)
-    for _ in tqdm(range(steps), desc="one-step model", disable=not progress, mininterval=0.5):
+    for _ in progress_bar(range(steps), desc="one-step model", disable=not progress, mininterval=0.5):
         idx = torch.randint(0, data.obs.shape[0], (batch_size,), generator=g)
         mean, log_std = model(data.obs[idx], data.action[idx])
         z = (data.next_obs[idx] - mean) / log_std.exp()
@@ -190,16 +190,20 @@ def format_table(result: dict) -> str:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     d = HorizonConfig()
-    p.add_argument("--gamma", type=float, default=d.gamma)
-    p.add_argument("--ghm-steps", type=int, default=d.ghm_steps)
-    p.add_argument("--model-steps", type=int, default=d.model_steps)
-    p.add_argument("--width", type=int, default=d.width)
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--eval-points", type=int, default=d.eval_points)
-    p.add_argument("--samples", type=int, default=d.samples)
-    p.add_argument("--true-samples", type=int, default=d.true_samples)
+    p.add_argument("--gamma", type=float, default=d.gamma, help=f"discount of the GHM (default {d.gamma})")
+    p.add_argument("--ghm-steps", type=int, default=d.ghm_steps, help=f"GHM training steps (default {d.ghm_steps})")
+    p.add_argument("--model-steps", type=int, default=d.model_steps,
+                   help=f"training steps of the one-step models (default {d.model_steps})")
+    p.add_argument("--width", type=int, default=d.width, help=f"hidden width of every network (default {d.width})")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help=f"training batch size (default {d.batch_size})")
+    p.add_argument("--eval-points", type=int, default=d.eval_points,
+                   help=f"start states whose value is estimated (default {d.eval_points})")
+    p.add_argument("--samples", type=int, default=d.samples,
+                   help=f"GHM samples / one-step-model rollouts per value estimate (default {d.samples})")
+    p.add_argument("--true-samples", type=int, default=d.true_samples,
+                   help=f"exact samples per start for the reference value (default {d.true_samples})")
     p.add_argument("--horizons", default=",".join(map(str, d.horizons)), help="comma-separated rollout lengths")
-    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--seed", type=int, default=d.seed, help=f"seed of data, training and estimates (default {d.seed})")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--json", type=Path, default=None, help="write the result as JSON here")
 

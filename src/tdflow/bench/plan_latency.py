@@ -145,14 +145,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--domain", default=d.domain, help=f"{', '.join(DOMAIN_DIMS)} (default {d.domain})")
     p.add_argument("--study", default=d.study, help="planning study preset whose sizes are timed: paper "
                    "(256 candidates x 128 samples, paper-multi GHM, Table 8 FB), cpu or tiny (default paper)")
-    p.add_argument("--method", default=d.method)
+    p.add_argument("--method", default=d.method, help=f"the GHM's method (default {d.method})")
     p.add_argument("--episodes", type=int, default=d.episodes, help="states planned together (E)")
     p.add_argument("--precision", default=d.precision, help="fp32 or bf16")
-    p.add_argument("--repeats", type=int, default=d.repeats)
-    p.add_argument("--warmup", type=int, default=d.warmup)
-    p.add_argument("--device", default=d.device)
+    p.add_argument("--repeats", type=int, default=d.repeats, help=f"timed planning steps (default {d.repeats})")
+    p.add_argument("--warmup", type=int, default=d.warmup, help=f"untimed planning steps first (default {d.warmup})")
+    p.add_argument("--device", default=d.device, help=f"cpu or cuda (default {d.device})")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--seed", type=int, default=d.seed, help=f"seed of the untrained networks and states (default {d.seed})")
     p.add_argument("--json", type=Path, default=None, help="also write the result here")
 
 

@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="run folder (default runs/quality-<preset>)")
     parser.add_argument("--cache", default=None, help="cache folder (default $TDFLOW_CACHE or runs/cache)")
     parser.add_argument("--jobs", type=int, default=None, help="parallel rows (default: available cores)")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default="cpu", help="torch device of training and evaluation (default cpu)")
     parser.add_argument("--data", action="append", default=[], metavar="DOMAIN=DIR",
                         help="use an existing dataset (e.g. maze=DIR), as `tdflow run --data`")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")

@@ -444,9 +444,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="one repeat, one small matmul shape, few sampled states (for tests and smoke runs)")
     p.add_argument("--presets", default=",".join(d.presets), help="comma-separated presets (default paper,cpu)")
     p.add_argument("--methods", default="all", help="comma-separated method names, or 'all'")
-    p.add_argument("--precisions", default=",".join(d.precisions))
-    p.add_argument("--state-dim", type=int, default=d.state_dim)
-    p.add_argument("--action-dim", type=int, default=d.action_dim)
+    p.add_argument("--precisions", default=",".join(d.precisions),
+                   help=f"comma-separated precisions to time (default {','.join(d.precisions)})")
+    p.add_argument("--state-dim", type=int, default=d.state_dim,
+                   help=f"state dimension of the synthetic data (default {d.state_dim}, walker's)")
+    p.add_argument("--action-dim", type=int, default=d.action_dim,
+                   help=f"action dimension of the synthetic data (default {d.action_dim})")
     p.add_argument("--repeats", type=int, default=None, help=f"timed steps per config (default {d.repeats})")
     p.add_argument("--sample-conditions", type=int, default=None,
                    help=f"conditions in the sampling/NLL benchmark (default {d.sample_conditions})")

@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--algo", choices=ALGOS, default="rnd", help="explorer (default rnd)")
     parser.add_argument("--steps", type=positive_int, default=200_000, help="environment steps (default 200000)")
     parser.add_argument("--out", type=out_dir, default=None, help="output folder (default datasets/DOMAIN/ALGO)")
-    parser.add_argument("--seed", type=nonneg_int, default=0)
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="seed of the env starts and the explorer (default 0)")
     parser.add_argument("--preset", choices=tuple(PRESETS), default="cpu",
                         help="rnd settings: cpu (scaled for 2 CPU cores) or urlb (URLB's, for a GPU)")
     parser.add_argument("--device", default="auto", help="torch device for rnd (default: cuda if available)")

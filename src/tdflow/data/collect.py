@@ -20,12 +20,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from tdflow.data import envs_adapter as ea
 from tdflow.data.exorl import make_episode, write_episode
 from tdflow.data.rnd import EpisodeReplay, RNDAgent, RNDConfig, get_preset
 from tdflow.errors import TdflowError
+from tdflow.progress import progress_bar
 
 ALGOS = ("rnd", "random")
 
@@ -152,7 +152,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> CollectResult:
     explorer = _Explorer(cfg, spec.obs_dim, spec.action_dim, episode_len)
     step, index = 0, 0
     start = time.perf_counter()
-    bar = tqdm(total=cfg.steps, desc=f"collect {cfg.domain}/{cfg.algo}", unit="step", disable=not progress,
+    bar = progress_bar(total=cfg.steps, desc=f"collect {cfg.domain}/{cfg.algo}", unit="step", disable=not progress,
                mininterval=1.0, smoothing=0.05)
     while step < cfg.steps:
         length = min(episode_len, cfg.steps - step)  # the last episode may be shorter

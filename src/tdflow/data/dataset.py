@@ -29,11 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from tdflow.data import envs_adapter as ea
 from tdflow.data.exorl import find_buffer, list_episodes, parse_episode_name, read_episode
 from tdflow.errors import TdflowError
+from tdflow.progress import progress_bar
 
 CACHE_DIR = ".tdflow_cache"
 CACHE_VERSION = 2  # 2: the key hashes each episode file's first and last bytes too
@@ -318,7 +318,7 @@ def _build_cache(folder: Path, files: list[Path], progress: bool, cache: Path | 
         episode = np.lib.format.open_memmap(tmp / "episode.npy", "w+", np.int64, (n,))
         step = np.lib.format.open_memmap(tmp / "step.npy", "w+", np.int32, (n,))
         lo = 0
-        for f, length in tqdm(list(zip(files, lengths)), desc=f"caching {folder.name}", unit="ep",
+        for f, length in progress_bar(list(zip(files, lengths)), desc=f"caching {folder.name}", unit="ep",
                               disable=not progress or len(files) < 50):
             ep = first if f == files[0] else read_episode(f)
             for key, d in dims.items():
@@ -409,7 +409,7 @@ def _derived(path: Path, n: int, fn: Any, desc: str) -> np.ndarray:
         first = np.asarray(fn(0, min(n, CHUNK)))
         out = np.lib.format.open_memmap(tmp, "w+", first.dtype, (n, *first.shape[1:]))
         out[: first.shape[0]] = first
-        for lo in tqdm(range(first.shape[0], n, CHUNK), desc=desc, disable=n <= 4 * CHUNK):
+        for lo in progress_bar(range(first.shape[0], n, CHUNK), desc=desc, disable=n <= 4 * CHUNK):
             out[lo:lo + CHUNK] = fn(lo, min(n, lo + CHUNK))
         out.flush()
         del out

@@ -13,17 +13,16 @@ float32 observations the data sets store (``gap32``) and from the same observati
 from __future__ import annotations
 
 import argparse
-import logging
 import os
 import sys
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
 
 from tdflow.cliargs import nonneg_int, positive_int
 from tdflow.errors import TdflowError  # noqa: E402
+from tdflow.progress import progress_bar  # noqa: E402
 
 MAZE_MAX_GAP = 1e-5  # the maze rewards are closed forms of the observation; float32 rounding only
 DMC_MAX_GAP64 = 1e-9  # float64 observations: forward kinematics must reproduce the sensors
@@ -98,7 +97,6 @@ def _list() -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.getLogger("absl").setLevel(logging.ERROR)  # cheetah's settotalmass deprecation notice
     from tdflow.envs import domain_of, domains, task_names, throughput
 
     if not args.check:
@@ -111,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
         domain_of(n)  # unknown names fail before any simulation
     print(f"{'task':30s} {'state':>5s} {'max|gap| f32':>13s} {'max|gap| f64':>13s} {'mean r':>9s}  ok")
     failed = []
-    for name in tqdm(names, desc="tasks --check", disable=not sys.stderr.isatty()):
+    for name in progress_bar(names, desc="tasks --check"):
         res = check_task(name, args.steps, args.episode_steps, args.seed)
         ok = res["gap32"] <= MAZE_MAX_GAP if name.startswith("maze-") else res["gap64"] <= DMC_MAX_GAP64
         failed += [] if ok else [name]

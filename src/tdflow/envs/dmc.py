@@ -1,7 +1,10 @@
 """Walker, cheetah and quadruped tasks (worlds.md §4–6) on the dm-control package's own XMLs.
 
 Suite tasks (walker stand/walk/run, cheetah run, quadruped walk/run) are the suite's environments,
-unchanged (dispatch rule of worlds.md §7). The custom tasks (walker flip/spin, cheetah run_backward/
+unchanged (dispatch rule of worlds.md §7); the cheetah's XML asks for its total mass with the compiler
+attribute ``settotalmass``, deprecated in MuJoCo 4, so it is compiled without it and given the same mass
+afterwards (:func:`set_total_mass`: the same model, field for field, and no deprecation notice).
+The custom tasks (walker flip/spin, cheetah run_backward/
 walk/walk_backward/flip/flip_backward, quadruped stand/jump) are ``base.Task`` subclasses of the suite
 tasks that only replace ``get_reward``; their rewards are written here from the spec's math, reading
 the simulator's own sensors (``subtreelinvel``, ``subtree_angmom``, ``center_of_mass``).
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from collections.abc import Callable
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -86,10 +90,68 @@ def _walker_custom(kind: str) -> Callable[[int], control.Environment]:
     return build
 
 
+_TOTAL_MASS = re.compile(rb'\s+settotalmass="([^"]*)"')
+
+
+def without_total_mass(xml: bytes) -> tuple[bytes, float | None]:
+    """``xml`` without the compiler's ``settotalmass`` attribute (deprecated in MuJoCo 4: compiling it logs a
+    notice), and the total mass it asked for (None if it has none)."""
+    m = _TOTAL_MASS.search(xml)
+    return (xml, None) if m is None else (_TOTAL_MASS.sub(b"", xml, count=1), float(m.group(1)))
+
+
+def set_total_mass(model: mujoco.MjModel, total: float) -> None:
+    """Give a compiled model the total mass ``settotalmass`` would have given it at compile time: masses and
+    inertias scaled (``mj_setTotalmass``), the constants they enter recomputed (``mj_setConst``), and the
+    compiler's mean mass and mean inertia statistics, summed in the compiler's order. The result equals the
+    model compiled with the attribute, field for field (``tests/envs/test_total_mass.py``)."""
+    mujoco.mj_setTotalmass(model, total)
+    mujoco.mj_setConst(model, mujoco.MjData(model))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, full)
+    inertia = 0.0
+    for v in np.diag(full):
+        inertia += float(v)
+    mass = 0.0
+    for i in range(1, model.nbody):
+        mass += float(model.body_mass[i])
+    model.stat.meaninertia = inertia / max(1, model.nv)
+    model.stat.meanmass = mass / max(1, model.nbody - 1)
+
+
+def cheetah_model() -> mujoco.MjModel:
+    """The suite's cheetah as a ``mujoco.MjModel``, its total mass (14) applied after compiling."""
+    xml, assets = cheetah.get_model_and_assets()
+    xml, total = without_total_mass(xml)
+    model = mujoco.MjModel.from_xml_string(xml, assets)
+    if total is not None:
+        set_total_mass(model, total)
+    return model
+
+
+def cheetah_physics() -> cheetah.Physics:
+    """The suite's cheetah physics, as ``cheetah.Physics.from_xml_string(*get_model_and_assets())`` builds it,
+    with the total mass applied after compiling (:func:`set_total_mass`) instead of by the deprecated attribute."""
+    xml, assets = cheetah.get_model_and_assets()
+    xml, total = without_total_mass(xml)
+    physics = cheetah.Physics.from_xml_string(xml, assets)
+    if total is not None:
+        set_total_mass(physics.model.ptr, total)
+        physics.forward()
+    return physics
+
+
+def _cheetah_suite(seed: int) -> control.Environment:
+    """``suite.cheetah.run`` (its task and time limit) on :func:`cheetah_physics`."""
+    return control.Environment(cheetah_physics(), cheetah.Cheetah(random=seed), time_limit=cheetah._DEFAULT_TIME_LIMIT)
+
+
 def _cheetah_custom(quantity: str, sign: float, speed: float) -> Callable[[int], control.Environment]:
     def build(seed: int) -> control.Environment:
-        physics = cheetah.Physics.from_xml_string(*cheetah.get_model_and_assets())
-        return control.Environment(physics, CheetahSigned(quantity, sign, speed, random=seed), time_limit=10)
+        return control.Environment(cheetah_physics(), CheetahSigned(quantity, sign, speed, random=seed),
+                                   time_limit=10)
 
     return build
 
@@ -120,7 +182,7 @@ DMC_BUILDERS: dict[str, Callable[[int], control.Environment]] = {
     "walker-run": _suite(walker.run),
     "walker-flip": _walker_custom("flip"),
     "walker-spin": _walker_custom("spin"),
-    "cheetah-run": _suite(cheetah.run),
+    "cheetah-run": _cheetah_suite,
     "cheetah-run_backward": _cheetah_custom("v", -1.0, 10.0),
     "cheetah-walk": _cheetah_custom("v", 1.0, 2.0),
     "cheetah-walk_backward": _cheetah_custom("v", -1.0, 2.0),
@@ -149,7 +211,7 @@ class Kinematics:
         if domain == "walker":
             self.model = mujoco.MjModel.from_xml_string(*walker.get_model_and_assets())
         elif domain == "cheetah":
-            self.model = mujoco.MjModel.from_xml_string(*cheetah.get_model_and_assets())
+            self.model = cheetah_model()
         else:
             self.model = mujoco.MjModel.from_xml_string(quadruped_xml(), common.ASSETS)
         self.domain = domain

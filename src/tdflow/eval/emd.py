@@ -13,14 +13,14 @@ Both point sets get uniform weights; the problem is solved exactly by the networ
 from __future__ import annotations
 
 from concurrent.futures import ProcessPoolExecutor
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import ot
 import torch
-from tqdm.auto import tqdm
 
 from tdflow.errors import TdflowError
+from tdflow.progress import progress_bar
 
 Cost = Literal["sqeuclidean", "euclidean"]
 COSTS: tuple[str, ...] = ("sqeuclidean", "euclidean")
@@ -118,8 +118,8 @@ def batched_emd(
     if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
         raise TdflowError(f"batched_emd: num_workers must be a positive integer, got {num_workers!r}")
     jobs = [(Xa[b], Ya[b], cost) for b in range(Xa.shape[0])]
-    bar = dict(total=len(jobs), desc=f"emd ({cost})", disable=not progress, mininterval=1.0)
+    bar: dict[str, Any] = dict(total=len(jobs), desc=f"emd ({cost})", disable=not progress, mininterval=1.0)
     if num_workers == 1 or len(jobs) == 1:
-        return np.array([_emd_pair(j) for j in tqdm(jobs, **bar)], dtype=np.float64)
+        return np.array([_emd_pair(j) for j in progress_bar(jobs, **bar)], dtype=np.float64)
     with ProcessPoolExecutor(max_workers=min(num_workers, len(jobs))) as pool:
-        return np.array(list(tqdm(pool.map(_emd_pair, jobs), **bar)), dtype=np.float64)
+        return np.array(list(progress_bar(pool.map(_emd_pair, jobs), **bar)), dtype=np.float64)

@@ -35,11 +35,11 @@ import numpy as np
 import torch
 from torch import nn
 from torch.func import functional_call, grad, vmap
-from tqdm.auto import tqdm
 
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.methods import get_method
 from tdflow.methods.base import Batch, Context, Method
+from tdflow.progress import progress_bar
 
 if TYPE_CHECKING:
     from tdflow.models.vector_field import VectorField
@@ -218,7 +218,7 @@ def gradient_variance(
     dev = next(net.parameters()).device
     groups: list[dict[str, float]] = []
     total = None
-    for i in tqdm(range(num_batches), desc=f"gradvar {method_name}", disable=not progress, leave=False):
+    for i in progress_bar(range(num_batches), desc=f"gradvar {method_name}", disable=not progress, leave=False):
         data_gen, noise_gen = _generators(seed, i, dev)
         batch = batch_source(batch_size, data_gen)
         if replicas > 1:
@@ -271,7 +271,7 @@ def _minibatch_variance(method: Method, nets: nn.ModuleDict, target: nn.ModuleDi
     """Tr Cov of ``num_batches`` independent mini-batch gradients (plain autograd on the real loss)."""
     params = [p for p in nets["field"].parameters() if p.requires_grad]
     grads = []
-    for i in tqdm(range(num_batches), desc=f"gradvar {method.name}", disable=not progress, leave=False):
+    for i in progress_bar(range(num_batches), desc=f"gradvar {method.name}", disable=not progress, leave=False):
         data_gen, noise_gen = _generators(seed, i, params[0].device)
         batch = batch_source(batch_size, data_gen)
         loss, _ = method.loss("model", nets, target, batch, Context(gamma, 0, 1.0, noise_gen))

@@ -29,10 +29,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.eval.geometric import resample_trajectories
+from tdflow.progress import progress_bar
 
 # Bump when the content or meaning of a cache file changes, so stale caches are never reused.
 CACHE_VERSION = 1
@@ -256,7 +256,7 @@ def rollout(task: str, policy: Policy, num_starts: int, horizon: int, seed: int 
     traj[:, 0] = envs.ghm_state(domain, obs, phys)
     sim_rewards = np.empty((num_starts, horizon))
     start_actions = None
-    for k in tqdm(range(horizon), desc=f"ground truth {task}", unit="step", disable=not progress,
+    for k in progress_bar(range(horizon), desc=f"ground truth {task}", unit="step", disable=not progress,
                   file=sys.stderr, mininterval=1.0):
         a = call_policy(policy, obs, spec.action_dim, policy_id, k)
         if k == 0:

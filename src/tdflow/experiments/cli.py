@@ -21,7 +21,31 @@ def default_cache() -> Path:
     return Path(env).expanduser() if env else Path("runs/cache")
 
 
+# One line per experiment for `tdflow run --help` (an experiment missing here is still listed, with its scales).
+DESCRIPTIONS: dict[str, str] = {
+    "table1": "Tables 1 and 11: every method on the single-policy tasks, gamma 0.99",
+    "horizon": "Fig. 2: maze loop over gamma (effective horizons 5 to 100)",
+    "ode-steps": "Table 10: TD²-CFM with k midpoint ODE steps in training and evaluation",
+    "curved": "Tables 2, 12, 13: straight against curved (cosine) probability paths",
+    "quality": "the quality bench's rows: maze loop, gamma 0.99, every method",
+    "precision": "fp32 against bf16 autocast, TD²-CFM on maze loop",
+    "demo": "what `tdflow demo` runs: maze loop, TD²-CFM and TD-CFM",
+}
+
+
+def experiment_list() -> str:
+    """Every experiment with its scales, for ``tdflow run --help``."""
+    width = max(map(len, EXPERIMENTS))
+    lines = []
+    for e in EXPERIMENTS:
+        scales = ", ".join(s for x, s in PRESETS if x == e)
+        lines.append(f"  {e:<{width}}  {DESCRIPTIONS.get(e, '')} [--preset {scales}]".replace("  [", " ["))
+    return "\n".join(lines)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.epilog = f"experiments:\n{experiment_list()}"
     scales = sorted({s for _, s in PRESETS})
     parser.add_argument("experiment", choices=EXPERIMENTS, help="which table/figure to reproduce")
     parser.add_argument("--preset", default="cpu", help=f"scale: {', '.join(scales)} (default cpu)")

@@ -168,7 +168,7 @@ def train_fb(
         The :class:`FBModel` (on ``device``); ``model.meta["train"]`` holds the losses averaged over the
         last ``log_every`` steps, wall and CPU seconds and steps/s.
     """
-    from tqdm.auto import tqdm
+    from tdflow.progress import progress_bar
 
     _check_data(data, domain)
     if steps is not None:
@@ -181,7 +181,7 @@ def train_fb(
     t0, c0 = time.perf_counter(), time.process_time()
     sums: dict[str, torch.Tensor] = {}
     last: dict[str, float] = {}
-    bar = tqdm(range(config.steps), desc=f"fb {domain}", disable=not progress, file=sys.stderr,
+    bar = progress_bar(range(config.steps), desc=f"fb {domain}", disable=not progress, file=sys.stderr,
                mininterval=1.0)
     for i in bar:
         for k, v in learner.update().items():

@@ -317,7 +317,7 @@ def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed
     Returns:
         The model in eval mode; ``model.meta["train"]`` holds the final loss, wall and CPU seconds.
     """
-    from tqdm.auto import tqdm
+    from tdflow.progress import progress_bar
 
     if not isinstance(data, Transitions):
         raise TdflowError(f"train_dynamics: data must be a tdflow.Transitions, got {type(data).__name__}")
@@ -345,7 +345,7 @@ def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed
     n, t0, c0 = cfg.ensemble, time.perf_counter(), time.process_time()
     running: list[torch.Tensor] = []
     last = float("nan")
-    bar = tqdm(range(cfg.steps), desc="dynamics", disable=not progress, file=sys.stderr, mininterval=1.0)
+    bar = progress_bar(range(cfg.steps), desc="dynamics", disable=not progress, file=sys.stderr, mininterval=1.0)
     for i in bar:
         # Each member draws its own minibatch, so the members see different data orders.
         idx = torch.randint(x.shape[0], (n, cfg.batch_size), generator=g, device=dev)

@@ -22,9 +22,8 @@ def evaluate_return(
     Returns:
         ``(episodes,)`` float64 returns (sum of the env's rewards over ``episode_len`` steps).
     """
-    from tqdm.auto import tqdm
-
     from tdflow.envs import make
+    from tdflow.progress import progress_bar
 
     if int(episodes) < 1:
         raise TdflowError(f"episodes must be >= 1, got {episodes!r}")
@@ -36,7 +35,7 @@ def evaluate_return(
     obs = np.stack([e.reset() for e in envs])
     returns = np.zeros(len(envs))
     done = False
-    bar = tqdm(total=spec.episode_len, desc=f"eval {task}", disable=not progress, file=sys.stderr, leave=False)
+    bar = progress_bar(total=spec.episode_len, desc=f"eval {task}", disable=not progress, file=sys.stderr, leave=False)
     while not done:
         action = policy(obs)
         if isinstance(action, torch.Tensor):

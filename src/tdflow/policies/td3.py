@@ -362,13 +362,13 @@ def train_td3(
     progress: bool = True,
     log_every: int = 200,
 ) -> tuple[TD3, dict[str, float]]:
-    """Run ``config.steps`` updates with a tqdm bar (loss, steps/s). Returns (learner, summary)."""
-    from tqdm.auto import tqdm
+    """Run ``config.steps`` updates with a progress bar (loss, steps/s). Returns (learner, summary)."""
+    from tdflow.progress import progress_bar
 
     agent = TD3(data, config, seed=seed)
     t0 = time.perf_counter()
     last: dict[str, float] = {}
-    bar = tqdm(range(config.steps), desc="td3", disable=not progress, file=sys.stderr, mininterval=1.0)
+    bar = progress_bar(range(config.steps), desc="td3", disable=not progress, file=sys.stderr, mininterval=1.0)
     for i in bar:
         m = agent.update()
         if (i + 1) % log_every == 0 or i + 1 == config.steps:
