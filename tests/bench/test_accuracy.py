@@ -75,3 +75,31 @@ def test_tiny_end_to_end(tmp_path):
     # the diagnostics: the target network and a 3-step sampler, each a full set of metrics
     assert set(later["target"]) == set(later["ode3"]) >= {"emd", "mse_v", "v_hat", "effective_horizon_ratio"}
     assert later["ode3"]["emd"] != later["emd"]
+
+
+def test_monte_carlo_oracle_data_are_geometric_futures_of_the_first_states():
+    """The oracle's pairs: conditions are the first K states of on-policy episodes, futures lie j >= 1 steps
+    later on the same episode, with mean offset near 1 / (1 - gamma)."""
+    from tdflow import envs
+    from tdflow.eval.ground_truth import rollout
+
+    task, gamma, k = "maze-loop", 0.9, 5
+
+    def policy(obs):
+        return np.tile(np.array([[0.5, -0.3]], dtype=np.float32), (len(obs), 1))
+
+    data = acc.monte_carlo_data(task, policy, gamma, num_episodes=3, conditions=k, seed=7)
+    horizon = k + 50  # conditions + 5 / (1 - gamma)
+    traj = rollout(task, policy, 3, horizon, seed=7, progress=False)["trajectory"]
+    assert data.obs.shape == (3 * k, envs.make(task).spec.state_dim)
+    np.testing.assert_allclose(data.obs.numpy(), traj[:, :k].reshape(-1, traj.shape[-1]))
+    np.testing.assert_allclose(data.action.numpy(), 0.5 * np.sign(data.action.numpy()) * [1, 0.6], rtol=1e-6)
+    offsets = []
+    for row in range(3 * k):
+        e, i = divmod(row, k)
+        hit = np.flatnonzero(np.all(np.isclose(traj[e, i + 1:], data.next_obs[row].numpy()), axis=1))
+        assert hit.size, "the future must be a later state of the same episode"
+        offsets.append(hit[0] + 1)
+    assert min(offsets) >= 1 and max(offsets) <= horizon
+    with pytest.raises(TdflowError, match="conditions"):
+        acc.monte_carlo_data(task, policy, gamma, num_episodes=1, conditions=0)

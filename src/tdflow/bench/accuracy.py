@@ -157,11 +157,17 @@ def with_on_policy_data(data: Any, task: str, policy: Any, num_starts: int, seed
                        torch.cat([data.next_obs, torch.as_tensor(nxt)]))
 
 
-def monte_carlo_data(task: str, policy: Any, gamma: float, num_episodes: int, seed: int = 1000) -> Any:
-    """MC-CFM's training pairs ``(s, pi(s), X)`` with ``X ~ m^pi(.|s, pi(s))`` from ``num_episodes`` on-policy
-    episodes from fresh start states (``seed`` differs from the ground truths' 0 and 1): the *oracle*
-    diagnostic. Only the first half of each episode serves as conditions, so the geometric futures are
-    almost never cut by the episode's end (``gamma^(T/2)`` of their mass; 0.7 % at gamma 0.99, T 1000)."""
+def monte_carlo_data(task: str, policy: Any, gamma: float, num_episodes: int, conditions: int = 100,
+                     seed: int = 1000) -> Any:
+    """MC-CFM's training pairs ``(s, pi(s), X)`` with ``X ~ m^pi(.|s, pi(s))``: the *oracle* diagnostic.
+
+    ``num_episodes`` on-policy episodes from fresh start states (``seed`` differs from the ground truths' 0
+    and 1); the first ``conditions`` states of each serve as conditions, so most of them lie where start
+    states do (on the way to the policy's path, not only on it). Each episode runs ``conditions + 5/(1-gamma)``
+    steps (at most the episode length), so a geometric future is cut by the end with probability at most
+    ``gamma^(5/(1-gamma))`` (0.7 % at gamma 0.99), and is then re-drawn within the episode."""
+    import math
+
     import torch
 
     from tdflow import envs
@@ -172,12 +178,14 @@ def monte_carlo_data(task: str, policy: Any, gamma: float, num_episodes: int, se
     if envs.domain_of(task) == "quadruped":
         raise TdflowError("the MC-CFM oracle needs GHM states that are observations (not the quadruped's)")
     spec = envs.make(task).spec
-    traj = rollout(task, policy, num_episodes, spec.episode_len, seed=seed, progress=False)["trajectory"]
-    horizon = traj.shape[1] - 1
+    horizon = min(spec.episode_len, conditions + math.ceil(5.0 / (1.0 - gamma)))
+    if conditions < 1 or conditions >= horizon:
+        raise TdflowError(f"conditions per episode must be in [1, {horizon}), got {conditions}")
+    traj = rollout(task, policy, num_episodes, horizon, seed=seed, progress=False)["trajectory"]
     actions = np.asarray(policy(traj[:, :-1].reshape(-1, traj.shape[-1])), dtype=np.float32)
     obs, act, fut = geometric_future_pairs(traj, actions.reshape(num_episodes, horizon, -1), gamma,
                                            np.random.default_rng(seed))
-    keep = (np.arange(len(obs)) % horizon) < horizon // 2  # rows are episode-major, then k
+    keep = (np.arange(len(obs)) % horizon) < conditions  # rows are episode-major, then k
     return Transitions(torch.as_tensor(obs[keep]), torch.as_tensor(act[keep]), torch.as_tensor(fut[keep]))
 
 
@@ -202,7 +210,8 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
                task: str = "maze-loop", method: str = "td2-cfm", evals: str = "log:5", gt_seed: int = 1,
                num_starts: int = 32, num_samples: int = 1024, cache: Path = Path("runs/cache"),
                data: Path | None = None, out_dir: Path = Path("runs/accuracy"), progress: bool = True,
-               threads: int = 1, diagnose: tuple[int, ...] = (), on_policy_starts: int = 0) -> dict[str, Any]:
+               threads: int = 1, diagnose: tuple[int, ...] = (), on_policy_starts: int = 0,
+               mc_conditions: int = 100) -> dict[str, Any]:
     """Train one GHM of ``task``'s policy with the preset's GHM settings plus ``overrides`` and evaluate it
     at the milestones; returns (and writes to ``out_dir/<name>__s<seed>.json``) the record."""
     import torch
@@ -230,7 +239,7 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
     gt = GroundTruth.load(prep.gt_path)
     transitions = load(prep.data_path, task=task).transitions()
     if method == "mc-cfm":  # the oracle: regress on Monte-Carlo futures instead of a TD target
-        transitions = monte_carlo_data(task, policy, variant.gamma, on_policy_starts or 256)
+        transitions = monte_carlo_data(task, policy, variant.gamma, on_policy_starts or 1024, mc_conditions)
     elif on_policy_starts > 0:
         transitions = with_on_policy_data(transitions, task, policy, on_policy_starts)
     ov = {**preset.row_overrides(method, variant), **overrides}
@@ -240,6 +249,7 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
         "overrides": {k: v for k, v in overrides.items()}, "ghm_overrides": ov, "gt_seed": gt_seed,
         "num_starts": num_starts, "num_samples": num_samples, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "threads": threads, "on_policy_starts": on_policy_starts, "num_transitions": len(transitions.obs),
+        **({"mc_conditions": mc_conditions} if method == "mc-cfm" else {}),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "evals": [],
     }
     out = Path(out_dir) / f"{name}__s{seed}.json"
@@ -366,7 +376,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--on-policy", type=int, default=0, metavar="N",
                         help="add N episodes of the evaluated policy's own transitions to the data (a diagnostic); "
-                             "with --method mc-cfm, the number of on-policy episodes it trains on (default 256)")
+                             "with --method mc-cfm, the number of on-policy episodes it trains on (default 1024)")
+    parser.add_argument("--mc-conditions", type=int, default=100, metavar="K",
+                        help="with --method mc-cfm: the first K states of each episode are its conditions")
     parser.add_argument("--diagnose", default="", metavar="K,K",
                         help="also evaluate the target network and sampling with these ODE-step counts, e.g. 5,20,40")
     parser.add_argument("--plot", nargs="*", default=None, metavar="JSON",
@@ -404,5 +416,6 @@ def run(args: argparse.Namespace) -> int:
     for seed in seeds:
         run_recipe(name, seed, overrides, args.experiment, args.preset, args.task, args.method, args.evals,
                    args.gt_seed, args.starts, args.samples, Path(args.cache), Path(args.data) if args.data else None,
-                   out, threads=args.threads, diagnose=diagnose, on_policy_starts=args.on_policy)
+                   out, threads=args.threads, diagnose=diagnose, on_policy_starts=args.on_policy,
+                   mc_conditions=args.mc_conditions)
     return 0

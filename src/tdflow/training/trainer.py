@@ -14,11 +14,11 @@ from typing import Any
 
 import torch
 from torch import nn
-from tqdm.auto import tqdm
 
 from tdflow.config import TrainConfig, ema_at, lr_factor
 from tdflow.errors import TdflowError
 from tdflow.methods.base import Batch, Context, Method, make_cond
+from tdflow.progress import progress_bar as tqdm
 from tdflow.training.checkpoint import save_checkpoint
 from tdflow.training.logging import Logger
 
