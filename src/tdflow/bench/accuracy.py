@@ -181,7 +181,10 @@ def monte_carlo_data(task: str, policy: Any, gamma: float, num_episodes: int, co
     horizon = min(spec.episode_len, conditions + math.ceil(5.0 / (1.0 - gamma)))
     if conditions < 1 or conditions >= horizon:
         raise TdflowError(f"conditions per episode must be in [1, {horizon}), got {conditions}")
-    traj = rollout(task, policy, num_episodes, horizon, seed=seed, progress=False)["trajectory"]
+    # In chunks: the rollout keeps one simulator per episode alive (~10 MB each).
+    chunk = 128
+    traj = np.concatenate([rollout(task, policy, min(chunk, num_episodes - i), horizon, seed=seed + i,
+                                   progress=False)["trajectory"] for i in range(0, num_episodes, chunk)])
     actions = np.asarray(policy(traj[:, :-1].reshape(-1, traj.shape[-1])), dtype=np.float32)
     obs, act, fut = geometric_future_pairs(traj, actions.reshape(num_episodes, horizon, -1), gamma,
                                            np.random.default_rng(seed))

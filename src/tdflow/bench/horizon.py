@@ -41,6 +41,11 @@ from tdflow.progress import progress_bar
 class HorizonConfig:
     gamma: float = 0.99
     ghm_steps: int = 2000
+    ghm_train_ode_steps: int = 10
+    """TD²-CFM's bootstrap midpoint steps (the paper: 10)."""
+    horizon_warmup: float = 0.0
+    """The GHM's horizon curriculum (``TrainConfig.horizon_warmup``; 0 = off), from ``gamma_start``."""
+    gamma_start: float = 0.9
     model_steps: int = 2000
     dataset_size: int = 50_000
     width: int = 64
@@ -145,7 +150,9 @@ def run_horizon(cfg: HorizonConfig, progress: bool = True) -> dict:
     w = cfg.width
     ghm = tdflow.train(data, world.policy, method="td2-cfm", gamma=gamma, steps=cfg.ghm_steps, seed=cfg.seed,
                        device="cpu", preset="cpu", progress=progress, batch_size=cfg.batch_size,
-                       widths=(w, w), cond_widths=(w,), time_freq_dim=64, time_widths=(64,))
+                       widths=(w, w), cond_widths=(w,), time_freq_dim=64, time_widths=(64,),
+                       train_ode_steps=cfg.ghm_train_ode_steps, horizon_warmup=cfg.horizon_warmup,
+                       gamma_start=cfg.gamma_start)
     ghm_train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     model = train_dynamics(data, cfg.model_steps, w, cfg.batch_size, cfg.seed, progress)
@@ -192,6 +199,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d = HorizonConfig()
     p.add_argument("--gamma", type=float, default=d.gamma, help=f"discount of the GHM (default {d.gamma})")
     p.add_argument("--ghm-steps", type=int, default=d.ghm_steps, help=f"GHM training steps (default {d.ghm_steps})")
+    p.add_argument("--ghm-ode-steps", type=int, default=d.ghm_train_ode_steps,
+                   help=f"TD²-CFM bootstrap midpoint steps in training (default {d.ghm_train_ode_steps})")
+    p.add_argument("--horizon-warmup", type=float, default=d.horizon_warmup,
+                   help=f"GHM horizon-curriculum fraction of the steps, 0 = off (default {d.horizon_warmup})")
+    p.add_argument("--gamma-start", type=float, default=d.gamma_start,
+                   help=f"discount the curriculum starts from (default {d.gamma_start})")
     p.add_argument("--model-steps", type=int, default=d.model_steps,
                    help=f"training steps of the one-step models (default {d.model_steps})")
     p.add_argument("--width", type=int, default=d.width, help=f"hidden width of every network (default {d.width})")
@@ -218,7 +231,9 @@ def run(args: argparse.Namespace) -> int:
             raise TdflowError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.threads is not None:
         torch.set_num_threads(max(1, args.threads))
-    cfg = HorizonConfig(gamma=args.gamma, ghm_steps=args.ghm_steps, model_steps=args.model_steps, width=args.width,
+    cfg = HorizonConfig(gamma=args.gamma, ghm_steps=args.ghm_steps, ghm_train_ode_steps=args.ghm_ode_steps,
+                        horizon_warmup=args.horizon_warmup, gamma_start=args.gamma_start,
+                        model_steps=args.model_steps, width=args.width,
                         batch_size=args.batch_size,
                         eval_points=args.eval_points, samples=args.samples, true_samples=args.true_samples,
                         horizons=horizons, seed=args.seed)
