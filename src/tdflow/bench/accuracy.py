@@ -136,20 +136,31 @@ class MilestoneEvaluator:
         return row
 
 
-def with_on_policy_data(data: Any, task: str, policy: Any, num_starts: int, seed: int = 1000) -> Any:
-    """``data`` plus the evaluated policy's own transitions: ``num_starts`` episodes from fresh start states
-    (``seed`` differs from the ground truths' 0 and 1). The *data-coverage* diagnostic: with them, the
-    conditioning ``(s, pi(s))`` the bootstrap queries is in the training data along the policy's path."""
+def on_policy_episodes(task: str, policy: Any, num_episodes: int, horizon: int, seed: int = 1000) -> np.ndarray:
+    """``(E, horizon + 1, d)`` GHM states of ``num_episodes`` episodes of ``policy`` from fresh start states
+    (``seed`` differs from the ground truths' 0 and 1), rolled out 128 at a time (one simulator each)."""
+    from tdflow import envs
+    from tdflow.eval.ground_truth import rollout
+
+    if envs.domain_of(task) == "quadruped":
+        raise TdflowError("on-policy data need GHM states that are observations (not the quadruped's)")
+    chunk = 128
+    return np.concatenate([rollout(task, policy, min(chunk, num_episodes - i), horizon, seed=seed + i,
+                                   progress=False)["trajectory"] for i in range(0, num_episodes, chunk)])
+
+
+def with_on_policy_data(data: Any, task: str, policy: Any, num_starts: int, steps: int | None = None,
+                        seed: int = 1000) -> Any:
+    """``data`` plus the evaluated policy's own transitions: ``num_starts`` episodes from fresh start states,
+    the first ``steps`` of each (default: whole episodes). The *data-coverage* diagnostic: with them, the
+    conditioning ``(s, pi(s))`` the bootstrap queries is in the training data along the policy's path
+    (short episodes: where start states lie)."""
     import torch
 
     from tdflow import envs
-    from tdflow.eval.ground_truth import rollout
     from tdflow.types import Transitions
 
-    if envs.domain_of(task) == "quadruped":
-        raise TdflowError("--on-policy needs GHM states that are observations (not the quadruped's)")
-    spec = envs.make(task).spec
-    traj = rollout(task, policy, num_starts, spec.episode_len, seed=seed, progress=False)["trajectory"]
+    traj = on_policy_episodes(task, policy, num_starts, steps or envs.make(task).spec.episode_len, seed)
     obs = traj[:, :-1].reshape(-1, traj.shape[-1])
     action = np.asarray(policy(obs), dtype=np.float32)
     nxt = traj[:, 1:].reshape(-1, traj.shape[-1])
@@ -171,20 +182,14 @@ def monte_carlo_data(task: str, policy: Any, gamma: float, num_episodes: int, co
     import torch
 
     from tdflow import envs
-    from tdflow.eval.ground_truth import rollout
     from tdflow.methods.mc_cfm import geometric_future_pairs
     from tdflow.types import Transitions
 
-    if envs.domain_of(task) == "quadruped":
-        raise TdflowError("the MC-CFM oracle needs GHM states that are observations (not the quadruped's)")
     spec = envs.make(task).spec
     horizon = min(spec.episode_len, conditions + math.ceil(5.0 / (1.0 - gamma)))
     if conditions < 1 or conditions >= horizon:
         raise TdflowError(f"conditions per episode must be in [1, {horizon}), got {conditions}")
-    # In chunks: the rollout keeps one simulator per episode alive (~10 MB each).
-    chunk = 128
-    traj = np.concatenate([rollout(task, policy, min(chunk, num_episodes - i), horizon, seed=seed + i,
-                                   progress=False)["trajectory"] for i in range(0, num_episodes, chunk)])
+    traj = on_policy_episodes(task, policy, num_episodes, horizon, seed)
     actions = np.asarray(policy(traj[:, :-1].reshape(-1, traj.shape[-1])), dtype=np.float32)
     obs, act, fut = geometric_future_pairs(traj, actions.reshape(num_episodes, horizon, -1), gamma,
                                            np.random.default_rng(seed))
@@ -214,7 +219,7 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
                num_starts: int = 32, num_samples: int = 1024, cache: Path = Path("runs/cache"),
                data: Path | None = None, out_dir: Path = Path("runs/accuracy"), progress: bool = True,
                threads: int = 1, diagnose: tuple[int, ...] = (), on_policy_starts: int = 0,
-               mc_conditions: int = 100) -> dict[str, Any]:
+               mc_conditions: int = 100, on_policy_steps: int | None = None) -> dict[str, Any]:
     """Train one GHM of ``task``'s policy with the preset's GHM settings plus ``overrides`` and evaluate it
     at the milestones; returns (and writes to ``out_dir/<name>__s<seed>.json``) the record."""
     import torch
@@ -244,14 +249,15 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
     if method == "mc-cfm":  # the oracle: regress on Monte-Carlo futures instead of a TD target
         transitions = monte_carlo_data(task, policy, variant.gamma, on_policy_starts or 1024, mc_conditions)
     elif on_policy_starts > 0:
-        transitions = with_on_policy_data(transitions, task, policy, on_policy_starts)
+        transitions = with_on_policy_data(transitions, task, policy, on_policy_starts, on_policy_steps)
     ov = {**preset.row_overrides(method, variant), **overrides}
     steps = int(ov.get("steps", ghm_preset(preset.ghm_preset).steps))
     record: dict[str, Any] = {
         "name": name, "seed": seed, "task": task, "method": method, "experiment": preset.name, "gamma": variant.gamma,
         "overrides": {k: v for k, v in overrides.items()}, "ghm_overrides": ov, "gt_seed": gt_seed,
         "num_starts": num_starts, "num_samples": num_samples, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "threads": threads, "on_policy_starts": on_policy_starts, "num_transitions": len(transitions.obs),
+        "threads": threads, "on_policy_starts": on_policy_starts, "on_policy_steps": on_policy_steps,
+        "num_transitions": len(transitions.obs),
         **({"mc_conditions": mc_conditions} if method == "mc-cfm" else {}),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "evals": [],
     }
@@ -380,6 +386,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--on-policy", type=int, default=0, metavar="N",
                         help="add N episodes of the evaluated policy's own transitions to the data (a diagnostic); "
                              "with --method mc-cfm, the number of on-policy episodes it trains on (default 1024)")
+    parser.add_argument("--on-policy-steps", type=int, default=None, metavar="K",
+                        help="with --on-policy N: only the first K steps of each episode (default: whole episodes)")
     parser.add_argument("--mc-conditions", type=int, default=100, metavar="K",
                         help="with --method mc-cfm: the first K states of each episode are its conditions")
     parser.add_argument("--diagnose", default="", metavar="K,K",
@@ -420,5 +428,5 @@ def run(args: argparse.Namespace) -> int:
         run_recipe(name, seed, overrides, args.experiment, args.preset, args.task, args.method, args.evals,
                    args.gt_seed, args.starts, args.samples, Path(args.cache), Path(args.data) if args.data else None,
                    out, threads=args.threads, diagnose=diagnose, on_policy_starts=args.on_policy,
-                   mc_conditions=args.mc_conditions)
+                   mc_conditions=args.mc_conditions, on_policy_steps=args.on_policy_steps)
     return 0
