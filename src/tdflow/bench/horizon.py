@@ -40,11 +40,13 @@ from tdflow.progress import progress_bar
 @dataclass(frozen=True)
 class HorizonConfig:
     gamma: float = 0.99
-    ghm_steps: int = 2000
-    ghm_train_ode_steps: int = 10
-    """TD²-CFM's bootstrap midpoint steps (the paper: 10)."""
-    horizon_warmup: float = 0.0
-    """The GHM's horizon curriculum (``TrainConfig.horizon_warmup``; 0 = off), from ``gamma_start``."""
+    ghm_steps: int = 6000
+    ghm_train_ode_steps: int = 2
+    """TD²-CFM's bootstrap midpoint steps (the paper: 10; the cpu presets' 2, docs/methods.md)."""
+    horizon_warmup: float = 0.5
+    """The GHM's horizon curriculum (``TrainConfig.horizon_warmup``; 0 = off), from ``gamma_start``. With 2
+    bootstrap steps and 6k steps it cut the GHM's mean |V error| from 15.4 (2k steps, 10 bootstrap steps, no
+    curriculum) to 3.05 (docs/performance.md)."""
     gamma_start: float = 0.9
     model_steps: int = 2000
     dataset_size: int = 50_000
