@@ -37,10 +37,10 @@ for seed in map(int, sys.argv[2].split(",")) if len(sys.argv) > 2 else (0,):
             else:
                 cfg = gpi_preset("cpu", candidates="train", **CONFIGS[name])
                 planner = GPIPlanner(ghm, fb, task, w_r, cfg, seed, pool)
-            if hasattr(planner, "reset"): planner.reset()
+            planner.reset()
             t0 = time.process_time()
             ret = evaluate_return(planner, task, EP, seed=SEED0, progress=False)
-            ch = planner.choice_summary() if hasattr(planner, "choice_summary") else {}
+            ch = planner.choice_summary()
             f.write_text(json.dumps({"task": task, "config": name, "seed": seed, "returns": list(map(float, ret)),
                                      "cpu_s": time.process_time() - t0, "choices": ch}))
             print(task, name, seed, np.mean(ret), "%.0f s" % (time.process_time() - t0), flush=True)

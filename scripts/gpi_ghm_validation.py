@@ -63,11 +63,10 @@ for task in study.tasks:
         if f.is_file():
             continue
         planner = FBZeroShot(fb, task, w_r) if ghm is None else GPIPlanner(ghm, fb, task, w_r, cfg, seed, pool)
-        if hasattr(planner, "reset"):
-            planner.reset()
+        planner.reset()
         t0 = time.process_time()
         ret = evaluate_return(planner, task, EP, seed=SEED0, progress=False)
-        ch = planner.choice_summary() if hasattr(planner, "choice_summary") else {}
+        ch = planner.choice_summary()
         f.write_text(json.dumps({"task": task, "config": "fb" if ghm is None else f"K24M16r10@{name}", "seed": seed,
                                  "returns": list(map(float, ret)), "cpu_s": time.process_time() - t0,
                                  "choices": ch}))

@@ -77,9 +77,10 @@ def test_train_ghm_records_domain_and_fb(ghms, standin):
     assert ghm.meta["fb"]["sha256"] == train_ghm.file_sha256(standin) and ghm.meta["step"] == 3
 
 
-@pytest.mark.parametrize("planner", ["gpi", "fb", "fb-gpi", "switching"])
+@pytest.mark.parametrize("planner", ["gpi", "gpi-crn", "fb", "fb-gpi", "switching"])
 def test_plan_every_planner(planner, ghms, standin, maze_dir, tmp_path, capsys):
     extra = {"gpi": ["--ghm", str(ghms["0.99"]), "--num-samples", "2", "--candidates", "local", "--common-noise"],
+             "gpi-crn": ["--ghm", str(ghms["0.99"]), "--num-samples", "2"],
              "fb": [], "fb-gpi": ["--candidates", "random", "--num-candidates", "5"],
              "switching": ["--ghm", str(ghms["0.99"]), "--ghm-switch", str(ghms["0.95"])]}[planner]
     rc, res = _plan(standin, maze_dir, tmp_path, "--planner", planner, *extra)
@@ -90,7 +91,7 @@ def test_plan_every_planner(planner, ghms, standin, maze_dir, tmp_path, capsys):
     if planner != "fb":
         assert res["latency"]["planning_steps"] == 1000 // 25 and res["latency"]["cpu_mean_s"] > 0
         assert res["config"]["replan_every"] == 25
-    if planner == "gpi":
+    if planner in ("gpi", "gpi-crn"):
         assert res["config"]["common_noise"] is True
 
 

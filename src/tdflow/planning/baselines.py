@@ -17,12 +17,13 @@ import numpy as np
 import torch
 
 from tdflow.errors import TdflowError
+from tdflow.planning.base import FBLike
 from tdflow.planning.candidates import project_w_r
 from tdflow.planning.gpi import CandidatePlanner, GPIConfig, _check_fb
 from tdflow.policies.base import Policy
 
 
-def fb_values(fb: Any, obs: torch.Tensor, z: torch.Tensor, w_r: torch.Tensor) -> torch.Tensor:
+def fb_values(fb: FBLike, obs: torch.Tensor, z: torch.Tensor, w_r: torch.Tensor) -> torch.Tensor:
     """FB-GPI scores ``F(s, π_z(s), z)ᵀ w_r``: ``obs (E, ds), z (E, K, dz), w_r (dz,) -> (E, K)``."""
     e, k, dz = z.shape
     s = obs[:, None, :].expand(e, k, obs.shape[1]).reshape(e * k, obs.shape[1])
@@ -41,7 +42,7 @@ class FBGPIPlanner(CandidatePlanner):
 
     planner_name = "fb-gpi"
 
-    def __init__(self, fb: Any, task: str, w_r: Any, cfg: GPIConfig, seed: int = 0,
+    def __init__(self, fb: FBLike, task: str, w_r: Any, cfg: GPIConfig, seed: int = 0,
                  obs_pool: torch.Tensor | None = None) -> None:
         super().__init__(fb, task, w_r, cfg, seed, obs_pool)
 
@@ -58,7 +59,7 @@ class FBZeroShot(Policy):
 
     planner_name = "fb"
 
-    def __init__(self, fb: Any, task: str, w_r: Any) -> None:
+    def __init__(self, fb: FBLike, task: str, w_r: Any) -> None:
         self.domain, self.spec = _check_fb(fb, task)
         self.fb, self.task = fb, task
         self.obs_dim, self.action_dim = int(fb.obs_dim), int(fb.action_dim)

@@ -26,6 +26,7 @@ from typing import Any
 import torch
 
 from tdflow.errors import TdflowError
+from tdflow.planning.base import FBLike
 
 CANDIDATE_KINDS = ("random", "local", "train")
 
@@ -38,7 +39,7 @@ def check_kind(kind: str) -> str:
     return kind
 
 
-def project_w_r(fb: Any, w_r: Any) -> torch.Tensor:
+def project_w_r(fb: FBLike, w_r: Any) -> torch.Tensor:
     """``w_r`` ``(z_dim,)`` (or ``(1, z_dim)``) as a float32 tensor on FB's sphere -> ``(z_dim,)``."""
     w = torch.as_tensor(w_r, dtype=torch.float32).reshape(-1)
     if w.shape != (int(fb.z_dim),):
@@ -49,7 +50,7 @@ def project_w_r(fb: Any, w_r: Any) -> torch.Tensor:
     return fb.project(w[None])[0].float()
 
 
-def draw_candidates(kind: str, fb: Any, w_r: torch.Tensor, k: int, generator: torch.Generator,
+def draw_candidates(kind: str, fb: FBLike, w_r: torch.Tensor, k: int, generator: torch.Generator,
                     obs_pool: torch.Tensor | None = None, local_scale: float = 1.0) -> torch.Tensor:
     """``K`` candidate embeddings ``(k, z_dim)``: row 0 is ``w_r``, rows 1.. are draws from D(W).
 

@@ -7,8 +7,10 @@ Examples::
     tdflow plan maze-loop --ghm models/ghm-maze_g0.99.pt --ghm-switch models/ghm-maze_g0.95.pt \\
         --fb policies/fb-maze_s0.safetensors --planner switching
 
-Planners: ``gpi`` (GHM-GPI, eq. 15), ``fb`` (FB's zero-shot ``π_{w_r}``), ``fb-gpi`` (the same candidates
-scored by FB's ``F^T w_r``), ``switching`` (GPI over geometric switching policies, two GHMs). ``w_r`` is
+Planners: the registry's (:mod:`tdflow.planning.registry`) that take FB and GHM files: ``gpi`` (GHM-GPI,
+eq. 15), ``gpi-crn`` (the same with common random numbers), ``fb`` (FB's zero-shot ``π_{w_r}``), ``fb-gpi``
+(the same candidates scored by FB's ``F^T w_r``), ``switching`` (GPI over geometric switching policies, two
+GHMs). A planner's models, config and header line come from its registry entry. ``w_r`` is
 inferred from the dataset relabelled for the task (``--preset``'s ``reward_samples`` transitions, 250,000
 at ``paper``, capped by the data); the same transitions' states are the goal pool of the ``train``
 candidates. Prints the return (mean ± std over the episodes) and the per-planning-step latency.
@@ -24,10 +26,18 @@ from typing import Any
 
 from tdflow.cliargs import nonneg_int, out_file, positive_float, positive_int
 from tdflow.errors import TdflowError
+from tdflow.planning.base import Planner
+from tdflow.planning.registry import PLANNERS, PlannerInputs, PlannerSpec, get_planner
 from tdflow.planning.train_ghm import file_sha256, load_fb_file, resolve_data_dir
 from tdflow.policies.cli import DATA_ENV_VAR
 
-PLANNERS = ("gpi", "fb", "fb-gpi", "switching")
+# The config fields a flag of its own sets; a planner takes those its registry entry lists in ``options``.
+PLANNER_OPTIONS = ("num_samples", "num_outer", "num_inner", "common_noise")
+
+
+def planner_choices() -> list[str]:
+    """``--planner``'s choices: every registered planner that ``tdflow plan`` can build (``in_cli``)."""
+    return [name for name, spec in PLANNERS.items() if spec.in_cli]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="policy-conditioned GHM at the task discount (`tdflow train-ghm`)")
     parser.add_argument("--ghm-switch", default=None,
                         help="switching planner: the GHM at the lower discount γβ")
-    parser.add_argument("--planner", default="gpi", choices=PLANNERS, help="default gpi")
+    parser.add_argument("--planner", default="gpi", choices=planner_choices(),
+                        help="; ".join(f"{n}: {PLANNERS[n].summary}" for n in planner_choices()) + " (default gpi)")
     parser.add_argument("--candidates", default=None, choices=("random", "local", "train"),
                         help="candidate distribution D(W) (default: the preset's, train)")
     parser.add_argument("--preset", default="cpu", help="planner preset: cpu, paper or tiny (default cpu)")
@@ -65,9 +76,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=out_file, default=None, help="also write the results (returns, latency, config) here")
 
 
-def _config(args: argparse.Namespace) -> Any:
+def _config(args: argparse.Namespace, spec: PlannerSpec) -> tuple[Any, Any]:
+    """``(the planner's config or None, the run settings)``: the run settings (``episodes``,
+    ``reward_samples``) are the planner's config, or the GPI preset's for a planner without one."""
     from tdflow.planning.gpi import gpi_preset
-    from tdflow.planning.switching import switching_preset
 
     over: dict[str, Any] = {}
     fields = ("candidates", "episodes", "num_candidates", "replan_every", "local_scale", "reward_samples")
@@ -76,17 +88,15 @@ def _config(args: argparse.Namespace) -> Any:
             over[field] = getattr(args, field)
     if args.no_redraw:
         over["redraw"] = False
-    if args.common_noise:
-        if args.planner != "gpi":
-            raise TdflowError(f"--common-noise does not apply to --planner {args.planner}")
-        over["common_noise"] = True
-    own = ("num_outer", "num_inner") if args.planner == "switching" else ("num_samples",)
-    for flag in ("num_samples", "num_outer", "num_inner"):
-        if getattr(args, flag) is not None:
-            if flag not in own:
-                raise TdflowError(f"--{flag.replace('_', '-')} does not apply to --planner {args.planner}")
-            over[flag] = getattr(args, flag)
-    return (switching_preset if args.planner == "switching" else gpi_preset)(args.preset, **over)
+    for flag in PLANNER_OPTIONS:
+        value = getattr(args, flag)
+        if value is None or value is False:
+            continue
+        if flag not in spec.options:
+            raise TdflowError(f"--{flag.replace('_', '-')} does not apply to --planner {spec.name}")
+        over[flag] = value
+    cfg = spec.config(args.preset, **over)
+    return cfg, (cfg if cfg is not None else gpi_preset(args.preset, **over))
 
 
 def _load_ghm(path: str | None, flag: str, fb_path: str, device: str) -> Any:
@@ -122,20 +132,21 @@ def infer_task(fb: Any, data_dir: Path, task: str, n: int, seed: int) -> tuple[A
     return fb.infer_z(next_obs, rewards), next_obs, n
 
 
-def _planner(args: argparse.Namespace, cfg: Any, fb: Any, w_r: Any, pool: Any, device: str) -> Any:
-    from tdflow.planning.baselines import FBGPIPlanner, FBZeroShot
-    from tdflow.planning.gpi import GPIPlanner
-    from tdflow.planning.switching import SwitchingGPIPlanner
+def _planner(args: argparse.Namespace, spec: PlannerSpec, cfg: Any, fb: Any, w_r: Any, pool: Any,
+             device: str) -> Planner:
+    """The planner of ``spec``, with the GHM files its registry entry needs loaded on ``device``."""
+    ghm = _load_ghm(args.ghm, "--ghm", args.fb, device) if "ghm" in spec.needs else None
+    switch = _load_ghm(args.ghm_switch, "--ghm-switch", args.fb, device) if "ghm_switch" in spec.needs else None
+    return spec.build(PlannerInputs(args.task, fb, w_r, cfg, args.seed, pool, ghm=ghm, ghm_switch=switch))
 
-    if args.planner == "fb":
-        return FBZeroShot(fb, args.task, w_r)
-    if args.planner == "fb-gpi":
-        return FBGPIPlanner(fb, args.task, w_r, cfg, args.seed, pool)
-    ghm = _load_ghm(args.ghm, "--ghm", args.fb, device)
-    if args.planner == "gpi":
-        return GPIPlanner(ghm, fb, args.task, w_r, cfg, args.seed, pool)
-    switch = _load_ghm(args.ghm_switch, "--ghm-switch", args.fb, device)
-    return SwitchingGPIPlanner(ghm, switch, fb, args.task, w_r, cfg, args.seed, pool)
+
+def _check_models(args: argparse.Namespace, spec: PlannerSpec) -> None:
+    """Refuse GHM files the planner would not read (one line)."""
+    if "ghm" not in spec.needs and (args.ghm or args.ghm_switch):
+        raise TdflowError(f"--planner {spec.name} uses no GHM; drop --ghm/--ghm-switch")
+    if "ghm_switch" not in spec.needs and args.ghm_switch:
+        users = [n for n in planner_choices() if "ghm_switch" in PLANNERS[n].needs]
+        raise TdflowError(f"--ghm-switch is for --planner {' or '.join(users)}")
 
 
 def _latency_line(lat: dict[str, Any]) -> str:
@@ -160,22 +171,20 @@ def run(args: argparse.Namespace) -> int:
     from tdflow.policies.evaluate import evaluate_return, format_returns
 
     domain = task_domain(args.task)  # validates the name; refuses the quadruped
-    cfg = _config(args)
-    if args.planner not in ("gpi", "switching") and (args.ghm or args.ghm_switch):
-        raise TdflowError(f"--planner {args.planner} uses no GHM; drop --ghm/--ghm-switch")
-    if args.planner == "gpi" and args.ghm_switch:
-        raise TdflowError("--ghm-switch is for --planner switching")
+    spec = get_planner(args.planner)
+    pcfg, cfg = _config(args, spec)
+    _check_models(args, spec)
     torch.set_num_threads(max(1, args.threads))
     device = str(resolve_device(args.device))
     # FB stays on the CPU: the planners draw candidates with CPU generators; the GHM runs on --device.
     fb = load_fb_file(args.fb, domain, "cpu")
     data_dir = resolve_data_dir(args.data, domain)
     w_r, pool, n = infer_task(fb, data_dir, args.task, cfg.reward_samples, args.seed)
-    planner = _planner(args, cfg, fb, w_r, pool, device)
-    print(f"{args.task}: planner {args.planner}, preset {args.preset} ({_describe(args.planner, cfg)}); "
+    planner = _planner(args, spec, pcfg, fb, w_r, pool, device)
+    print(f"{args.task}: planner {args.planner}, preset {args.preset} ({spec.describe(cfg)}); "
           f"w_r from {n} transitions of {data_dir}")
     if args.latency_steps is not None:
-        return _latency_only(args, cfg, planner, data_dir, n)
+        return _latency_only(args, cfg, pcfg, planner, data_dir, n)
     t0, c0 = time.perf_counter(), time.process_time()
     returns = evaluate_return(planner, args.task, cfg.episodes, seed=args.eval_seed,
                               progress=not args.no_progress)
@@ -189,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
     print(_latency_line(lat) + (f"; w_r chosen {choice['frac_w_r']:.0%} of the time" if choice else ""))
     if args.json:
         result = {"task": args.task, "planner": args.planner, "preset": args.preset,
-                  "config": cfg.to_dict() if args.planner != "fb" else None, "fb": args.fb, "ghm": args.ghm,
+                  "config": _config_dict(pcfg), "fb": args.fb, "ghm": args.ghm,
                   "ghm_switch": args.ghm_switch, "data": str(data_dir), "reward_samples": n,
                   "seed": args.seed, "eval_seed": args.eval_seed, "returns": np.asarray(returns).tolist(),
                   "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
@@ -201,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def measure_latency(planner: Any, task: str, steps: int, episodes: int, seed: int) -> dict[str, Any]:
+def measure_latency(planner: Planner, task: str, steps: int, episodes: int, seed: int) -> dict[str, Any]:
     """Run ``steps`` env steps of ``episodes`` real episodes (env seeds ``seed..``) and return the planner's
     latency summary; every step is a planning step when ``replan_every = 1``."""
     import numpy as np
@@ -220,12 +229,12 @@ def measure_latency(planner: Any, task: str, steps: int, episodes: int, seed: in
     return planner.latency_summary()
 
 
-def _latency_only(args: argparse.Namespace, cfg: Any, planner: Any, data_dir: Path, n: int) -> int:
+def _latency_only(args: argparse.Namespace, cfg: Any, pcfg: Any, planner: Planner, data_dir: Path, n: int) -> int:
     lat = measure_latency(planner, args.task, args.latency_steps, cfg.episodes, args.eval_seed)
     print(f"{args.latency_steps} env steps of {cfg.episodes} episode(s): " + _latency_line(lat))
     if args.json:
         result = {"task": args.task, "planner": args.planner, "preset": args.preset,
-                  "config": cfg.to_dict() if args.planner != "fb" else None, "fb": args.fb, "ghm": args.ghm,
+                  "config": _config_dict(pcfg), "fb": args.fb, "ghm": args.ghm,
                   "ghm_switch": args.ghm_switch, "data": str(data_dir), "reward_samples": n,
                   "latency_steps": args.latency_steps, "latency": lat, "threads": args.threads}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -233,11 +242,8 @@ def _latency_only(args: argparse.Namespace, cfg: Any, planner: Any, data_dir: Pa
     return 0
 
 
-def _describe(planner: str, cfg: Any) -> str:
-    if planner == "fb":
-        return "follow pi_{w_r}"
-    if planner == "switching":
-        return (f"{cfg.num_candidates}² pairs from {cfg.candidates}, {cfg.num_outer} outer × "
-                f"{cfg.num_inner} inner samples, replan every {cfg.replan_every}")
-    extra = f" × {cfg.num_samples} samples" if planner == "gpi" else ""
-    return f"{cfg.num_candidates} candidates from {cfg.candidates}{extra}, replan every {cfg.replan_every}"
+def _config_dict(cfg: Any) -> dict[str, Any] | None:
+    """A planner config as the JSON records it (``None`` for a planner without one)."""
+    import dataclasses
+
+    return None if cfg is None else dataclasses.asdict(cfg)

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from tdflow.errors import TdflowError
+from tdflow.planning.base import FBLike, GHMLike
 from tdflow.planning.candidates import check_kind, draw_candidates, project_w_r
 from tdflow.planning.latency import latency_summary
 from tdflow.policies.base import Policy
@@ -155,7 +156,7 @@ def to_torch_reward(reward: RewardFn, x: torch.Tensor) -> torch.Tensor:
     return r
 
 
-def policy_samples(ghm: Any, act: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x: torch.Tensor,
+def policy_samples(ghm: GHMLike, act: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x: torch.Tensor,
                    z: torch.Tensor, n: int, generator: torch.Generator | None, chunk: int = 65_536,
                    ode_steps: int | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
     """Samples of ``m̃(· | x, π_z(x), z)``: ``x (N, ds), z (N, dz) -> (n, N, ds)`` on ``x``'s device.
@@ -174,7 +175,7 @@ def policy_samples(ghm: Any, act: Callable[[torch.Tensor, torch.Tensor], torch.T
     return torch.cat(out, dim=1).to(x.device)
 
 
-def ghm_values(ghm: Any, act: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], reward: RewardFn,
+def ghm_values(ghm: GHMLike, act: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], reward: RewardFn,
                obs: torch.Tensor, z: torch.Tensor, num_samples: int, generator: torch.Generator | None = None,
                chunk: int = 65_536, ode_steps: int | None = None, common_noise: bool = False) -> torch.Tensor:
     """GHM value of each candidate (eq. 15): ``(1 − γ)^{-1} mean_i r(X_i)``, ``X_i ~ m̃(·|s,π_z(s),z)``.
@@ -221,21 +222,22 @@ def task_domain(task: str) -> str:
     return domain
 
 
-def _check_fb(fb: Any, task: str) -> tuple[str, Any]:
+def _check_fb(fb: FBLike, task: str) -> tuple[str, Any]:
     """The task's domain and env spec, after checking FB's domain and dims against them."""
     from tdflow.envs import make
 
     domain = task_domain(task)
     spec = make(task).spec
-    if getattr(fb, "domain", domain) != domain:
-        raise TdflowError(f"the FB model is for domain {fb.domain!r}, but task {task!r} is in {domain!r}")
+    fb_domain = getattr(fb, "domain", domain)  # a stand-in without a domain is taken to be the task's
+    if fb_domain != domain:
+        raise TdflowError(f"the FB model is for domain {fb_domain!r}, but task {task!r} is in {domain!r}")
     if (int(fb.obs_dim), int(fb.action_dim)) != (spec.obs_dim, spec.action_dim):
         raise TdflowError(f"the FB model has obs/action dims ({fb.obs_dim}, {fb.action_dim}); "
                           f"{task} has ({spec.obs_dim}, {spec.action_dim})")
     return domain, spec
 
 
-def check_ghm(ghm: Any, fb: Any, domain: str, name: str = "GHM") -> None:
+def check_ghm(ghm: GHMLike, fb: FBLike, domain: str, name: str = "GHM") -> None:
     """A policy-conditioned GHM usable with ``fb`` in ``domain`` (state = observation), else TdflowError."""
     meta = getattr(ghm, "meta", {})
     if meta.get("domain") not in (None, domain):
@@ -275,7 +277,7 @@ class CandidatePlanner(Policy):
 
     planner_name = "candidates"
 
-    def __init__(self, fb: Any, task: str, w_r: Any, cfg: CandidateConfig, seed: int = 0,
+    def __init__(self, fb: FBLike, task: str, w_r: Any, cfg: CandidateConfig, seed: int = 0,
                  obs_pool: torch.Tensor | None = None) -> None:
         if not isinstance(cfg, CandidateConfig):
             raise TdflowError(f"cfg must be a planner config, got {type(cfg).__name__}")
@@ -385,7 +387,7 @@ class GPIPlanner(CandidatePlanner):
     planner_name = "gpi"
     cfg: GPIConfig
 
-    def __init__(self, ghm: Any, fb: Any, task: str, w_r: Any, cfg: GPIConfig, seed: int = 0,
+    def __init__(self, ghm: GHMLike, fb: FBLike, task: str, w_r: Any, cfg: GPIConfig, seed: int = 0,
                  obs_pool: torch.Tensor | None = None, reward: RewardFn | None = None) -> None:
         from tdflow.envs import reward_fn
 

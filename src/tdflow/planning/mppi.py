@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from tdflow.errors import TdflowError, check_gamma
+from tdflow.planning.base import DynamicsLike
 from tdflow.planning.latency import latency_summary
 from tdflow.policies.base import Policy
 
@@ -219,7 +220,7 @@ class MPPIPlanner(Policy):
         latency: ``(wall_s, cpu_s)`` per planning call since the last reset (:meth:`latency_summary`).
     """
 
-    def __init__(self, model: Any, task: str, cfg: MPPIConfig | str = "cpu", seed: int = 0) -> None:
+    def __init__(self, model: DynamicsLike, task: str, cfg: MPPIConfig | str = "cpu", seed: int = 0) -> None:
         from tdflow.envs import make, reward_fn
 
         self.cfg = _config(cfg)
@@ -294,12 +295,16 @@ class MPPIPlanner(Policy):
         the GPI planners report it (:func:`~tdflow.planning.latency.latency_summary`)."""
         return latency_summary(self.latency, self._episodes)
 
+    def choice_summary(self) -> dict[str, float]:
+        """``{}``: MPPI refines one plan, it does not choose among candidates."""
+        return {}
+
     def plan(self, obs: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
         """Refine ``mean`` ``(E, H, da)`` from states ``obs`` ``(E, ds)``; returns the new ``(E, H, da)``."""
         return mppi_plan(self.model.predict, self.reward, obs, mean, self.cfg, self._gens)
 
 
-def evaluate_mppi(model: Any, task: str, episodes: int = 3, seed: int = 0, cfg: MPPIConfig | str = "cpu",
+def evaluate_mppi(model: DynamicsLike, task: str, episodes: int = 3, seed: int = 0, cfg: MPPIConfig | str = "cpu",
                   progress: bool = True, info: dict[str, Any] | None = None) -> np.ndarray:
     """Undiscounted simulator returns ``(episodes,)`` of MPPI on ``task`` (env seeds ``seed, seed + 1, …``).
 

@@ -7,8 +7,9 @@ Per seed, everything is trained once on the domain's reward-free data and reused
    plus, for the switching planner, the first method's GHM at the lower discount ``switch_gamma``;
 3. the one-step dynamics model of the MPPI baseline.
 
-Then, for every task, the planners run the same simulator episodes (env seeds ``1000, 1001, ...``):
-``fb`` (follow ``pi_{w_r}``), ``fb-gpi`` (candidates scored by ``F^T w_r``), ``gpi-<method>`` (eq. 15),
+Then, for every task, the planners of the registry (:mod:`tdflow.planning.registry`) run the same simulator
+episodes (env seeds ``1000, 1001, ...``): ``fb`` (follow ``pi_{w_r}``), ``fb-gpi`` (candidates scored by
+``F^T w_r``), ``gpi-<method>`` (eq. 15), ``gpi-crn-<method>`` (the same with common random numbers),
 ``switching-<method>`` (GPI over geometric switching policies, beyond the paper) and ``mppi``. One JSON row
 per (task, planner, candidate distribution, seed) under ``<out>/rows``; finished rows are skipped on restart,
 trained models under ``<out>/models`` are reused. ``tdflow gpi-study --report-only`` writes the tables.
@@ -21,19 +22,17 @@ import dataclasses
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from tdflow.cliargs import out_dir, positive_int
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import DataSpec
-
-if TYPE_CHECKING:
-    from tdflow.policies.base import Policy
+from tdflow.planning.registry import PLANNERS, PlannerInputs, PlannerSpec, get_planner, row_kind
 
 MAZE_TASKS = ("maze-fast_slow", "maze-loop", "maze-reach_bottom_left", "maze-reach_bottom_left_long",
               "maze-reach_bottom_right", "maze-reach_top_left", "maze-reach_top_right", "maze-square")
@@ -44,9 +43,6 @@ GPI_TASKS = {
                 "cheetah-walk_backward"),
 }
 TD_METHODS = ("td-dd", "td2-dd", "td-cfm", "td-cfm-c", "td2-cfm")
-# gpi-crn: GHM-GPI scoring a state's candidates with common random numbers (GPIConfig.common_noise; beyond
-# the paper, which does not say how the GHM noise is drawn across candidates).
-PLANNER_KINDS = ("fb", "fb-gpi", "gpi", "gpi-crn", "switching", "mppi")
 
 
 @dataclass(frozen=True)
@@ -67,12 +63,12 @@ class StudyPreset:
     switch_gamma: float | None = 0.95
     switch_overrides: tuple[tuple[str, Any], ...] = ()
     dynamics_preset: str = "cpu"
-    planner_preset: str = "cpu"  # tdflow.planning.gpi / switching presets (candidates, samples, re-planning)
-    planner_overrides: tuple[tuple[str, Any], ...] = ()  # applied to the GPI, FB-GPI and switching configs
-    mppi_preset: str = "cpu"
+    planner_preset: str = "cpu"  # the candidate planners' presets (GPI, FB-GPI, switching: PlannerSpec.candidates)
+    planner_overrides: tuple[tuple[str, Any], ...] = ()  # applied to the candidate planners' configs
+    mppi_preset: str = "cpu"  # the preset scale of the planners without candidates (MPPI)
     candidates: tuple[str, ...] = ("train",)
     episodes: int = 3
-    planners: tuple[str, ...] = PLANNER_KINDS
+    planners: tuple[str, ...] = field(default_factory=lambda: tuple(PLANNERS))  # registered names
     note: str = ""
 
     @property
@@ -135,19 +131,40 @@ def get_study_preset(domain: str, scale: str) -> StudyPreset:
 
 
 # ------------------------------------------------------------------------------------------- rows
-def planner_rows(p: StudyPreset) -> list[tuple[str, str | None, str | None]]:
-    """``(row planner name, method or None, candidate distribution or None)`` of one task and seed."""
-    rows: list[tuple[str, str | None, str | None]] = []
+class StudyRow(NamedTuple):
+    """One row of a task and seed: its planner name, GHM method, candidate distribution and registry entry."""
+
+    name: str
+    method: str | None
+    candidates: str | None
+    kind: str
+
+
+def planner_rows(p: StudyPreset) -> list[StudyRow]:
+    """The rows of one task and seed, laid out by each planner's registry entry (``per_method``,
+    ``candidates``); a planner that needs the switch GHM has no rows without ``switch_gamma``."""
+    rows: list[StudyRow] = []
     for kind in p.planners:
-        if kind in ("fb", "mppi"):
-            rows.append((kind, None, None))
-        elif kind == "fb-gpi":
-            rows += [("fb-gpi", None, c) for c in p.candidates]
-        elif kind in ("gpi", "gpi-crn"):
-            rows += [(f"{kind}-{m}", m, c) for m in p.ghm_methods for c in p.candidates]
-        elif kind == "switching" and p.switch_gamma is not None:
-            rows += [(f"switching-{p.ghm_methods[0]}", p.ghm_methods[0], c) for c in p.candidates]
+        spec = get_planner(kind)
+        if "ghm_switch" in spec.needs and p.switch_gamma is None:
+            continue
+        methods: tuple[str | None, ...] = (
+            p.ghm_methods if spec.per_method == "all" else p.ghm_methods[:1] if spec.per_method == "first" else (None,))
+        cands: tuple[str | None, ...] = p.candidates if spec.candidates else (None,)
+        rows += [StudyRow(spec.row_name(m), m, c, kind) for m in methods for c in cands]
     return rows
+
+
+def study_config(spec: PlannerSpec, p: StudyPreset, candidates: str | None) -> Any:
+    """The config of a row of ``spec``: the candidate planners' preset and overrides with the row's candidate
+    distribution, or the planner's own preset at ``p.mppi_preset``; ``None`` for a planner without config."""
+    if spec.candidates:
+        return spec.config(p.planner_preset, **dict(p.planner_overrides), candidates=candidates)
+    return spec.config(p.mppi_preset)
+
+
+def _config_dict(cfg: Any) -> dict[str, Any] | None:
+    return None if cfg is None else dataclasses.asdict(cfg)
 
 
 def row_id(task: str, planner: str, cand: str | None, seed: int) -> str:
@@ -254,12 +271,8 @@ def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: boo
     import torch
 
     from tdflow.data import load
-    from tdflow.planning.baselines import FBGPIPlanner, FBZeroShot
     from tdflow.planning.cli import infer_task
-    from tdflow.planning.gpi import GPIPlanner, gpi_preset
-    from tdflow.planning.mppi import MPPIPlanner
-    from tdflow.planning.mppi import preset as mppi_preset
-    from tdflow.planning.switching import SwitchingGPIPlanner, switching_preset
+    from tdflow.planning.gpi import gpi_preset
     from tdflow.policies.evaluate import evaluate_return
 
     torch.set_num_threads(max(1, threads))
@@ -269,55 +282,39 @@ def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: boo
         return []
     data = load(data_dir, domain=p.domain, progress=False).transitions()
     fb, fb_path = ensure_fb(p, data, seed, models, progress)
-    names = {r[0] for _, r in todo}
+    needs = {n for _, r in todo for n in PLANNERS[r.kind].needs}
     ghms = {m: ensure_ghm(p, data, fb, fb_path, m, p.gamma, (), seed, models, progress)
-            for m in {r[1] for _, r in todo if r[1] is not None}}
+            for m in {r.method for _, r in todo if r.method is not None and "ghm" in PLANNERS[r.kind].needs}}
     switch = None
-    if any(n.startswith("switching-") for n in names) and p.switch_gamma is not None:
+    if "ghm_switch" in needs and p.switch_gamma is not None:
         switch = ensure_ghm(p, data, fb, fb_path, p.ghm_methods[0], p.switch_gamma, p.switch_overrides, seed,
                             models, progress)
-    dyn = ensure_dynamics(p, data, seed, models, progress) if "mppi" in names else None
-    over = dict(p.planner_overrides)
-    gcfg, scfg = gpi_preset(p.planner_preset, **over), switching_preset(p.planner_preset, **over)
+    dyn = ensure_dynamics(p, data, seed, models, progress) if "dynamics" in needs else None
+    # w_r: the same transitions for every planner of a task (the candidate planners' reward_samples)
+    reward_samples = gpi_preset(p.planner_preset, **dict(p.planner_overrides)).reward_samples
     done = []
     for task in p.tasks:
         mine = [r for t, r in todo if t == task]
         if not mine:
             continue
-        w_r, pool, n_r = infer_task(fb, data_dir, task, gcfg.reward_samples, seed)
-        for name, method, cand in mine:
+        w_r, pool, n_r = infer_task(fb, data_dir, task, reward_samples, seed)
+        for name, method, cand, kind in mine:
             if (rows_dir / f"{row_id(task, name, cand, seed)}.json").is_file():
                 continue  # another worker on the same folder finished it meanwhile
-            planner: Policy
-            cfg: Any  # the planner's config: GPIConfig, SwitchingConfig, MPPIConfig or None (FB)
-            if name == "fb":
-                planner, cfg = FBZeroShot(fb, task, w_r), None
-            elif name == "fb-gpi":
-                cfg = gcfg.replace(candidates=cand)
-                planner = FBGPIPlanner(fb, task, w_r, cfg, seed, pool)
-            elif name.startswith("gpi-"):
-                assert method is not None  # GPI and switching rows name their GHM's method
-                cfg = gcfg.replace(candidates=cand, common_noise=name.startswith("gpi-crn-"))
-                planner = GPIPlanner(ghms[method], fb, task, w_r, cfg, seed, pool)
-            elif name.startswith("switching-"):
-                assert method is not None
-                cfg = scfg.replace(candidates=cand)
-                planner = SwitchingGPIPlanner(ghms[method], switch, fb, task, w_r, cfg, seed, pool)
-            else:
-                cfg = mppi_preset(p.mppi_preset)
-                planner = MPPIPlanner(dyn, task, cfg, seed)
-            if hasattr(planner, "reset"):
-                planner.reset()
+            spec = PLANNERS[kind]
+            cfg = study_config(spec, p, cand)
+            planner = spec.build(PlannerInputs(task, fb, w_r, cfg, seed, pool, ghm=ghms.get(method or ""),
+                                               ghm_switch=switch, dynamics=dyn))
+            planner.reset()
             (returns, wall, cpu) = _timed(partial(evaluate_return, planner, task, p.episodes, seed=1000,
                                                   progress=progress))
-            lat = planner.latency_summary() if hasattr(planner, "latency_summary") else {}
-            choices = planner.choice_summary() if hasattr(planner, "choice_summary") else {}
+            lat, choices = planner.latency_summary(), planner.choice_summary()
             row = {"study": p.name, "domain": p.domain, "task": task, "planner": name, "method": method,
                    "candidates": cand, "seed": seed, "episodes": p.episodes, "env_seeds": [1000, 1000 + p.episodes - 1],
                    "returns": np.asarray(returns).tolist(), "return_mean": float(np.mean(returns)),
                    "return_std": float(np.std(returns)), "eval_wall_s": wall, "eval_cpu_s": cpu,
                    "latency": lat, "choices": choices, "reward_samples": n_r,
-                   "config": cfg.to_dict() if cfg is not None and hasattr(cfg, "to_dict") else None}
+                   "config": _config_dict(cfg)}
             _atomic_json(rows_dir / f"{row_id(task, name, cand, seed)}.json", row)
             print(f"[row] {task} {name}{'/' + cand if cand else ''} s{seed}: return {row['return_mean']:.1f} ± "
                   f"{row['return_std']:.1f} ({wall:.0f} s wall, {cpu:.0f} s CPU)", flush=True)
@@ -346,7 +343,8 @@ def run_study(p: StudyPreset, out: Path, cache: Path, seeds: int | None = None, 
         if old.get("name") != p.name or old.get("tasks") != list(p.tasks):
             raise TdflowError(f"{out}: holds the study {old.get('name')}, not {p.name}; use another --out")
         # a run of some planners (--planners) adds to the folder's rows: record every planner run there
-        mine["planners"] = [k for k in PLANNER_KINDS if k in set(old.get("planners", ())) | set(p.planners)]
+        ran = set(old.get("planners", ())) | set(p.planners)
+        mine["planners"] = [k for k in PLANNERS if k in ran] + sorted(ran - set(PLANNERS))
     _atomic_json(preset_file, mine)
     data_dir, _ = ensure_data(p.domain, p.data, cache, data_path)
     print(f"[study] {p.name}: {len(p.tasks)} tasks x {len(planner_rows(p))} planners x {n} seeds -> {out}\n"
@@ -372,12 +370,12 @@ def _label(r: dict[str, Any]) -> str:
     return r["planner"] + (f" ({r['candidates']})" if r.get("candidates") else "")
 
 
-def _order(label: str) -> tuple[int, str]:
-    """Table column order: fb, fb-gpi, gpi-*, gpi-crn-*, switching-*, mppi."""
-    name = label.split(" ")[0]
-    kind = (name if name in ("fb", "fb-gpi", "mppi") else "gpi-crn" if name.startswith("gpi-crn-")
-            else name.split("-")[0])
-    return PLANNER_KINDS.index(kind), label
+def _order(r: dict[str, Any]) -> tuple[int, str]:
+    """Table column order of a row: the registry's (fb, fb-gpi, gpi-*, gpi-crn-*, switching-*, mppi), then
+    the label; rows of a planner no longer registered go last."""
+    names = list(PLANNERS)
+    kind = row_kind(r["planner"], r.get("method"))
+    return (names.index(kind) if kind in names else len(names)), _label(r)
 
 
 def study_tables(rows: list[dict[str, Any]], reps: int = 2000) -> tuple[list[str], list[list[Any]]]:
@@ -385,7 +383,7 @@ def study_tables(rows: list[dict[str, Any]], reps: int = 2000) -> tuple[list[str
     from tdflow.experiments.stats import bootstrap_ci
 
     tasks = sorted({r["task"] for r in rows})
-    labels = sorted({_label(r) for r in rows}, key=_order)
+    labels = [lab for _, lab in sorted({_order(r) for r in rows})]
     seeds = sorted({r["seed"] for r in rows})
     by = {(r["task"], _label(r), r["seed"]): r["return_mean"] for r in rows}
     lines = ["| Task | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
@@ -465,7 +463,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", type=out_dir, default=None, help="data cache (default $TDFLOW_CACHE or runs/cache)")
     parser.add_argument("--data", default=None, help="use this dataset folder instead of collecting one")
     parser.add_argument("--planners", default=None,
-                        help=f"comma list of planners to run (default all: {','.join(PLANNER_KINDS)})")
+                        help=f"comma list of planners to run (default all: {','.join(PLANNERS)})")
     parser.add_argument("--jobs", type=positive_int, default=1, help="seeds run in parallel (default 1)")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads per job (default 1)")
     parser.add_argument("--report-only", action="store_true", help="only write report.md/report.csv from the rows")
@@ -480,10 +478,10 @@ def run(args: argparse.Namespace) -> int:
     p = get_study_preset(args.domain, args.preset)
     if args.planners:
         kinds = tuple(k.strip() for k in args.planners.split(",") if k.strip())
-        bad = [k for k in kinds if k not in PLANNER_KINDS]
+        bad = [k for k in kinds if k not in PLANNERS]
         if bad or not kinds:
             raise TdflowError(f"--planners: unknown planner {bad[0] if bad else args.planners!r}; "
-                              f"choose from {', '.join(PLANNER_KINDS)}")
+                              f"choose from {', '.join(PLANNERS)}")
         p = dataclasses.replace(p, planners=kinds)
     out = Path(args.out) if args.out else Path("runs") / f"gpi-{args.domain}-{args.preset}"
     if not args.report_only:

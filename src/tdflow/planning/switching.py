@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from tdflow.errors import TdflowError, check_gamma
+from tdflow.planning.base import FBLike, GHMLike
 from tdflow.planning.gpi import (
     CandidateConfig,
     CandidatePlanner,
@@ -58,7 +59,7 @@ def monte_carlo(sampler: Callable[[torch.Tensor, torch.Tensor, int], torch.Tenso
     return draw
 
 
-def ghm_draw(ghm: Any, act: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], n: int,
+def ghm_draw(ghm: GHMLike, act: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], n: int,
              generator: torch.Generator | None, chunk: int = 65_536, ode_steps: int | None = None) -> Draw:
     """``n`` GHM samples of ``m̃(· | x, π_z(x), z)`` per condition, as a :data:`Draw`."""
     return monte_carlo(lambda x, z, k: policy_samples(ghm, act, x, z, k, generator, chunk, ode_steps), n)
@@ -158,7 +159,7 @@ class SwitchingGPIPlanner(CandidatePlanner):
     planner_name = "switching"
     cfg: SwitchingConfig
 
-    def __init__(self, ghm_gamma: Any, ghm_switch: Any, fb: Any, task: str, w_r: Any, cfg: SwitchingConfig,
+    def __init__(self, ghm_gamma: GHMLike, ghm_switch: GHMLike, fb: FBLike, task: str, w_r: Any, cfg: SwitchingConfig,
                  seed: int = 0, obs_pool: torch.Tensor | None = None, reward: RewardFn | None = None) -> None:
         from tdflow.envs import reward_fn
 
