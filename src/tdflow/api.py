@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from tdflow.config import apply_overrides, auto_ema, get_preset
+from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError, brief, check_gamma
 from tdflow.methods import get_method
 from tdflow.methods.base import Method, make_cond
@@ -37,18 +38,6 @@ from tdflow.validation import (
 )
 
 Policy = Callable[[Any], Any]
-
-
-def resolve_device(device: str | torch.device) -> torch.device:
-    if isinstance(device, torch.device):
-        return device
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
-        raise TdflowError(f"device must be 'cpu', 'cuda' or 'auto', got {device!r}")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise TdflowError(f"device {device!r} requested but CUDA is not available")
-    return torch.device(device)
 
 
 def _to_tensor(x: Any, name: str, device: torch.device) -> torch.Tensor:

@@ -26,6 +26,7 @@ import torch
 from tdflow.api import GHM
 from tdflow.bench.speed import _sync
 from tdflow.config import apply_overrides, get_preset
+from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.fb.config import get_fb_preset
 from tdflow.fb.model import FBModel, build_networks
@@ -79,9 +80,7 @@ def run_plan_latency(cfg: PlanLatencyConfig) -> dict[str, Any]:
         raise TdflowError(f"--precision must be fp32 or bf16, got {cfg.precision!r}")
     if cfg.repeats < 1 or cfg.episodes < 1 or cfg.warmup < 0:
         raise TdflowError("--repeats and --episodes must be >= 1 and --warmup >= 0")
-    device = torch.device(cfg.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise TdflowError("--device cuda: no CUDA device is visible")
+    device = resolve_device(cfg.device, "--device")
     ghm, fb, gp = build_untrained(cfg, device)
     k, m, e = gp.num_candidates, gp.num_samples, cfg.episodes
     gen = torch.Generator(device=device).manual_seed(cfg.seed)

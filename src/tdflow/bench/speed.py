@@ -36,9 +36,10 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 from torchdiffeq import odeint
 
-from tdflow.api import GHM, resolve_device
+from tdflow.api import GHM
 from tdflow.bench.reference import ReferenceField, ReferenceTrainer
 from tdflow.config import TrainConfig, auto_ema, get_preset
+from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.methods import METHODS, get_method
 from tdflow.training.trainer import DeviceData, Trainer, enable_tf32
@@ -372,7 +373,7 @@ def run_speed(cfg: SpeedConfig) -> dict:
         get_preset(p)
     for prec in cfg.precisions:
         precision_config(cfg.presets[0], prec)  # one-line error for an unknown precision
-    device = resolve_device(cfg.device)
+    device = resolve_device(cfg.device, "--device")
     enable_tf32(device)  # fp32 matmuls on the GPU use TF32, as the real path (the Trainer) does
     result: dict[str, Any] = {"config": asdict(cfg), "machine": machine_info(device)}
     result["matmul"] = bench_matmul(cfg, device)

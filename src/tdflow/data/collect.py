@@ -24,6 +24,7 @@ import torch
 from tdflow.data import envs_adapter as ea
 from tdflow.data.exorl import make_episode, write_episode
 from tdflow.data.rnd import EpisodeReplay, RNDAgent, RNDConfig, get_preset
+from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.progress import progress_bar
 
@@ -98,12 +99,6 @@ def _check(cfg: CollectConfig) -> None:
         raise TdflowError(f"{buffer}: already holds episodes; choose an empty --out folder")
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
-
-
 class _Explorer:
     """Chooses actions and learns (rnd) or not (random), behind one interface."""
 
@@ -113,7 +108,7 @@ class _Explorer:
         self.rnd_cfg: RNDConfig | None = None
         if cfg.algo == "rnd":
             self.rnd_cfg = get_preset(cfg.preset, **cfg.overrides)
-            self.device = _device(cfg.device)
+            self.device = resolve_device(cfg.device, "--device")
             self.agent = RNDAgent(obs_dim, action_dim, self.rnd_cfg, cfg.seed, self.device)
             self.replay = EpisodeReplay(obs_dim, action_dim, episode_len, self.rnd_cfg.replay_size,
                                         self.rnd_cfg.nstep, self.rnd_cfg.gamma)

@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from tdflow.errors import TdflowError
+from tdflow.training.polyak import polyak_update
 
 
 @dataclass(frozen=True)
@@ -225,7 +226,7 @@ class RNDAgent:
             actor_loss.backward()
             self.actor_opt.step()
         with torch.no_grad():
-            torch._foreach_lerp_(self._target, self._online, cfg.tau)  # Polyak: tp += tau (p - tp)
+            polyak_update(self._target, self._online, cfg.tau)
         return {"rnd_loss": rnd_loss.item(), "critic_loss": critic_loss.item(),
                 "actor_loss": actor_loss.item(), "intr_reward": reward.mean().item()}
 

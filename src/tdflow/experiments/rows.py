@@ -150,7 +150,8 @@ def training_fingerprint(task: str, method: str, seed: int, gamma: float, train_
 def job_fingerprint(job: RowJob) -> str:
     """The fingerprint of the GHM that ``job`` would train (its configs resolved, nothing trained; ``amp="auto"``
     resolved for the job's device, as a model's own fingerprint sees the precision it ran in)."""
-    from tdflow.api import expected_configs, resolve_device
+    from tdflow.api import expected_configs
+    from tdflow.devices import resolve_device
     from tdflow.training.precision import resolve_amp
 
     overrides = job.preset.row_overrides(job.key.method, job.variant)

@@ -339,8 +339,10 @@ def run_experiment(preset: ExperimentPreset, out: Path, cache: Path, jobs: int |
         TdflowError: bad input (unknown task/method, a foreign ``out``, a mismatched checkpoint or
             policy, a missing ground-truth file), after the other rows have finished and been written.
     """
+    from tdflow.devices import resolve_device
     from tdflow.experiments.rows import RowJob, read_row, row_path, run_row
 
+    resolve_device(device, "--device")  # a bad or unavailable device stops the run before any work
     out, cache = Path(out), Path(cache)
     for d in reuse_models:
         if not (Path(d) / "models").is_dir():
@@ -388,13 +390,15 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 
 def _device_for(device: str, i: int) -> str:
-    """Round-robin over GPUs when ``device`` is ``cuda``/``auto`` and several are visible."""
-    if device not in ("cuda", "auto"):
-        return device
+    """Row ``i``'s device: round-robin over the visible GPUs for ``cuda`` / ``auto`` (``auto`` without CUDA is
+    the CPU; ``cuda`` without CUDA is a one-line TdflowError, as every ``--device``)."""
     import torch
 
-    if not torch.cuda.is_available():
-        return "cpu"
+    from tdflow.devices import resolve_device
+
+    dev = resolve_device(device, "--device")
+    if dev.type != "cuda" or device not in ("cuda", "auto"):
+        return str(dev)
     return f"cuda:{i % torch.cuda.device_count()}"
 
 

@@ -86,12 +86,6 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
-def _device(name: str) -> str:
-    from tdflow.policies.cli import parse_device
-
-    return parse_device(name)
-
-
 def _tasks(domain: str, subset: str | None) -> list[str]:
     from tdflow.envs import task_names
 
@@ -140,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from tdflow.data import load
+    from tdflow.devices import resolve_device
     from tdflow.envs import domains
     from tdflow.fb.config import get_fb_preset
     from tdflow.fb.train import train_fb
@@ -151,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
     tasks = _tasks(domain, args.tasks)
     overrides = _overrides(args)
     config = get_fb_preset(domain, args.preset, **({"steps": args.steps} if args.steps else {}), **overrides)
-    device = _device(args.device)
+    device = str(resolve_device(args.device, "--device"))
     torch.set_num_threads(max(1, args.threads))
     data_dir = Path(args.data) if args.data else default_data_dir(domain)
     if not data_dir.exists():

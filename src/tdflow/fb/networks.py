@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F_
 from torch import nn
 
-from tdflow.policies.td3 import EnsembleLinear  # noqa: F401 - shared with TD3 and the dynamics model
+from tdflow.models.ensemble import EnsembleLinear
 
 
 class EnsembleLayerNorm(nn.Module):

@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 
+from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.fb.config import FBConfig, get_fb_preset
 from tdflow.fb.losses import (
@@ -32,7 +33,8 @@ from tdflow.fb.losses import (
     target_action,
 )
 from tdflow.fb.model import FBModel, build_networks
-from tdflow.policies.td3 import _frozen_copy, _polyak  # shared target-network helpers
+from tdflow.policies.td3 import _frozen_copy
+from tdflow.training.polyak import polyak_update
 from tdflow.training.precision import resolve_amp
 from tdflow.types import Transitions
 
@@ -45,7 +47,7 @@ class FBLearner:
     def __init__(self, data: Transitions, config: FBConfig, seed: int = 0,
                  device: str | torch.device = "cpu") -> None:
         self.config = c = config
-        dev = torch.device(device)
+        dev = resolve_device(device)
         ds, da = data.state_dim, data.action_dim
         # Network init draws from the global RNG: fork it so seeding here leaves the caller's stream alone.
         with torch.random.fork_rng(devices=[]):
@@ -106,8 +108,8 @@ class FBLearner:
                "orth_loss": loss_orth.detach()}
         if self.step % c.policy_update_freq == 0:
             out.update(self._actor_step(s, z))
-        _polyak(self.forward_target, self.forward, c.tau)
-        _polyak(self.backward_target, self.backward, c.tau)
+        polyak_update(self.forward_target, self.forward, c.tau)
+        polyak_update(self.backward_target, self.backward, c.tau)
         return out
 
     def _actor_step(self, s: torch.Tensor, z: torch.Tensor) -> dict[str, torch.Tensor]:

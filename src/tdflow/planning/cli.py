@@ -165,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from tdflow.api import resolve_device
+    from tdflow.devices import resolve_device
     from tdflow.experiments.stats import bootstrap_ci
     from tdflow.planning.gpi import task_domain
     from tdflow.policies.evaluate import evaluate_return, format_returns
@@ -175,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
     pcfg, cfg = _config(args, spec)
     _check_models(args, spec)
     torch.set_num_threads(max(1, args.threads))
-    device = str(resolve_device(args.device))
+    device = str(resolve_device(args.device, "--device"))
     # FB stays on the CPU: the planners draw candidates with CPU generators; the GHM runs on --device.
     fb = load_fb_file(args.fb, domain, "cpu")
     data_dir = resolve_data_dir(args.data, domain)

@@ -35,9 +35,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.models.activations import mish
-from tdflow.policies.td3 import EnsembleLinear
+from tdflow.models.ensemble import EnsembleLinear
 from tdflow.types import Transitions
 
 FORMAT = "tdflow-dynamics"
@@ -296,13 +297,6 @@ def _config_from(d: dict[str, Any]) -> DynamicsConfig:
 # Training and held-out errors
 
 
-def _device(device: str | torch.device) -> torch.device:
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise TdflowError(f"device {device!r} requested but CUDA is not available")
-    return dev
-
-
 def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed: int = 0,
                    steps: int | None = None, device: str | torch.device = "cpu", progress: bool = True,
                    **overrides: Any) -> DynamicsModel:
@@ -327,7 +321,7 @@ def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed
         cfg = preset.replace(**overrides)
     else:
         cfg = _preset(str(preset), **overrides)
-    dev = _device(device)
+    dev = resolve_device(device)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         model = DynamicsModel(data.state_dim, data.action_dim, cfg)

@@ -82,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     import tdflow
-    from tdflow.api import resolve_device
     from tdflow.data import load
+    from tdflow.devices import resolve_device
     from tdflow.envs import domains
     from tdflow.errors import check_gamma
 
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
                     checkpoint_every=every,
                     log_every=math.gcd(get_preset(args.preset).log_every, every))
     torch.set_num_threads(max(1, args.threads))
-    device = resolve_device(args.device)
+    device = resolve_device(args.device, "--device")
     fb = load_fb_file(args.fb, args.domain, str(device))
     data_dir = resolve_data_dir(args.data, args.domain)
     data = load(data_dir, domain=args.domain, progress=not args.no_progress).transitions()

@@ -67,19 +67,6 @@ def _config(args: argparse.Namespace) -> Any:
     return preset(args.preset, **overrides)
 
 
-def parse_device(name: str) -> str:
-    """``--device`` value (cpu, cuda, cuda:N or auto) checked against what this machine has."""
-    import torch
-
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name not in ("cpu", "cuda") and not name.startswith("cuda:"):
-        raise TdflowError(f"--device: expected cpu, cuda or auto, got {name!r}")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise TdflowError(f"--device {name}: CUDA is not available")
-    return name
-
-
 def run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
@@ -91,7 +78,9 @@ def run(args: argparse.Namespace) -> int:
 
     domain = domain_of(args.task)  # validates the task name first
     config = _config(args)
-    device = parse_device(args.device)
+    from tdflow.devices import resolve_device
+
+    device = str(resolve_device(args.device, "--device"))
     torch.set_num_threads(max(1, args.threads))
     data_dir = Path(args.data) if args.data else default_data_dir(domain)
     if not data_dir.exists():

@@ -31,6 +31,8 @@ import torch
 from torch import nn
 
 from tdflow.errors import TdflowError, check_gamma
+from tdflow.models.ensemble import EnsembleLinear
+from tdflow.training.polyak import polyak_update
 
 
 @dataclass(frozen=True)
@@ -140,21 +142,6 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.forward_normalized(self.normalize(obs))
-
-
-class EnsembleLinear(nn.Module):
-    """``n`` independent linear layers applied in one batched matmul: ``(n, B, i) -> (n, B, o)``."""
-
-    def __init__(self, n: int, in_features: int, out_features: int) -> None:
-        super().__init__()
-        # Same init as nn.Linear: U(-1/sqrt(in), 1/sqrt(in)) for weight and bias.
-        bound = 1.0 / math.sqrt(in_features)
-        self.weight = nn.Parameter(torch.empty(n, in_features, out_features).uniform_(-bound, bound))
-        self.bias = nn.Parameter(torch.empty(n, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # cast for bf16 autocast callers (FB); a no-op in fp32
-        return torch.baddbmm(self.bias.to(x.dtype), x, self.weight.to(x.dtype))
 
 
 class TwinCritic(nn.Module):
@@ -321,8 +308,8 @@ class TD3:
         out = {"critic_loss": loss_c.detach(), "q": q.detach().mean()}
         if self.step % c.policy_delay == 0:
             out.update(self._actor_step(s_n, a))
-            _polyak(self.actor_target, self.actor, c.tau)
-            _polyak(self.critic_target, self.critic, c.tau)
+            polyak_update(self.actor_target, self.actor, c.tau)
+            polyak_update(self.critic_target, self.critic, c.tau)
         return out
 
     def _actor_step(self, s_n: torch.Tensor, a: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -345,14 +332,6 @@ def _frozen_copy(module: _M) -> _M:
     m = copy.deepcopy(module)
     m.requires_grad_(False)
     return m
-
-
-@torch.no_grad()
-def _polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
-    """``theta' <- (1 - tau) theta' + tau theta`` for every parameter (buffers are copied)."""
-    torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
-    for bt, b in zip(target.buffers(), online.buffers()):
-        bt.copy_(b)
 
 
 def train_td3(
