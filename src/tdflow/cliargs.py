@@ -86,6 +86,35 @@ def int_list(item: Callable[[str], int] = positive_int) -> Callable[[str], tuple
     return parse
 
 
+def seed_list(text: str) -> tuple[int, ...]:
+    """``--seeds``: ``N`` alone is the count form, seeds ``0..N-1`` (``--seeds 3`` = 0, 1, 2); otherwise a comma
+    list of seeds and inclusive ranges, ``--seeds 3,4``, ``--seeds 0-2``, ``--seeds 0-2,7``. Seeds are
+    integers >= 0, each at most once, ranges ascending; the result keeps the order given."""
+    parts = [p.strip() for p in text.split(",")]
+    if not text.strip() or any(not p for p in parts):
+        raise argparse.ArgumentTypeError(f"expected a count N (seeds 0..N-1), seeds a,b or a range a-b, got {text!r}")
+    if len(parts) == 1 and "-" not in parts[0]:
+        try:
+            return tuple(range(positive_int(parts[0])))
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(f"a seed count must be an integer >= 1, got {text!r}") from None
+    out: list[int] = []
+    for p in parts:
+        lo_text, dash, hi_text = p.partition("-")
+        try:
+            lo = nonneg_int(lo_text.strip())
+            hi = nonneg_int(hi_text.strip()) if dash else lo
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(f"{text!r}: {p!r} is not a seed (integer >= 0) or a range a-b") from None
+        if hi < lo:
+            raise argparse.ArgumentTypeError(f"{text!r}: the range {p!r} runs backwards")
+        out.extend(range(lo, hi + 1))
+    if len(set(out)) != len(out):
+        dup = next(s for s in out if out.count(s) > 1)
+        raise argparse.ArgumentTypeError(f"{text!r}: seed {dup} is given twice")
+    return tuple(out)
+
+
 def out_file(text: str) -> str:
     """A file to write: not an existing folder, and not under an existing file."""
     if not text:
@@ -146,7 +175,7 @@ def harden(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 NUMERIC_TYPES = ("positive_int", "nonneg_int", "finite_float", "positive_float", "nonneg_float", "unit_float",
-                 "discount", "int_list", "int", "float")
+                 "discount", "int_list", "seed_list", "int", "float")
 
 
 def numeric_actions(parser: argparse.ArgumentParser) -> list[tuple[list[str], argparse.Action]]:

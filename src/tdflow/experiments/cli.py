@@ -6,7 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
-from tdflow.cliargs import out_dir, positive_int
+from tdflow.cliargs import out_dir, positive_int, seed_list
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import EXPERIMENTS, PRESETS, get_preset
 
@@ -52,7 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--domains", default=None, help="comma list, e.g. maze,walker (default: the preset's)")
     parser.add_argument("--tasks", default=None, help="comma list of tasks (default: the preset's)")
     parser.add_argument("--methods", default="all", help="comma list of methods, or 'all' (the preset's)")
-    parser.add_argument("--seeds", type=positive_int, default=None, help="number of seeds 0..N-1 (default: the preset's)")
+    parser.add_argument("--seeds", type=seed_list, default=None, metavar="N|a,b|a-b",
+                        help="N: seeds 0..N-1; or the seeds themselves, e.g. 3,4 or 0-2 or 0-2,7 "
+                             "(default: the preset's count)")
     parser.add_argument("--out", type=out_dir, default=None, help="run folder (default runs/<experiment>-<preset>)")
     parser.add_argument("--cache", type=out_dir, default=None,
                         help="data/policy/ground-truth cache (default $TDFLOW_CACHE or runs/cache)")

@@ -22,6 +22,7 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,9 +80,25 @@ class Prepared:
 
 
 # ----------------------------------------------------------------------------------------- planning
+def seed_range(preset_seeds: int, seeds: int | Sequence[int] | None) -> tuple[int, ...]:
+    """The seeds to run: ``None`` = the preset's ``0..preset_seeds-1``; an int ``N`` = ``0..N-1`` (the count
+    form); a sequence = exactly those seeds (``--seeds 3,4`` or ``--seeds 0-2``), in that order."""
+    if seeds is None or isinstance(seeds, (int, np.integer)):
+        n = preset_seeds if seeds is None else int(seeds)
+        if n < 1:
+            raise TdflowError(f"--seeds must be >= 1, got {n}")
+        return tuple(range(n))
+    out = tuple(int(s) for s in seeds)
+    if not out or any(s < 0 for s in out) or len(set(out)) != len(out):
+        raise TdflowError(f"--seeds: need distinct seeds >= 0, got {list(out)}")
+    return out
+
+
 def plan_rows(preset: ExperimentPreset, tasks: list[str] | None = None, methods: list[str] | None = None,
-              seeds: int | None = None, domains: list[str] | None = None) -> list[tuple[RowKey, Variant]]:
-    """The rows of ``preset``, optionally restricted to tasks/domains/methods and ``seeds`` seeds."""
+              seeds: int | Sequence[int] | None = None,
+              domains: list[str] | None = None) -> list[tuple[RowKey, Variant]]:
+    """The rows of ``preset``, optionally restricted to tasks/domains/methods and to ``seeds``
+    (:func:`seed_range`: a count ``N`` for ``0..N-1``, or the seeds themselves)."""
     from tdflow import envs
     from tdflow.methods import METHODS
 
@@ -98,16 +115,14 @@ def plan_rows(preset: ExperimentPreset, tasks: list[str] | None = None, methods:
     for m in use_methods:
         if m not in METHODS:
             raise TdflowError(f"unknown method {m!r}; choose from {', '.join(METHODS)} or 'all'")
-    n_seeds = preset.seeds if seeds is None else int(seeds)
-    if n_seeds < 1:
-        raise TdflowError(f"--seeds must be >= 1, got {n_seeds}")
+    use_seeds = seed_range(preset.seeds, seeds)
     rows = []
     for task in all_tasks:
         for v in preset.variants:
             for m in use_methods:
                 if v.methods is not None and m not in v.methods:
                     continue
-                for s in range(n_seeds):
+                for s in use_seeds:
                     rows.append((RowKey(preset.experiment, preset.scale, task, m, s, v.name), v))
     return rows
 
@@ -324,7 +339,8 @@ def prepare(rows: list[tuple[RowKey, Variant]], preset: ExperimentPreset, cache:
 
 
 def run_experiment(preset: ExperimentPreset, out: Path, cache: Path, jobs: int | None = None,
-                   tasks: list[str] | None = None, methods: list[str] | None = None, seeds: int | None = None,
+                   tasks: list[str] | None = None, methods: list[str] | None = None,
+                   seeds: int | Sequence[int] | None = None,
                    domains: list[str] | None = None, device: str = "cpu",
                    data_paths: dict[str, Path] | None = None, episodes: int = 10,
                    threads: int | None = None, reuse_models: tuple[str, ...] | list[str] = ()) -> dict[str, Any]:
