@@ -174,14 +174,3 @@ def baselines(world: ExactWorld, s: torch.Tensor, a: torch.Tensor, gamma: float,
         "kl_per_dim_constant_gaussian": kl_per_dim(world, gaussian_log_prob(mean, cov), s, a, gamma, n,
                                                    generator),
     }
-
-
-def baseline_table(world: ExactWorld, gammas: tuple[float, ...] = (0.9, 0.95, 0.99), points: int = 64,
-                   n: int = 2048, seed: int = 0, cost: Cost = "sqeuclidean") -> list[dict[str, float]]:
-    """:func:`baselines` at each γ on ``points`` fresh evaluation points (one row per γ)."""
-    rows = []
-    for gamma in gammas:
-        g = torch.Generator().manual_seed(seed)
-        s, a = evaluation_points(world, points, g)
-        rows.append({"gamma": gamma, **baselines(world, s, a, gamma, n, g, cost)})
-    return rows

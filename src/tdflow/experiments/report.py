@@ -258,11 +258,3 @@ def run(args: argparse.Namespace) -> int:
         print(f"[report] {name}: {p}")
     print(Path(paths["markdown"]).read_text())
     return 0
-
-
-def ci_of(recs: list[dict[str, Any]], **match: Any) -> CI | None:
-    """The CI of the one record matching ``match`` (e.g. ``method="td2-cfm", metric="mse_v", task=""``)."""
-    for r in recs:
-        if all(r[k] == v for k, v in match.items()):
-            return r["ci"]
-    return None

@@ -1,0 +1,25 @@
+"""Every pytest marker registered in pyproject.toml is used by a test, and the default run deselects only
+markers that exist (a marker nobody uses is dead configuration)."""
+
+from __future__ import annotations
+
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.skipif(sys.version_info < (3, 11), reason="tomllib is Python 3.11+")
+def test_registered_markers_are_used():
+    import tomllib
+
+    opts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    registered = {m.split(":")[0].strip() for m in opts["markers"]}
+    source = "\n".join(p.read_text() for p in (ROOT / "tests").rglob("*.py"))
+    used = set(re.findall(r"pytest\.mark\.([a-z_]+)", source))
+    assert registered <= used, f"markers registered but used by no test: {sorted(registered - used)}"
+    deselected = set(re.findall(r"not ([a-z_]+)", opts["addopts"]))
+    assert deselected <= registered, f"addopts deselects unregistered markers: {sorted(deselected - registered)}"
