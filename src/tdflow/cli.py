@@ -31,7 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "gpi-study": ("tdflow.planning.study", "the planning study (Table 15/17, Fig. 3): FB, FB-GPI, GHM-GPI, switching, MPPI"),
     "report": ("tdflow.experiments.report", "Markdown/CSV tables with bootstrap CIs next to the paper's numbers"),
     "train-ghm": ("tdflow.planning.train_ghm", "train a policy-conditioned GHM of an FB policy family (for GPI)"),
-    "plan": ("tdflow.planning.cli", "GPI planning in the simulator: gpi, fb, fb-gpi or switching; return and latency"),
+    "plan": ("tdflow.planning.cli", "GPI planning in the simulator (gpi, gpi-crn, fb, fb-gpi, switching); return and latency"),
     "train": ("tdflow.commands.train", "train a GHM of your policy from your data (any format); model, curves, report"),
     "eval": ("tdflow.commands.eval", "score a saved GHM against Monte-Carlo ground truth in a tdflow world"),
 }
