@@ -321,7 +321,7 @@ def plot(summary: dict[str, dict[str, Any]], path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.4))
     for ax, metric, label in ((axes[0], "emd", "EMD (W1)"), (axes[1], "mse_v", "MSE(V)")):
         for name, s in summary.items():
             x = np.array([r["train_cpu_s"] for r in s["rows"]])
@@ -339,7 +339,8 @@ def plot(summary: dict[str, dict[str, Any]], path: Path) -> Path:
         ax.set_yscale("log")
         ax.set_xlabel("training CPU-seconds (one core)")
         ax.set_ylabel(label)
-        ax.legend(fontsize=7)
+        # Outside the axes: with several recipes a legend inside covers the curves.
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
         ax.grid(alpha=0.3, which="both")
     fig.suptitle("maze loop, γ = 0.99: accuracy against training compute (seed means, validation starts)")
     fig.tight_layout()
