@@ -32,6 +32,7 @@ import torch
 
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.eval.geometric import resample_trajectories
+from tdflow.hashing import file_sha256
 from tdflow.progress import progress_bar
 
 # Bump when the content or meaning of a cache file changes, so stale caches are never reused.
@@ -131,7 +132,7 @@ class GroundTruth:
         npz, meta = _with(stem, ".npz"), _with(stem, ".json")
         tmp = stem.with_name(f".{stem.name}.{os.getpid()}.tmp.npz")
         np.savez(tmp, **arrays)
-        digest = _sha256(tmp)
+        digest = file_sha256(tmp)
         os.replace(tmp, npz)
         sidecar = {"key": dataclasses.asdict(self.key), "npz_sha256": digest,
                    "shapes": {n: list(a.shape) for n, a in arrays.items()},
@@ -161,7 +162,7 @@ class GroundTruth:
         except (ValueError, KeyError, TypeError) as e:
             raise TdflowError(f"ground truth sidecar {meta} is corrupt ({type(e).__name__}: {e}); "
                               "delete it to recompute") from None
-        if _sha256(npz) != digest:
+        if file_sha256(npz) != digest:
             raise TdflowError(f"ground truth file {npz} does not match the checksum in {meta.name} "
                               "(corrupt or overwritten); delete both to recompute")
         try:
@@ -197,14 +198,6 @@ def _stem(path: str | Path) -> Path:
 
 def _with(stem: Path, suffix: str) -> Path:
     return stem.with_name(stem.name + suffix)
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _check_positive(value: int, name: str) -> int:

@@ -32,6 +32,7 @@ import numpy as np
 
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import DataSpec, EvalSpec, ExperimentPreset, PolicySpec, Variant
+from tdflow.hashing import file_sha256
 
 ROW_FORMAT = 1
 # What every reader of a row (the runner's skip check, the report) relies on, with its JSON type.
@@ -145,14 +146,6 @@ def ensure_data(domain: str, spec: DataSpec, cache: Path, path: Path | None = No
     print(f"[data] collecting {spec.steps} {domain} steps ({spec.algo}, {spec.preset}) into {folder}", flush=True)
     collect(CollectConfig(domain, spec.algo, spec.steps, folder, seed=spec.seed, preset=spec.preset))
     return folder, time.perf_counter() - t0
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def data_tag(data: Path) -> str:

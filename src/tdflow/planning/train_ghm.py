@@ -16,7 +16,6 @@ A second GHM at a lower discount (``--gamma 0.95``) is what ``tdflow plan --plan
 from __future__ import annotations
 
 import argparse
-import hashlib
 import math
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any
 
 from tdflow.cliargs import discount, nonneg_int, out_file, positive_int
 from tdflow.errors import TdflowError
+from tdflow.hashing import file_sha256
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
 
 
@@ -52,15 +52,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 of a file's bytes (identifies the FB model a GHM was trained for)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def load_fb_file(path: str | Path, domain: str, device: str = "cpu") -> Any:

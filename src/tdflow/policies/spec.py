@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from tdflow.errors import TdflowError, brief
+from tdflow.hashing import file_sha256
 
 PROBE_ROWS = 64
 
@@ -73,14 +74,6 @@ class TorchScriptPolicy:
         if not isinstance(out, torch.Tensor):
             raise TdflowError(f"the TorchScript policy returned {type(out).__name__}, not a tensor")
         return out.detach().float().cpu().numpy()
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _import_target(spec: str) -> Callable[[Any], Any]:
@@ -178,7 +171,7 @@ def resolve_policy(spec: str, obs_dim: int, action_dim: int) -> ResolvedPolicy:
         policy: Callable[[Any], Any] = ConstantPolicy(a)
         kind = "constant"
     elif path.is_file() and path.suffix != ".py":
-        sha = _sha256(path)
+        sha = file_sha256(path)
         if path.suffix == ".safetensors":
             from tdflow.policies.io import load_policy
 
