@@ -10,15 +10,8 @@ import pytest
 
 from tdflow.cli import main
 from tdflow.data import exorl, load
-from tdflow.errors import TdflowError
 
-
-def raises(match: str, fn, *args, **kwargs) -> str:  # type: ignore[no-untyped-def]
-    with pytest.raises(TdflowError, match=match) as e:
-        fn(*args, **kwargs)
-    msg = str(e.value)
-    assert "\n" not in msg, msg
-    return msg
+from .helpers import raises
 
 
 def _rewrite(path: Path, **changes: np.ndarray | None) -> None:

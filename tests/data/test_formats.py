@@ -16,13 +16,7 @@ from tdflow.data import detect_format, exorl, load, load_any, read_data, save_np
 from tdflow.data.formats import read_minari, read_parquet
 from tdflow.errors import TdflowError
 
-
-def raises(match: str, fn, *args, **kwargs) -> str:  # type: ignore[no-untyped-def]
-    with pytest.raises(TdflowError, match=match) as e:
-        fn(*args, **kwargs)
-    msg = str(e.value)
-    assert "\n" not in msg, msg
-    return msg
+from .helpers import raises
 
 
 def _data(n: int = 50, seed: int = 0) -> tuple[tdflow.Transitions, np.ndarray, np.ndarray]:
