@@ -182,3 +182,58 @@ def test_policy_specs(maze_npz: Path, tmp_path: Path) -> None:
         resolve_policy(str(tmp_path / "pickled.pt"), 4, 2)
     with pytest.raises(TdflowError, match="no such file, and not module:function"):
         resolve_policy(str(tmp_path / "missing.pt"), 4, 2)
+
+
+def test_train_resume_checks_provenance_and_force_resume_overrides_it(maze_npz: Path, tmp_path: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """`tdflow train --resume` continues an interrupted run only with the same data, policy and settings; with
+    another policy it is one line naming what differs and the checkpoint is untouched; `--force-resume`
+    resumes anyway and the model keeps the checkpoint's provenance next to its own."""
+    import hashlib
+
+    from tdflow.training.trainer import Trainer
+
+    out = tmp_path / "ghm"
+    pol = f"{maze_npz.parent / 'pol.py'}"
+    base = ["train", "--data", str(maze_npz), "--preset", "tiny", "--steps", "6", "--set", "log_every=2",
+            "--set", "checkpoint_every=2", "--set", "batch_size=32", "--out", str(out)]
+    real_step = Trainer.train_step
+
+    def stop_at_5(self: Trainer):  # type: ignore[no-untyped-def]
+        if self.step == 5:
+            raise KeyboardInterrupt
+        return real_step(self)
+
+    monkeypatch.setattr(Trainer, "train_step", stop_at_5)
+    assert main([*base, "--policy", f"{pol}:right"]) == 130
+    monkeypatch.setattr(Trainer, "train_step", real_step)
+    ckpt = out / "checkpoint.ckpt"
+    digest = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+    assert not (out / "model.pt").exists()
+    capsys.readouterr()
+    _err(capsys, [*base, "--policy", f"{pol}:make()", "--force-resume"], "--force-resume needs --resume")
+    assert main([*base, "--policy", "const:0.5,0", "--resume"]) == 2
+    captured = capsys.readouterr().err
+    err = [line for line in captured.splitlines() if line.startswith("tdflow: error:")]
+    assert len(err) == 1 and "Traceback" not in captured, captured
+    assert str(ckpt) in err[0] and "policy differs" in err[0] and "--force-resume" in err[0], err
+    assert hashlib.sha256(ckpt.read_bytes()).hexdigest() == digest and not (out / "model.pt").exists()
+    assert main([*base, "--policy", "const:0.5,0", "--resume", "--force-resume"]) == 0
+    forced = [line for line in capsys.readouterr().err.splitlines() if "force_resume" in line]
+    assert len(forced) == 1 and "policy differs" in forced[0], forced
+    meta = tdflow.load(out / "model.pt").meta
+    assert meta["step"] == 6 and not ckpt.exists()
+    (hist,) = meta["provenance_history"]
+    assert hist["step"] == 4 and hist["provenance"]["policy"]["digest"] != meta["provenance"]["policy"]["digest"]
+    assert any("policy differs" in f for f in hist["forced"])
+
+
+def test_train_resume_of_a_finished_run_is_refused(trained: Path, maze_npz: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """A finished folder (model.pt, no checkpoint) has nothing to resume: `--resume` must not retrain it from
+    scratch and replace the model."""
+    before = (trained / "model.pt").read_bytes()
+    _err(capsys, ["train", "--data", str(maze_npz), "--policy", f"{maze_npz.parent / 'pol.py'}:right", "--preset",
+                  "tiny", "--steps", "6", "--out", str(trained), "--resume"], "nothing to resume")
+    assert (trained / "model.pt").read_bytes() == before

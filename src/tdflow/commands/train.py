@@ -72,7 +72,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help=f"continue a stopped run from DIR/{CHECKPOINT}")
     parser.add_argument("--force-resume", action="store_true",
-                        help="resume even if the checkpoint's data, policy or settings differ (both are recorded)")
+                        help="with --resume: resume even if the checkpoint's data, policy, seed or settings differ "
+                             "(the checkpoint's provenance is kept next to this run's in the model's meta)")
     parser.add_argument("--overwrite", action="store_true", help=f"replace a model already in DIR/{MODEL_FILE}")
 
 
@@ -154,11 +155,18 @@ def run(args: argparse.Namespace) -> int:
     from tdflow.policies.spec import resolve_policy
 
     out = Path(args.out)
+    if args.force_resume and not args.resume:
+        raise TdflowError("--force-resume needs --resume")
     if out.exists() and not out.is_dir():
         raise TdflowError(f"--out {out}: is a file, expected a folder")
-    if (out / MODEL_FILE).exists() and not (args.overwrite or args.resume):
-        raise TdflowError(f"--out {out}: already holds a trained {MODEL_FILE}; pass --overwrite to replace it, or "
-                          f"another --out")
+    if (out / MODEL_FILE).exists() and not args.overwrite:
+        if not args.resume:
+            raise TdflowError(f"--out {out}: already holds a trained {MODEL_FILE}; pass --overwrite to replace it, "
+                              f"or another --out")
+        if not (out / CHECKPOINT).exists():
+            # --resume would otherwise train from scratch and replace the finished model
+            raise TdflowError(f"--out {out}: nothing to resume, its run finished ({MODEL_FILE} is there and no "
+                              f"{CHECKPOINT}); pass --overwrite to retrain it, or another --out")
     overrides = parse_set(args.overrides)
     for reserved in ("steps", "seed", "gamma", "method", "preset"):
         if reserved in overrides:
