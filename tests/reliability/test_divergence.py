@@ -4,11 +4,12 @@ The Trainer checks the losses of a logged step, which were computed *before* tha
 a checkpoint saves are the ones *after* it, so they are checked as well (online, target and the sampling
 average), and so is a small sample of the sampling networks: finite weights can still define a sampler whose
 ODE blows up.
+
+The reported reproductions (td-cfm and td2-cfm at lr = 0.1, whose weights and samples diverge) are rows of the
+audit table, tests/reliability/test_audit_cases.py (``divergence-*``).
 """
 
 from __future__ import annotations
-
-import re
 
 import pytest
 import torch
@@ -36,20 +37,6 @@ def _assert_finite_checkpoint(path, step: int) -> None:
 def world():
     w = LinearGaussianWorld()
     return w, w.dataset(2000, seed=0)
-
-
-def test_real_divergence_keeps_a_finite_checkpoint(tmp_path, world):
-    """A known divergence: td-cfm at lr = 0.1 blows up within ~70 steps."""
-    w, d = world
-    ckpt = tmp_path / "div.ckpt"
-    with pytest.raises(tdflow.TdflowError) as e:
-        tdflow.train(d, w.policy, method="td-cfm", preset="tiny", steps=300, lr=0.1, checkpoint=ckpt,
-                     checkpoint_every=10, log_every=10, progress=False, device="cpu")
-    msg = str(e.value)
-    assert "\n" not in msg and "non-finite" in msg and str(ckpt) in msg
-    kept = re.search(r"checkpoint \(step (\d+)\)", msg)
-    assert kept, msg
-    _assert_finite_checkpoint(ckpt, int(kept.group(1)))
 
 
 @pytest.mark.parametrize("which", ["online", "target", "averaged"])
@@ -81,31 +68,18 @@ def _samples_finite(path) -> bool:
     return bool(torch.isfinite(ghm.sample(obs, act, 4, seed=0)).all())
 
 
-def test_finite_weights_with_nan_samples_stop_before_any_checkpoint(tmp_path, world):
-    """td2-cfm at lr = 0.1: the weights stay finite for ~40 steps but the sampler they define gives NaN from the
-    first logged step on. The step must not count as good: no checkpoint that samples NaN is written."""
+def test_nan_samples_keep_the_last_checkpoint_that_samples_finitely(tmp_path, world):
+    """td2-cfm at lr = 0.1, checked every 5 steps: samples turn NaN at step 10 while the weights are still
+    finite; the checkpoint of step 5 is kept, named, and samples finitely."""
     w, d = world
     ckpt = tmp_path / "div.ckpt"
     with pytest.raises(tdflow.TdflowError) as e:
         tdflow.train(d, w.policy, method="td2-cfm", preset="tiny", steps=300, lr=0.1, checkpoint=ckpt,
-                     checkpoint_every=10, log_every=10, progress=False, device="cpu")
+                     checkpoint_every=5, log_every=5, progress=False, device="cpu")
     msg = str(e.value)
-    assert "\n" not in msg and "non-finite samples after step 10" in msg and "the weights are finite" in msg, msg
-    assert "no checkpoint had been written yet" in msg
-    assert not ckpt.exists() or _samples_finite(ckpt)
-
-
-def test_nan_samples_keep_the_last_checkpoint_that_samples_finitely(tmp_path, world):
-    """td2-cfm at lr = 0.05: samples turn NaN at step 80 while the weights are still finite; the checkpoint of
-    step 70 is kept, named, and samples finitely."""
-    w, d = world
-    ckpt = tmp_path / "div.ckpt"
-    with pytest.raises(tdflow.TdflowError) as e:
-        tdflow.train(d, w.policy, method="td2-cfm", preset="tiny", steps=300, lr=0.05, checkpoint=ckpt,
-                     checkpoint_every=10, log_every=10, progress=False, device="cpu")
-    msg = str(e.value)
-    assert "\n" not in msg and "non-finite samples after step 80" in msg and "(step 70)" in msg, msg
-    _assert_finite_checkpoint(ckpt, 70)
+    assert "\n" not in msg and "non-finite samples after step 10" in msg and "(step 5)" in msg, msg
+    assert "the weights are finite" in msg
+    _assert_finite_checkpoint(ckpt, 5)
     assert _samples_finite(ckpt)
 
 

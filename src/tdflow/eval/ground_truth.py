@@ -16,6 +16,7 @@ which see ``ctrl = a_k``, are kept as ``sim_rewards`` for reference and checks.
 from __future__ import annotations
 
 import dataclasses
+import glob
 import hashlib
 import json
 import os
@@ -34,6 +35,7 @@ from tdflow.errors import TdflowError, check_gamma
 from tdflow.eval.geometric import resample_trajectories
 from tdflow.hashing import file_sha256
 from tdflow.progress import progress_bar
+from tdflow.training.checkpoint import remove_dead_temporaries
 
 # Bump when the content or meaning of a cache file changes, so stale caches are never reused.
 CACHE_VERSION = 1
@@ -130,17 +132,24 @@ class GroundTruth:
         if self.trajectory is not None:
             arrays["trajectory"] = self.trajectory
         npz, meta = _with(stem, ".npz"), _with(stem, ".json")
+        # what killed saves of this ground truth left behind (their process is gone) goes first
+        remove_dead_temporaries(stem.parent, f".{glob.escape(stem.name)}.*.tmp.*",
+                                re.compile(rf"\.{re.escape(stem.name)}\.(?P<pid>\d+)\.tmp\.(?:npz|json)"))
         tmp = stem.with_name(f".{stem.name}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, **arrays)
-        digest = file_sha256(tmp)
-        os.replace(tmp, npz)
-        sidecar = {"key": dataclasses.asdict(self.key), "npz_sha256": digest,
-                   "shapes": {n: list(a.shape) for n, a in arrays.items()},
-                   "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                   "mean_return": float(self.returns.mean())}
         tmp_json = stem.with_name(f".{stem.name}.{os.getpid()}.tmp.json")
-        tmp_json.write_text(json.dumps(sidecar, indent=1))
-        os.replace(tmp_json, meta)
+        try:
+            np.savez(tmp, **arrays)
+            digest = file_sha256(tmp)
+            os.replace(tmp, npz)
+            sidecar = {"key": dataclasses.asdict(self.key), "npz_sha256": digest,
+                       "shapes": {n: list(a.shape) for n, a in arrays.items()},
+                       "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                       "mean_return": float(self.returns.mean())}
+            tmp_json.write_text(json.dumps(sidecar, indent=1))
+            os.replace(tmp_json, meta)
+        finally:  # a save that failed partway (disk full) leaves no temporary file
+            tmp.unlink(missing_ok=True)
+            tmp_json.unlink(missing_ok=True)
         return npz
 
     @classmethod

@@ -51,6 +51,31 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def remove_dead_temporaries(folder: str | os.PathLike, glob_pattern: str, name: re.Pattern[str]) -> list[Path]:
+    """Delete the files of ``folder`` matching ``glob_pattern`` whose name fully matches ``name`` and whose
+    ``pid`` group names a process that is gone (never this process's own); return what was removed.
+
+    For writers that name their temporary files after their PID: what a killed writer left behind is removed
+    by the next write, while a live writer's file in flight is kept.
+    """
+    removed: list[Path] = []
+    folder = Path(folder)
+    if not folder.is_dir():
+        return removed
+    for tmp in folder.glob(glob_pattern):
+        match = name.fullmatch(tmp.name)
+        if match is None:
+            continue
+        pid = int(match.group("pid"))
+        try:
+            if pid != os.getpid() and not _pid_alive(pid) and tmp.is_file():
+                tmp.unlink()
+                removed.append(tmp)
+        except FileNotFoundError:
+            continue  # removed meanwhile by another process
+    return removed
+
+
 def remove_stale_tmp(path: str | os.PathLike, min_age_s: float = 60.0) -> list[Path]:
     """Delete the temporary files that killed saves to ``path`` left beside it; return what was removed.
 
