@@ -1,4 +1,5 @@
-"""``tdflow collect DOMAIN --algo rnd|random --steps N --out DIR [--seed S] [--preset cpu|urlb]``."""
+"""``tdflow collect DOMAIN --algo rnd|random --steps N --out DIR [--seed S] [--preset cpu|urlb]``; for OGBench's
+point mazes ``--algo oracle-noisy|explore`` (OGBench's data recipe, docs/ogbench.md)."""
 
 from __future__ import annotations
 
@@ -11,14 +12,16 @@ import torch
 
 from tdflow.cliargs import nonneg_int, out_dir, positive_int
 from tdflow.data import envs_adapter as ea
-from tdflow.data.collect import ALGOS, CollectConfig, collect
+from tdflow.data.collect import ALGOS, OGBENCH_ALGOS, CollectConfig, collect
 from tdflow.data.rnd import PRESETS, RNDConfig
 from tdflow.errors import TdflowError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("domain", choices=ea.DOMAINS, help="environment domain")
-    parser.add_argument("--algo", choices=ALGOS, default="rnd", help="explorer (default rnd)")
+    parser.add_argument("--algo", choices=ALGOS + OGBENCH_ALGOS, default=None,
+                        help="explorer: rnd (default) or random; for the ogbench-* domains oracle-noisy (default, "
+                             "OGBench's navigate data) or explore")
     parser.add_argument("--steps", type=positive_int, default=200_000, help="environment steps (default 200000)")
     parser.add_argument("--out", type=out_dir, default=None, help="output folder (default datasets/DOMAIN/ALGO)")
     parser.add_argument("--seed", type=nonneg_int, default=0, help="seed of the env starts and the explorer (default 0)")
@@ -34,6 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     torch.set_flush_denormal(True)  # denormals in tiny gradients can slow CPU matmuls many-fold
+    ogb = args.domain in ea.OGBENCH_DOMAINS
+    if args.algo is None:
+        args.algo = "oracle-noisy" if ogb else "rnd"
+    if (args.algo in OGBENCH_ALGOS) != ogb:
+        raise TdflowError(f"--algo {args.algo} is not for domain {args.domain}; choose from "
+                          f"{', '.join(OGBENCH_ALGOS if ogb else ALGOS)}")
     out = Path(args.out) if args.out else Path("datasets") / args.domain / args.algo
     cfg = CollectConfig(args.domain, args.algo, args.steps, out, args.seed, args.preset, args.device,
                         overrides=parse_overrides(args.overrides))

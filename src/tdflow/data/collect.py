@@ -29,6 +29,8 @@ from tdflow.errors import TdflowError
 from tdflow.progress import progress_bar
 
 ALGOS = ("rnd", "random")
+# OGBench's point mazes have their own generator (tdflow.data.ogbench, OGBench's data recipe)
+OGBENCH_ALGOS = ("oracle-noisy", "explore")
 
 
 @dataclass(frozen=True)
@@ -138,6 +140,10 @@ class _Explorer:
 
 def collect(cfg: CollectConfig, progress: bool = True) -> CollectResult:
     """Collect ``cfg.steps`` transitions into ``cfg.out`` (see the module docstring)."""
+    if cfg.domain in ea.OGBENCH_DOMAINS:
+        from tdflow.data.ogbench import collect_ogbench
+
+        return collect_ogbench(cfg, progress)
     _check(cfg)
     out = Path(cfg.out)
     buffer = out / "buffer"

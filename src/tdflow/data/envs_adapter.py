@@ -16,7 +16,9 @@ import numpy as np
 
 from tdflow.errors import TdflowError
 
-DOMAINS: tuple[str, ...] = ("maze", "walker", "cheetah", "quadruped")
+# the built-in domains, then OGBench's point mazes (tdflow.envs.ogbench; the ``ogbench`` extra)
+OGBENCH_DOMAINS: tuple[str, ...] = ("ogbench-pointmaze-medium", "ogbench-pointmaze-large")
+DOMAINS: tuple[str, ...] = ("maze", "walker", "cheetah", "quadruped", *OGBENCH_DOMAINS)
 # ExORL's dataset folder names (datasets/DOMAIN/ALGO/buffer) -> tdflow domains.
 EXORL_DOMAINS: dict[str, str] = {"point_mass_maze": "maze", "maze": "maze", "walker": "walker",
                                  "cheetah": "cheetah", "quadruped": "quadruped"}
@@ -52,7 +54,7 @@ def collect_task(domain: str) -> str:
     """The task whose env the collectors run: the first task of the domain (rewards are relabelled
     later, and every task of a domain has the same dynamics)."""
     check_domain(domain)
-    return next(t for t in _envs().task_names() if domain_of(t) == domain)
+    return next(t for t in _envs().all_task_names() if domain_of(t) == domain)
 
 
 def make_env(domain: str, seed: int) -> Any:
@@ -62,7 +64,10 @@ def make_env(domain: str, seed: int) -> Any:
 
 @cache
 def domain_dims(domain: str) -> tuple[int, int, int]:
-    """``(obs_dim, action_dim, physics_dim)`` of a domain, read from its env spec."""
+    """``(obs_dim, action_dim, physics_dim)`` of a domain, read from its env spec (OGBench's point mazes: known
+    without building one, so that a dataset's domain is inferred without the optional package)."""
+    if domain in OGBENCH_DOMAINS:
+        return 2, 2, 4
     spec = make_env(domain, 0).spec
     return int(spec.obs_dim), int(spec.action_dim), int(spec.physics_dim)
 

@@ -8,6 +8,7 @@ urlb       a folder of URLB replay-buffer episodes ``<YYYYmmddTHHMMSS>_<index>_<
 npz        one ``.npz`` file of flat transition arrays ``obs, action, next_obs[, reward, terminal]``
 parquet    one ``.parquet`` file with the same columns (list columns, or ``obs_0, obs_1, ...``), via pyarrow
 minari     a local Minari dataset folder (the one holding ``data/``, or ``data/`` itself), via minari
+ogbench    one OGBench dataset ``.npz`` (``observations, actions, terminals, qpos, qvel``; tdflow.data.ogbench)
 =========  ==========================================================================================
 
 ExORL and URLB folders go through :func:`tdflow.data.load` (memory-mapped cache, GHM states, reward
@@ -38,7 +39,7 @@ import numpy as np
 
 from tdflow.errors import TdflowError, brief
 
-FORMATS: tuple[str, ...] = ("exorl", "urlb", "npz", "parquet", "minari")
+FORMATS: tuple[str, ...] = ("exorl", "urlb", "npz", "parquet", "minari", "ogbench")
 # canonical name -> accepted names, in the order they are looked for
 ALIASES: dict[str, tuple[str, ...]] = {
     "obs": ("obs", "observations"),
@@ -120,7 +121,7 @@ def detect_format(path: str | Path) -> str:
         if suffix == ".npz":
             if is_episode_file(p):
                 raise TdflowError(f"{p}: is one ExORL/URLB episode; pass the folder that holds the episodes")
-            return "npz"
+            return "ogbench" if _is_ogbench_file(p) else "npz"
         if suffix in PARQUET_SUFFIXES:
             return "parquet"
         raise TdflowError(f"{p}: unknown data file type {p.suffix or '(none)'!r}; expected .npz or .parquet, "
@@ -133,6 +134,18 @@ def detect_format(path: str | Path) -> str:
         return "urlb" if all(is_urlb_name(f) for f in episodes) else "exorl"
     raise TdflowError(f"{p}: no data found: not a folder of ExORL or URLB episodes (directly or in buffer/), "
                       f"nor a Minari dataset (metadata.json)")
+
+
+def _is_ogbench_file(p: Path) -> bool:
+    """Whether a ``.npz``'s arrays are OGBench's dataset layout (read from the archive's names only)."""
+    from tdflow.data.ogbench import looks_like_ogbench
+
+    try:
+        with zipfile.ZipFile(p) as z:
+            names = [n.removesuffix(".npy") for n in z.namelist()]
+    except (zipfile.BadZipFile, OSError):
+        return False  # read_npz reports an unreadable file
+    return looks_like_ogbench(names)
 
 
 def read_data(path: str | Path, *, format: str = "auto", task: str | None = None, domain: str | None = None,
@@ -152,6 +165,10 @@ def read_data(path: str | Path, *, format: str = "auto", task: str | None = None
         return read_npz(path)
     if fmt == "parquet":
         return read_parquet(path)
+    if fmt == "ogbench":
+        from tdflow.data.ogbench import read_ogbench
+
+        return read_ogbench(path)
     return read_minari(path)
 
 

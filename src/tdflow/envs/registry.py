@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 from dm_control.rl import control  # noqa: E402
 
 from tdflow.envs import dmc, maze  # noqa: E402
+from tdflow.envs import ogbench as og  # noqa: E402
 from tdflow.envs.rewards import MAZE_TASKS  # noqa: E402
 from tdflow.errors import TdflowError  # noqa: E402
 
@@ -33,15 +34,24 @@ def task_names() -> list[str]:
     return list(_NAMES)
 
 
+def all_task_names() -> list[str]:
+    """The 23 built-in tasks, then the 10 OGBench point-maze tasks (the ``ogbench`` extra; docs/ogbench.md)."""
+    return [*_NAMES, *og.task_names()]
+
+
 def domains() -> list[str]:
     """The four domains: maze, walker, cheetah, quadruped."""
     return list(DOMAINS)
 
 
 def resolve(name: str) -> tuple[str, str]:
-    """``"walker-run"`` -> ``("walker", "run")``; unknown names raise with the closest matches."""
+    """``"walker-run"`` -> ``("walker", "run")``, ``"ogbench-pointmaze-medium-task1"`` ->
+    ``("ogbench-pointmaze-medium", "task1")``; unknown names raise with the closest matches."""
+    external = og.split(name)
+    if external is not None:
+        return external
     if name not in _NAMES:
-        close = difflib.get_close_matches(str(name), _NAMES, n=3, cutoff=0.5)
+        close = difflib.get_close_matches(str(name), [*_NAMES, *og.task_names()], n=3, cutoff=0.5)
         hint = f"; did you mean {', '.join(close)}?" if close else f"; run `tdflow tasks` to list all {len(_NAMES)}"
         raise TdflowError(f"unknown task {name!r}{hint}")
     domain, task = name.split("-", 1)
@@ -170,6 +180,10 @@ def make(name: str, seed: int = 0, reward_variant: str | None = None) -> Env:
     ``reward_variant`` is for the maze reach tasks: ``"meta"`` (default, margin 0.09) or ``"exorl"``.
     """
     domain, task = resolve(name)
+    if domain in og.DOMAINS:
+        if reward_variant not in (None, "default"):
+            raise TdflowError(f"reward_variant {reward_variant!r} is only defined for the maze reach tasks")
+        return og.OGBenchEnv(name, seed)  # type: ignore[return-value]  # the same interface as Env
     if domain == "maze":
         return Env(name, maze.make_maze(task, seed, reward_variant))
     if reward_variant not in (None, "default"):
@@ -187,8 +201,11 @@ def ghm_state(domain: str, obs: Any, physics: Any = None) -> np.ndarray:
 
     maze / walker / cheetah: the observation itself (every reward is a function of it). quadruped: the
     78-D observation followed by the root height ``qpos[2]`` and root quaternion ``qpos[3:7]``
-    (83-D), which make the jump reward's COM height computable by forward kinematics.
+    (83-D), which make the jump reward's COM height computable by forward kinematics. OGBench point mazes:
+    the observation, the 2-D position (docs/ogbench.md).
     """
+    if domain in og.DOMAINS:
+        return og.ghm_state(obs)
     if domain not in DOMAINS:
         raise TdflowError(f"unknown domain {domain!r}; choose from {', '.join(DOMAINS)}")
     o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
@@ -208,9 +225,9 @@ def ghm_state(domain: str, obs: Any, physics: Any = None) -> np.ndarray:
 def throughput(domain: str, steps: int = 2000, seed: int = 0) -> float:
     """Simulator steps per second of ``domain`` (its first task) under uniform random actions,
     resets included; the wrapper's overhead is part of the measurement."""
-    if domain not in DOMAINS:
-        raise TdflowError(f"unknown domain {domain!r}; choose from {', '.join(DOMAINS)}")
-    name = next(n for n in _NAMES if n.startswith(domain + "-"))
+    if domain not in DOMAINS and domain not in og.DOMAINS:
+        raise TdflowError(f"unknown domain {domain!r}; choose from {', '.join(DOMAINS + og.DOMAINS)}")
+    name = next(n for n in all_task_names() if n.startswith(domain + "-"))
     env, rng = make(name, seed), np.random.default_rng(seed)
     actions = rng.uniform(-1.0, 1.0, size=(steps, env.spec.action_dim))
     env.reset()

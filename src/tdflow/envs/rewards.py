@@ -264,6 +264,18 @@ def reward_fn(name: str, variant: str | None = None) -> RewardFn:
     from tdflow.envs.registry import resolve
 
     domain, task = resolve(name)
+    from tdflow.envs import ogbench as og
+
+    if domain in og.DOMAINS:
+        if variant not in (None, "default"):
+            raise TdflowError(f"reward variant {variant!r} is only defined for the maze reach tasks, not {name}")
+        og.maze_info(domain)  # the package and its goals now, not at the first call
+
+        def g(states: Any, actions: Any = None) -> Any:
+            return og.reward(domain, task, states)
+
+        g.__doc__ = f"OGBench success of {name}: 1{{||xy - goal|| <= tol}} on (..., 2) states -> (...)."
+        return g
     if domain == "maze":
         maze_reward(task, np.zeros((1, 4)), None, variant)  # validate the variant now, not at first call
 
