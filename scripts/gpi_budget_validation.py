@@ -13,7 +13,7 @@ from tdflow.fb import load_fb
 from tdflow.planning.cli import infer_task
 from tdflow.planning.gpi import GPIPlanner, gpi_preset
 from tdflow.planning.baselines import FBZeroShot
-from tdflow.planning.study import get_study_preset
+from tdflow.experiments.planning_study import get_study_preset
 from tdflow.policies.evaluate import evaluate_return
 p = get_study_preset("maze", "cpu")
 run = Path("runs/gpi-maze-cpu/models"); data_dir = Path(sys.argv[3]) if len(sys.argv) > 3 else Path("runs/cache/data/maze-rnd-200000-s0-cpu")

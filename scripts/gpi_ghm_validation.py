@@ -26,7 +26,7 @@ from tdflow.fb import load_fb  # noqa: E402
 from tdflow.planning.baselines import FBZeroShot  # noqa: E402
 from tdflow.planning.cli import infer_task  # noqa: E402
 from tdflow.planning.gpi import GPIPlanner, gpi_preset  # noqa: E402
-from tdflow.planning.study import ensure_ghm, get_study_preset  # noqa: E402
+from tdflow.experiments.planning_study import ensure_ghm, get_study_preset  # noqa: E402
 from tdflow.policies.evaluate import evaluate_return  # noqa: E402
 
 ap = argparse.ArgumentParser()

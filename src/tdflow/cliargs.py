@@ -12,10 +12,13 @@ other count is >= 1, any other float finite), so a flag added without one is nev
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
+
+from tdflow.errors import TdflowError
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -194,3 +197,22 @@ def numeric_actions(parser: argparse.ArgumentParser) -> list[tuple[list[str], ar
     walk(parser, [])
     return out
 
+
+
+def parse_set(items: list[str], flag: str = "--set") -> dict[str, Any]:
+    """``["lr=3e-4", "widths=[256,256]", "path=cosine"]`` -> overrides. Values are JSON where they parse
+    (numbers, ``true``, ``null``, lists, which become tuples), else strings. Only the syntax is checked here; the
+    fields and their ranges are checked where the overrides meet a config (``tdflow.config.apply_overrides``
+    and ``tdflow.validation``, as ``tdflow.train`` does)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise TdflowError(f"{flag} takes FIELD=VALUE, got {item!r}")
+        try:
+            value: Any = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        out[key] = tuple(value) if isinstance(value, list) else value
+    return out

@@ -102,7 +102,7 @@ TASK = "maze-loop"
 
 def step_policy(st: DemoState) -> None:
     """Train (or reuse) the TD3 policy of maze-loop on ``out/data``; print its return vs random."""
-    from tdflow.experiments.runner import ensure_policy
+    from tdflow.runs.cache import ensure_policy
 
     p = _preset(st)
     path, pid, info = ensure_policy(TASK, p.policy, st.out / "data", st.out / "cache", episodes=10)
@@ -113,8 +113,8 @@ def step_policy(st: DemoState) -> None:
 
 def step_ground_truth(st: DemoState) -> None:
     """Monte-Carlo ground truth of the policy's successor measure at gamma 0.99 (cached)."""
-    from tdflow.experiments.runner import ensure_ground_truth
     from tdflow.policies import load_policy
+    from tdflow.runs.cache import ensure_ground_truth
 
     p, pol = _preset(st), st.results["policy"]
     stem = ensure_ground_truth(TASK, load_policy(pol["path"], task=TASK), pol["policy_id"], p.variants[0].gamma,

@@ -80,8 +80,8 @@ def test_auto_is_the_default_of_every_preset_and_of_fb() -> None:
 
 def test_cpu_long_and_the_planning_study_no_longer_hard_code_bf16() -> None:
     from tdflow.api import expected_configs
+    from tdflow.experiments.planning_study import PRESETS as STUDIES
     from tdflow.experiments.presets import PRESETS as EXPERIMENTS
-    from tdflow.planning.study import PRESETS as STUDIES
 
     long = EXPERIMENTS[("table1", "cpu-long")]
     assert "amp" not in dict(long.ghm_overrides) and dict(long.ghm_overrides)["compile"] is True
@@ -230,7 +230,7 @@ def test_a_cached_model_trained_in_explicit_bf16_still_serves_an_auto_preset() -
 # ------------------------------------------------------------------------------------ the fingerprint
 def test_the_fingerprint_sees_the_precision_that_ran_not_the_request() -> None:
     from tdflow.api import expected_configs
-    from tdflow.experiments.rows import training_fingerprint
+    from tdflow.runs.store import training_fingerprint
     from tdflow.training.precision import trained_config
 
     train, method = expected_configs("cpu", "td2-cfm", {"steps": 10})

@@ -188,7 +188,7 @@ def test_pending_rows_run_seed_major(done: tuple[Path, Path], tmp_path: Path, mo
 
     out, cache = _copy(done, tmp_path)
     order: list[str] = []
-    monkeypatch.setattr(runner, "_dispatch", lambda jobs, n, fn: order.extend(j.key.row_id for j in jobs) or [])
+    monkeypatch.setattr(runner, "_dispatch", lambda jobs, executor: order.extend(j.key.row_id for j in jobs) or [])
     run_experiment(dataclasses.replace(PRESET, seeds=2), out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
     assert order == ["maze-loop__td-cfm__g0.99__s1", "maze-loop__gan__g0.99__s1"]  # seed 0 rows are done
     order.clear()
@@ -245,7 +245,7 @@ def test_reuse_models_copies_an_identically_trained_model(done: tuple[Path, Path
     # GHM preset and overrides, dataset and policy): with --reuse-models it copies that model and only
     # evaluates, and gets the very same metrics. Its seed 1 has no twin and is trained. The run folder and
     # cache are copies, so the match goes by content (dataset tag, policy hash), not by paths.
-    from tdflow.experiments.rows import row_fingerprint
+    from tdflow.runs.store import row_fingerprint
 
     table1_out, cache = _copy(done, tmp_path)
     out = tmp_path / "quality"
@@ -272,7 +272,7 @@ def test_reuse_models_copies_an_identically_trained_model(done: tuple[Path, Path
 
 def test_training_fingerprint_sees_every_input_and_nothing_else() -> None:
     from tdflow.api import expected_configs
-    from tdflow.experiments.rows import training_fingerprint
+    from tdflow.runs.store import training_fingerprint
 
     train, method = expected_configs("cpu", "td2-cfm", {"steps": 10})
     base = dict(task="maze-loop", method="td2-cfm", seed=0, gamma=0.99, train_config=train, method_config=method,

@@ -13,7 +13,7 @@ import torch
 
 import tdflow.planning.cli as plan_cli
 from tdflow.errors import TdflowError
-from tdflow.planning import study
+from tdflow.experiments import planning_study as study
 from tdflow.planning.base import Planner
 from tdflow.planning.latency import latency_summary
 from tdflow.planning.registry import PLANNERS, PlannerInputs, PlannerSpec, get_planner, register, row_kind
@@ -125,10 +125,6 @@ def test_a_registered_planner_is_offered_by_the_plan_cli(dummy):
 
 def test_a_registered_planner_runs_in_the_study(dummy, tmp_path, monkeypatch):
     """The study's rows, dispatch, row file and report take a new planner from the registry alone."""
-    import tdflow.data
-    import tdflow.planning.cli
-    import tdflow.policies.evaluate
-
     p = dataclasses.replace(study.get_study_preset("maze", "tiny"), planners=("dummy", "fb"))
     assert study.planner_rows(p) == [("dummy", None, None, "dummy"), ("fb", None, None, "fb")]
     fb = StandInFB(z_dim=8)
@@ -146,12 +142,12 @@ def test_a_registered_planner_runs_in_the_study(dummy, tmp_path, monkeypatch):
             planner(np.zeros((episodes, 4), np.float32))
         return np.full(episodes, 7.0)
 
-    monkeypatch.setattr(tdflow.data, "load", lambda *a, **k: Data())
+    monkeypatch.setattr(study, "load", lambda *a, **k: Data())
     monkeypatch.setattr(study, "ensure_fb", lambda *a, **k: (fb, tmp_path / "fb.safetensors"))
     monkeypatch.setattr(study, "ensure_ghm", no_training)
     monkeypatch.setattr(study, "ensure_dynamics", no_training)
-    monkeypatch.setattr(tdflow.planning.cli, "infer_task", lambda *a: (fb.project(torch.ones(8)), None, 5))
-    monkeypatch.setattr(tdflow.policies.evaluate, "evaluate_return", evaluate)
+    monkeypatch.setattr(study, "infer_task", lambda *a: (fb.project(torch.ones(8)), None, 5))
+    monkeypatch.setattr(study, "evaluate_return", evaluate)
     rows = study.run_seed(p, tmp_path, tmp_path, 0)
     assert [r["planner"] for r in rows] == ["dummy", "fb"]
     row = json.loads((tmp_path / "rows" / f"{TASK}__dummy__none__s0.json").read_text())

@@ -9,8 +9,8 @@ import torch
 import tdflow
 from tdflow.bench.plan_latency import PlanLatencyConfig, build_untrained
 from tdflow.errors import TdflowError
+from tdflow.experiments import planning_study as study
 from tdflow.fb.model import load_fb
-from tdflow.planning import study
 
 
 def _shapes(module):

@@ -28,12 +28,12 @@ from tdflow.bench.speed import _sync
 from tdflow.config import apply_overrides, get_preset
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
+from tdflow.experiments.planning_study import get_study_preset
 from tdflow.fb.config import get_fb_preset
 from tdflow.fb.model import FBModel, build_networks
 from tdflow.methods import get_method
 from tdflow.planning.baselines import fb_values
 from tdflow.planning.gpi import GPIConfig, default_chunk, ghm_values, gpi_preset
-from tdflow.planning.study import get_study_preset
 
 # (state = observation dim, action dim) of the planning domains; tests check them against tdflow.envs.
 # The quadruped is not a planning domain (its GHM state is not FB's observation; see planning/gpi.py).

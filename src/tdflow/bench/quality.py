@@ -14,8 +14,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
-from tdflow.experiments.cli import add_reuse_argument
+from tdflow.experiments.cli import (
+    _csv,
+    add_executor_arguments,
+    add_reuse_argument,
+    add_set_argument,
+    executor_from,
+    parse_data,
+    settings_from,
+)
+from tdflow.experiments.presets import get_preset
 from tdflow.experiments.report import (
     COMPARED_METRICS,
     LABELS,
@@ -26,7 +36,9 @@ from tdflow.experiments.report import (
     load_rows,
     n_cell,
 )
+from tdflow.experiments.runner import run_experiment
 from tdflow.experiments.stats import MIN_N
+from tdflow.runs.cache import default_cache
 
 REF = "td2-cfm"
 
@@ -43,6 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="use an existing dataset (e.g. maze=DIR), as `tdflow run --data`")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1)")
     parser.add_argument("--report-only", action="store_true", help="print the table of the rows already there")
+    add_set_argument(parser)
+    add_executor_arguments(parser)
     add_reuse_argument(parser)
 
 
@@ -93,19 +107,14 @@ def goal_lines(recs: list[dict[str, Any]]) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from tdflow.experiments.cli import _csv, default_cache, parse_data
-    from tdflow.experiments.presets import get_preset
-    from tdflow.experiments.runner import run_experiment
-
     torch.set_num_threads(max(1, args.threads))
-    preset = get_preset("quality", args.preset)
+    preset = settings_from(args, get_preset("quality", args.preset))
     out = Path(args.out) if args.out else Path("runs") / f"quality-{args.preset}"
     if not args.report_only:
         cache = Path(args.cache) if args.cache else default_cache()
         run_experiment(preset, out, cache, args.jobs, None, _csv(args.methods), args.seeds, None, args.device,
-                       parse_data(args.data), 10, args.threads, args.reuse_models)
+                       parse_data(args.data), 10, args.threads, args.reuse_models,
+                       executor=executor_from(args, args.jobs))
     rows = load_rows(out)
     recs = cells(rows)
     ev = rows[0]["eval"]

@@ -33,8 +33,8 @@ import torch
 
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.eval.geometric import resample_trajectories
-from tdflow.hashing import file_sha256
 from tdflow.progress import progress_bar
+from tdflow.runs.hashing import file_sha256
 from tdflow.training.checkpoint import remove_dead_temporaries
 
 # Bump when the content or meaning of a cache file changes, so stale caches are never reused.

@@ -3,22 +3,25 @@
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
+from typing import Any
 
-from tdflow.cliargs import out_dir, positive_int, seed_list
+import torch
+
+from tdflow.cliargs import nonneg_int, out_dir, parse_set, positive_int, seed_list
 from tdflow.errors import TdflowError
-from tdflow.experiments.presets import EXPERIMENTS, PRESETS, get_preset
+from tdflow.experiments.presets import EXPERIMENTS, PRESETS, ExperimentPreset, get_preset
+from tdflow.experiments.runner import default_jobs, plan_rows, run_experiment, with_settings
+from tdflow.runs.cache import default_cache
+from tdflow.runs.executors import DEFAULT_RETRIES, EXECUTORS, make_executor
+
+# default_cache: its old import path (bench and scripts import it from here)
+__all__ = ["add_arguments", "add_executor_arguments", "add_reuse_argument", "add_set_argument", "default_cache",
+           "executor_from", "parse_data", "run", "settings_from"]
 
 
 def _csv(s: str | None) -> list[str] | None:
     return None if s is None else [x.strip() for x in s.split(",") if x.strip()]
-
-
-def default_cache() -> Path:
-    """``$TDFLOW_CACHE`` if set, else ``runs/cache``: data, policies and ground truths shared by runs."""
-    env = os.environ.get("TDFLOW_CACHE")
-    return Path(env).expanduser() if env else Path("runs/cache")
 
 
 # One line per experiment for `tdflow run --help` (an experiment missing here is still listed, with its scales).
@@ -65,7 +68,68 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (rows spread over the GPUs)")
     parser.add_argument("--episodes", type=positive_int, default=10, help="episodes for the TD3 policy's return")
     parser.add_argument("--list", action="store_true", help="print the planned rows and exit")
+    add_set_argument(parser)
+    add_executor_arguments(parser)
     add_reuse_argument(parser)
+
+
+def add_set_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override one GHM training, network or method setting of the preset, e.g. --set lr=1e-4 "
+                             "or --set widths=[256,256] (repeatable; values are JSON where they parse; checked as "
+                             "tdflow.train checks them)")
+
+
+def settings_from(args: argparse.Namespace, preset: ExperimentPreset) -> ExperimentPreset:
+    """``preset`` with the command's ``--set`` overrides (``runner.with_settings``: one line for a bad one)."""
+    return with_settings(preset, parse_set(getattr(args, "settings", []) or []))
+
+
+def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--executor", default="local", choices=EXECUTORS,
+                        help="where rows run: local (processes on this machine, --jobs of them) or ray (a Ray task "
+                             "per row; pip install 'tdflow[ray]')")
+    parser.add_argument("--address", default=None,
+                        help="with --executor ray: the cluster, 'auto' (started here with `ray start`) or HOST:PORT "
+                             "(default: start a local Ray instance)")
+    parser.add_argument("--cpus-per-row", type=_positive_float, default=1.0,
+                        help="with --executor ray: CPUs each row's task asks for (default 1)")
+    parser.add_argument("--gpus-per-row", type=_nonneg_float, default=0.0,
+                        help="with --executor ray: GPUs each row's task asks for, fractions allowed (e.g. 0.5: two "
+                             "rows share a GPU); needed for --device cuda (default 0)")
+    parser.add_argument("--retries", type=nonneg_int, default=DEFAULT_RETRIES,
+                        help=f"times a row whose worker died is run again, from its checkpoint (default "
+                             f"{DEFAULT_RETRIES})")
+
+
+def _positive_float(text: str) -> float:
+    return _float(text, lambda v: v > 0, "> 0")
+
+
+def _nonneg_float(text: str) -> float:
+    return _float(text, lambda v: v >= 0, ">= 0")
+
+
+def _float(text: str, ok: Any, what: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number {what}, got {text!r}") from None
+    if not (v == v and abs(v) != float("inf")) or not ok(v):
+        raise argparse.ArgumentTypeError(f"must be a number {what}, got {text!r}")
+    return v
+
+
+def executor_from(args: argparse.Namespace, jobs: int | None) -> Any:
+    """The executor of ``--executor`` and its flags (``None``: the runner's default local pool)."""
+    name = getattr(args, "executor", "local")
+    if name == "ray" and args.device in ("cuda", "auto") and not args.gpus_per_row:
+        raise TdflowError(f"--device {args.device} with --executor ray needs --gpus-per-row > 0 (Ray hides the GPUs "
+                          "from a task that asks for none)")
+    if name == "local" and args.address is None and not args.gpus_per_row and args.retries == DEFAULT_RETRIES:
+        return None
+    return make_executor(name, jobs or default_jobs(), args.address, args.cpus_per_row, args.gpus_per_row,
+                         args.retries)
 
 
 def add_reuse_argument(parser: argparse.ArgumentParser) -> None:
@@ -87,14 +151,10 @@ def parse_data(items: list[str]) -> dict[str, Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from tdflow.experiments.runner import plan_rows, run_experiment
-
     # The prepare stage (data collection, TD3, ground truth) runs in this process: without this it would use
     # every core's OpenMP threads, which on a shared or busy machine slows small-network updates ~40x.
     torch.set_num_threads(max(1, args.threads))
-    preset = get_preset(args.experiment, args.preset)
+    preset = settings_from(args, get_preset(args.experiment, args.preset))
     if args.jobs is not None and args.jobs < 1:
         raise TdflowError(f"--jobs must be >= 1, got {args.jobs}")
     tasks, methods, domains = _csv(args.tasks), _csv(args.methods), _csv(args.domains)
@@ -105,7 +165,8 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"{args.experiment}-{args.preset}"
     cache = Path(args.cache) if args.cache else default_cache()
     summary = run_experiment(preset, out, cache, args.jobs, tasks, methods, args.seeds, domains, args.device,
-                             parse_data(args.data), args.episodes, args.threads, args.reuse_models)
+                             parse_data(args.data), args.episodes, args.threads, args.reuse_models,
+                             executor=executor_from(args, args.jobs))
     print(f"[run] {len(summary['done'])} rows computed, {summary['skipped']} skipped (already done); "
           f"`tdflow report {out}` writes the tables")
     return 0

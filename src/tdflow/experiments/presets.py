@@ -94,6 +94,9 @@ class ExperimentPreset:
     method_overrides: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
     """Per-method GHM overrides on top of ``ghm_overrides`` (e.g. a training recipe measured for one method
     only); a variant's own overrides still come last."""
+    settings: tuple[tuple[str, Any], ...] = ()
+    """``--set FIELD=VALUE`` overrides already merged into the above (``runner.with_settings``); recorded so that
+    a run folder never mixes rows of two settings."""
 
     @property
     def name(self) -> str:

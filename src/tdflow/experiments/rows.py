@@ -8,8 +8,6 @@ one-line error naming it.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import shutil
 import sys
 import time
@@ -18,22 +16,61 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+import tdflow
+from tdflow.api import expected_configs
 from tdflow.config import get_preset
+from tdflow.data import load
+from tdflow.devices import resolve_device
+from tdflow.envs import make
 from tdflow.errors import TdflowError
+from tdflow.eval import GroundTruth, evaluate
 from tdflow.experiments.presets import ExperimentPreset, Variant
-from tdflow.experiments.runner import (
+from tdflow.policies import load_policy
+from tdflow.runs.jsonio import atomic_write_json
+from tdflow.runs.store import (
     ROW_FORMAT,
-    ObsPolicy,
-    Prepared,
     RowKey,
-    atomic_write_json,
-    check_row_shape,
-    data_tag,
+    check_model_provenance,
+    find_reusable_model,
+    model_path,
+    read_row,
+    sidecar,
+    training_checkpoint,
+    training_fingerprint,
     versions,
+    write_row,
 )
 from tdflow.training.checkpoint import checkpoint_step, resume_cadence
-from tdflow.training.precision import trained_config
+from tdflow.training.precision import resolve_amp, trained_config
+
+# read_row: its old import path (tests/reliability read rows through this module)
+__all__ = ["RowJob", "Prepared", "ObsPolicy", "run_row", "compute_row", "read_row", "job_fingerprint"]
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """Per-(task, gamma) artefacts computed in the prepare stage (paths only: workers reload them)."""
+
+    data_path: str
+    policy_path: str
+    policy_id: str
+    gt_path: str
+
+
+class ObsPolicy:
+    """Calls a policy on the observation part ``state[:, :obs_dim]`` of GHM states.
+
+    Why: the quadruped's GHM state (83-D) is the observation (78) followed by the root height and
+    quaternion; TD3 policies take observations. For the other domains the slice is the identity.
+    """
+
+    def __init__(self, policy: Any, obs_dim: int) -> None:
+        self.policy, self.obs_dim = policy, int(obs_dim)
+
+    def __call__(self, states: Any) -> Any:
+        return self.policy(states[:, : self.obs_dim])
 
 
 @dataclass(frozen=True)
@@ -52,38 +89,13 @@ class RowJob:
     reuse_models: tuple[str, ...] = ()  # other run folders whose identically trained GHMs this row may reuse
 
 
-def row_path(out: Path, key: RowKey) -> Path:
-    return out / "rows" / f"{key.row_id}.json"
-
-
-def model_path(out: Path, key: RowKey) -> Path:
-    return out / "models" / f"{key.row_id}.pt"
-
-
-def read_row(path: Path, key: RowKey) -> dict[str, Any] | None:
-    """A finished row for ``key`` at ``path``, or None if there is none. A row of another key raises."""
-    if not path.is_file():
-        return None
-    try:
-        row = json.loads(path.read_text())
-    except ValueError as e:
-        raise TdflowError(f"{path}: corrupt row file ({e}); delete it to recompute the row") from None
-    if not isinstance(row, dict):
-        check_row_shape(row, path)  # raises: not an object
-    if row.get("format") != ROW_FORMAT or row.get("key") != dataclasses.asdict(key):
-        raise TdflowError(f"{path}: holds row {row.get('key')}, expected {dataclasses.asdict(key)}; "
-                          "use another --out for another preset")
-    return check_row_shape(row, path)
-
-
-def run_row(job: RowJob) -> dict[str, Any]:
-    """Worker entry point: never raises; returns ``{"row_id", "status": "done"|"error", ...}``."""
-    import torch
-
+def run_row(job: RowJob, where: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Worker entry point (an executor's row function): never raises; returns
+    ``{"row_id", "status": "done"|"error", ...}``. ``where``: the executor, node and attempt, kept in the row."""
     torch.set_num_threads(max(1, job.threads))
     torch.set_flush_denormal(True)
     try:
-        row = compute_row(job)
+        row = compute_row(job, where)
         return {"row_id": job.key.row_id, "status": "done", "row": row}
     except TdflowError as e:
         return {"row_id": job.key.row_id, "status": "error", "error": str(e)}
@@ -93,11 +105,7 @@ def run_row(job: RowJob) -> dict[str, Any]:
 
 def load_inputs(job: RowJob) -> tuple[Any, Any, Any]:
     """The env spec, the checked policy and the checked ground truth of a row."""
-    from tdflow import envs
-    from tdflow.eval import GroundTruth
-    from tdflow.policies import load_policy
-
-    spec = envs.make(job.key.task).spec
+    spec = make(job.key.task).spec
     policy = load_policy(job.prep.policy_path, task=job.key.task, obs_dim=spec.obs_dim, action_dim=spec.action_dim)
     gt = GroundTruth.load(job.prep.gt_path)  # a missing/corrupt cache file -> one-line TdflowError
     if gt.task != job.key.task or abs(gt.gamma - job.variant.gamma) > 1e-12 or gt.state_dim != spec.state_dim:
@@ -108,7 +116,7 @@ def load_inputs(job: RowJob) -> tuple[Any, Any, Any]:
 
 def check_model(ghm: Any, path: Path, key: RowKey, spec: Any, gamma: float) -> None:
     """A reloaded GHM must be this row's: same task, method, dimensions and gamma (else one-line error)."""
-    meta = _sidecar(path)
+    meta = sidecar(path)
     if meta.get("key") not in (None, dataclasses.asdict(key)):
         raise TdflowError(f"{path}: checkpoint belongs to row {meta['key'].get('task')}/"
                           f"{meta['key'].get('method')}, not {key.task}/{key.method}; delete it or use another --out")
@@ -121,39 +129,9 @@ def check_model(ghm: Any, path: Path, key: RowKey, spec: Any, gamma: float) -> N
                           f"expected {key.method} gamma={gamma}")
 
 
-# Settings that change how a run is logged and checkpointed, never what it trains (resume is bit for bit).
-_CADENCE_FIELDS = ("log_every", "checkpoint_every")
-
-
-def training_fingerprint(task: str, method: str, seed: int, gamma: float, train_config: dict[str, Any],
-                         method_config: dict[str, Any], data: str, policy_id: str) -> str:
-    """A hash of everything that decides a row's trained GHM, and of nothing else.
-
-    Two rows of different experiments with the same fingerprint train the same network (training is
-    deterministic under a seed, and the log/checkpoint cadences do not change it: tested), e.g. the horizon
-    sweep's gamma = 0.99 row and the quality bench's TD²-CFM row, or the ODE-steps ablation's 10-step row
-    and either. The configs are the *resolved* ``train_config``/``method_config`` (as a GHM's meta saves
-    them), so a preset whose defaults changed since a model was trained never matches it. The dataset
-    enters by :func:`~tdflow.experiments.runner.data_tag` (folder name + metadata hash), so a copied or
-    moved cache still matches; the policy by its file's SHA-256. The device is not part of it (a GHM
-    trained on a GPU may be reused in a CPU run; the row records where its model came from).
-    """
-    train = {k: v for k, v in train_config.items() if k not in _CADENCE_FIELDS}
-    payload = {"task": task, "method": method, "seed": int(seed), "gamma": float(gamma),
-               "train_config": train, "method_config": method_config,
-               "data": data_tag(Path(data)) if Path(data).is_dir() else str(data), "policy_id": policy_id}
-    # through JSON first, so tuples (a fresh config) and lists (read back from a JSON file) agree
-    blob = json.dumps(json.loads(json.dumps(payload)), sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
 def job_fingerprint(job: RowJob) -> str:
     """The fingerprint of the GHM that ``job`` would train (its configs resolved, nothing trained; ``amp="auto"``
     resolved for the job's device, as a model's own fingerprint sees the precision it ran in)."""
-    from tdflow.api import expected_configs
-    from tdflow.devices import resolve_device
-    from tdflow.training.precision import resolve_amp
-
     overrides = job.preset.row_overrides(job.key.method, job.variant)
     train_config, method_config = expected_configs(job.preset.ghm_preset, job.key.method, overrides)
     train_config["amp"] = resolve_amp(train_config["amp"], resolve_device(job.device), announce=False)
@@ -167,47 +145,9 @@ def _model_fingerprint(ghm: Any, job: RowJob) -> str:
                                 ghm.meta["method_config"], job.prep.data_path, job.prep.policy_id)
 
 
-def row_fingerprint(row: dict[str, Any]) -> str | None:
-    """The fingerprint of a finished row JSON, from the configs its model was actually trained with
-    (rows written before fingerprints existed included); None for a row without them."""
-    try:
-        meta = row["ghm_meta"]
-        return training_fingerprint(row["task"], row["method"], row["seed"], row["gamma"], trained_config(meta),
-                                    meta["method_config"], row["inputs"]["data"], row["inputs"]["policy_id"])
-    except (KeyError, TypeError):
-        return None
-
-
-def find_reusable_model(dirs: tuple[str, ...], fingerprint: str) -> Path | None:
-    """A saved GHM in one of the run folders ``dirs`` trained exactly as ``fingerprint`` says, or None.
-
-    Looks at the model sidecars (which carry the fingerprint since it exists) and at finished row JSONs
-    (older runs), in the order given.
-    """
-    for d in map(Path, dirs):
-        for side in sorted((d / "models").glob("*.json")):
-            try:
-                meta = json.loads(side.read_text())
-            except ValueError:
-                continue
-            if meta.get("fingerprint") == fingerprint and side.with_suffix(".pt").is_file():
-                return side.with_suffix(".pt")
-        for row_file in sorted((d / "rows").glob("*.json")):
-            try:
-                row = json.loads(row_file.read_text())
-            except ValueError:
-                continue
-            model = d / "models" / f"{row_file.stem}.pt"
-            if model.is_file() and row_fingerprint(row) == fingerprint:
-                return model
-    return None
-
-
 def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool]:
-    """The row's GHM: reloaded from ``models/`` when present (checked), else trained and saved first."""
-    import tdflow
-    from tdflow.data import load
-
+    """The row's GHM: reloaded from ``models/`` when present (checked: its row, sizes, and that it was trained
+    with the settings this row asks for), else trained (resuming its checkpoint) and saved first."""
     out, key, v = Path(job.out), job.key, job.variant
     path = model_path(out, key)
     # Only a row with nothing of its own and somewhere to look resolves its configs and scans other folders.
@@ -226,6 +166,7 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
     if path.is_file():
         ghm = tdflow.load(path, device=job.device)
         check_model(ghm, path, key, spec, v.gamma)
+        check_model_provenance(path, job_fingerprint(job))
         return ghm, 0.0, True
     t0 = time.perf_counter()
     data = load(job.prep.data_path, task=key.task).transitions()
@@ -252,19 +193,8 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
     return ghm, train_s, False
 
 
-def _sidecar(path: Path) -> dict[str, Any]:
-    side = path.with_suffix(".json")
-    return json.loads(side.read_text()) if side.is_file() else {}
-
-
-def training_checkpoint(out: Path, key: RowKey) -> Path:
-    return Path(out) / "checkpoints" / f"{key.row_id}.ckpt"
-
-
 def keep_samples(ghm: Any, gt: Any, job: RowJob, num: int) -> str | None:
     """Model and ground-truth samples of the first ``num`` starts, for the figures (maze only)."""
-    import torch
-
     if num <= 0 or not job.key.task.startswith("maze-"):
         return None
     k = min(num, gt.num_starts)
@@ -284,12 +214,8 @@ _SCALARS = ("emd_sqeuclidean", "emd_euclidean", "nll", "nll_standardized", "stat
             "effective_gamma", "effective_horizon", "effective_horizon_ratio", "effective_gamma_at_edge")
 
 
-def compute_row(job: RowJob) -> dict[str, Any]:
+def compute_row(job: RowJob, where: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train/reload, evaluate and write the row JSON atomically; returns the row."""
-    import torch
-
-    from tdflow.eval import evaluate
-
     started = time.strftime("%Y-%m-%dT%H:%M:%S")
     spec, policy, gt = load_inputs(job)
     ghm, train_s, reused = train_or_load(job, spec, policy)
@@ -299,7 +225,7 @@ def compute_row(job: RowJob) -> dict[str, Any]:
     res = evaluate(ghm, gt, num_samples=ev.num_samples, metrics=ev.metrics, generator=gen, progress=job.progress)
     eval_s = time.perf_counter() - t0
     samples = keep_samples(ghm, gt, job, ev.keep_samples)
-    side = _sidecar(model_path(Path(job.out), job.key))
+    side = sidecar(model_path(Path(job.out), job.key))
     row = {
         "format": ROW_FORMAT, "key": dataclasses.asdict(job.key), **dataclasses.asdict(job.key),
         "domain": job.key.task.split("-", 1)[0], "gamma": job.variant.gamma,
@@ -321,8 +247,10 @@ def compute_row(job: RowJob) -> dict[str, Any]:
                    "ground_truth": job.prep.gt_path, **dict(job.extra)},
         "versions": versions(), "device": str(ghm.device), "threads": job.threads,
         "started": started, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        # where it ran: the executor, its node (Ray's node id, the host name locally) and the attempt
+        "executor": dict(where or {"executor": "inline"}),
     }
-    atomic_write_json(row_path(Path(job.out), job.key), row)
+    write_row(Path(job.out), job.key, row)
     if job.progress:
         print(f"[row] {job.key.row_id} done", file=sys.stderr)
     return row

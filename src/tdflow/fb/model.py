@@ -7,7 +7,6 @@ File: one ``.safetensors`` file with the online networks' tensors (``forward.*``
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from tdflow.fb.losses import (
 )
 from tdflow.fb.networks import Actor, BackwardNet, ForwardEnsemble
 from tdflow.policies.base import Policy
+from tdflow.runs.artifact import load_artifact, save_artifact
 
 FORMAT = "tdflow-fb"
 VERSION = "1"
@@ -194,10 +194,6 @@ class FBModel:
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the model file (parent folders are created). Returns the path."""
-        from safetensors.torch import save_file
-
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         tensors: dict[str, torch.Tensor] = {}
         for prefix, m in self._modules():
             tensors.update({f"{prefix}.{k}": v.detach().cpu().contiguous()
@@ -205,9 +201,7 @@ class FBModel:
         tensors["obs_mean"], tensors["obs_std"] = self.obs_mean.cpu(), self.obs_std.cpu()
         meta = {**self.meta, "domain": self.domain, "obs_dim": self.obs_dim, "action_dim": self.action_dim,
                 "z_dim": self.z_dim, "gamma": self.gamma, "config": self.config.to_dict()}
-        header = {"format": FORMAT, "version": VERSION, "meta": json.dumps(meta)}
-        save_file(tensors, str(path), metadata=header)
-        return path
+        return save_artifact(path, FORMAT, VERSION, tensors, meta)
 
 
 class FBPolicy(Policy):
@@ -249,24 +243,9 @@ def load_fb(
     path: str | os.PathLike[str], domain: str | None = None, device: str | torch.device = "cpu"
 ) -> FBModel:
     """Load an FB file; with ``domain``, check it (one-line TdflowError on any mismatch or bad file)."""
-    from safetensors import SafetensorError, safe_open
-    from safetensors.torch import load_file
-
     p = Path(path)
-    if not p.is_file():
-        raise TdflowError(f"{p}: FB model file not found")
+    tensors, meta = load_artifact(p, FORMAT, VERSION, "FB file")
     try:
-        tensors = load_file(str(p))
-        with safe_open(str(p), framework="pt") as f:
-            header = f.metadata() or {}
-    except (SafetensorError, OSError, ValueError) as e:
-        raise TdflowError(f"{p}: not a safetensors FB file ({str(e).splitlines()[0]})") from None
-    if header.get("format") != FORMAT:
-        raise TdflowError(f"{p}: metadata 'format' is {header.get('format')!r}, expected {FORMAT!r}")
-    if header.get("version") != VERSION:
-        raise TdflowError(f"{p}: unsupported FB file version {header.get('version')!r}")
-    try:
-        meta = json.loads(header["meta"])
         config = FBConfig.from_dict(meta["config"])
         ds, da, file_domain = int(meta["obs_dim"]), int(meta["action_dim"]), str(meta["domain"])
     except (KeyError, ValueError, TypeError) as e:

@@ -21,7 +21,6 @@ See ``docs/mppi.md`` for the presets and the measured errors.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import sys
@@ -39,6 +38,7 @@ from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.models.activations import mish
 from tdflow.models.ensemble import EnsembleLinear
+from tdflow.runs.artifact import load_artifact, save_artifact
 from tdflow.types import Transitions
 
 FORMAT = "tdflow-dynamics"
@@ -232,16 +232,10 @@ class DynamicsModel(nn.Module):
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write ``.safetensors`` (tensors + JSON meta in the header); parent folders are created."""
-        from safetensors.torch import save_file
-
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
         meta = {**self.meta, "obs_dim": self.obs_dim, "action_dim": self.action_dim,
                 "config": self.config.to_dict()}
-        header = {"format": FORMAT, "version": VERSION, "meta": json.dumps(meta)}
-        save_file(tensors, str(path), metadata=header)
-        return path
+        return save_artifact(path, FORMAT, VERSION, tensors, meta)
 
 
 def _as_float(x: Any, name: str, device: torch.device) -> torch.Tensor:
@@ -256,23 +250,9 @@ def _as_float(x: Any, name: str, device: torch.device) -> torch.Tensor:
 def load_dynamics(path: str | os.PathLike[str], obs_dim: int | None = None, action_dim: int | None = None,
                   device: str | torch.device = "cpu") -> DynamicsModel:
     """Load a model written by :meth:`DynamicsModel.save`; given dims are checked (one-line TdflowError)."""
-    from safetensors import SafetensorError, safe_open
-    from safetensors.torch import load_file
-
     p = Path(path)
-    if not p.is_file():
-        raise TdflowError(f"{p}: dynamics model file not found")
+    tensors, meta = load_artifact(p, FORMAT, VERSION, "dynamics model")
     try:
-        tensors = load_file(str(p))
-        with safe_open(str(p), framework="pt") as f:
-            header = f.metadata() or {}
-    except (SafetensorError, OSError, ValueError) as e:
-        raise TdflowError(f"{p}: not a safetensors dynamics model ({str(e).splitlines()[0]})") from None
-    if header.get("format") != FORMAT or header.get("version") != VERSION:
-        raise TdflowError(f"{p}: format/version is {header.get('format')!r}/{header.get('version')!r}, "
-                          f"expected {FORMAT!r}/{VERSION!r}")
-    try:
-        meta = json.loads(header["meta"])
         ds, da = int(meta.pop("obs_dim")), int(meta.pop("action_dim"))
         cfg = _config_from(meta.pop("config"))
     except (KeyError, ValueError, TypeError, TdflowError) as e:

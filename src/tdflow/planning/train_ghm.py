@@ -23,8 +23,8 @@ from typing import Any
 
 from tdflow.cliargs import discount, nonneg_int, out_file, positive_int
 from tdflow.errors import TdflowError
-from tdflow.hashing import file_sha256
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
+from tdflow.runs.hashing import file_sha256
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -10,7 +10,6 @@ action_dim, hidden, activation, output, config, seed and training summary. The a
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ import torch
 from tdflow.errors import TdflowError
 from tdflow.policies.base import Policy
 from tdflow.policies.td3 import Actor
+from tdflow.runs.artifact import load_artifact, save_artifact
 
 FORMAT = "tdflow-policy"
 VERSION = "1"
@@ -67,10 +67,6 @@ class TD3Policy(Policy):
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the policy file (parent folders are created). Returns the path."""
-        from safetensors.torch import save_file
-
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.actor.state_dict().items()}
         # nn.Sequential numbers every module; renumber the Linear layers 0..L-1 so the file does not
         # depend on how the ReLUs are laid out in code.
@@ -79,8 +75,7 @@ class TD3Policy(Policy):
         out["obs_mean"], out["obs_std"] = tensors["obs_mean"], tensors["obs_std"]
         meta = {**self.meta, "obs_dim": self.obs_dim, "action_dim": self.action_dim,
                 "hidden": list(self.actor.hidden), "activation": "relu", "output": "tanh"}
-        save_file(out, str(path), metadata={"format": FORMAT, "version": VERSION, "meta": json.dumps(meta)})
-        return path
+        return save_artifact(path, FORMAT, VERSION, out, meta)
 
 
 def load_policy(
@@ -91,26 +86,9 @@ def load_policy(
     device: str | torch.device = "cpu",
 ) -> TD3Policy:
     """Load a policy file; if ``task`` / dims are given, check them (one-line TdflowError on mismatch)."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
     p = Path(path)
-    if not p.is_file():
-        raise TdflowError(f"{p}: policy file not found")
+    tensors, meta = load_artifact(p, FORMAT, VERSION, "policy file")
     try:
-        tensors = load_file(str(p))
-        from safetensors import safe_open
-
-        with safe_open(str(p), framework="pt") as f:
-            header = f.metadata() or {}
-    except (SafetensorError, OSError, ValueError) as e:
-        raise TdflowError(f"{p}: not a safetensors policy file ({str(e).splitlines()[0]})") from None
-    if header.get("format") != FORMAT:
-        raise TdflowError(f"{p}: metadata 'format' is {header.get('format')!r}, expected {FORMAT!r}")
-    if header.get("version") != VERSION:
-        raise TdflowError(f"{p}: unsupported policy file version {header.get('version')!r}")
-    try:
-        meta = json.loads(header["meta"])
         hidden = tuple(int(h) for h in meta["hidden"])
         ds, da = int(meta["obs_dim"]), int(meta["action_dim"])
     except (KeyError, ValueError, TypeError) as e:

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from tdflow.errors import TdflowError, brief
-from tdflow.hashing import file_sha256
+from tdflow.runs.hashing import file_sha256
 
 PROBE_ROWS = 64
 

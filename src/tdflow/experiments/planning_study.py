@@ -18,21 +18,38 @@ trained models under ``<out>/models`` are reused. ``tdflow gpi-study --report-on
 from __future__ import annotations
 
 import argparse
+import csv as csvmod
 import dataclasses
 import json
+import multiprocessing as mp
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+import torch
 
+import tdflow
+from tdflow.api import config_difference, expected_configs
 from tdflow.cliargs import out_dir, positive_int
+from tdflow.data import load
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import DataSpec
+from tdflow.experiments.stats import bootstrap_ci
+from tdflow.fb import load_fb, train_fb
+from tdflow.planning.cli import infer_task
+from tdflow.planning.dynamics import load_dynamics, train_dynamics
+from tdflow.planning.gpi import gpi_preset
 from tdflow.planning.registry import PLANNERS, PlannerInputs, PlannerSpec, get_planner, row_kind
+from tdflow.policies.evaluate import evaluate_return
+from tdflow.runs.cache import default_cache, ensure_data
+from tdflow.runs.hashing import file_sha256
+from tdflow.runs.jsonio import atomic_write_json
+from tdflow.training.checkpoint import checkpoint_step, resume_cadence
 
 MAZE_TASKS = ("maze-fast_slow", "maze-loop", "maze-reach_bottom_left", "maze-reach_bottom_left_long",
               "maze-reach_bottom_right", "maze-reach_top_left", "maze-reach_top_right", "maze-square")
@@ -171,13 +188,6 @@ def row_id(task: str, planner: str, cand: str | None, seed: int) -> str:
     return f"{task}__{planner}__{cand or 'none'}__s{seed}"
 
 
-def _atomic_json(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
-
-
 # ------------------------------------------------------------------------------------- artefacts
 def _timed(fn: Any) -> tuple[Any, float, float]:
     t0, c0 = time.perf_counter(), time.process_time()
@@ -193,8 +203,6 @@ def ortho_error(fb: Any, data: Any, seed: int, n: int = 20_000) -> float:
 
 
 def ensure_fb(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool) -> tuple[Any, Path]:
-    from tdflow.fb import load_fb, train_fb
-
     path = models / f"fb_s{seed}.safetensors"
     if path.is_file():
         return load_fb(path, domain=p.domain), path
@@ -203,7 +211,7 @@ def ensure_fb(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool
                                             **dict(p.fb_overrides)))
     fb.save(path)
     orth = ortho_error(fb, data, seed)
-    _atomic_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu, "orthonormality_error": orth})
+    atomic_write_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu, "orthonormality_error": orth})
     print(f"[fb] seed {seed}: {wall:.0f} s wall, {cpu:.0f} s CPU; orthonormality error {orth:.3f}", flush=True)
     return fb, path
 
@@ -211,10 +219,6 @@ def ensure_fb(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool
 def ensure_ghm(p: StudyPreset, data: Any, fb: Any, fb_path: Path, method: str, gamma: float,
                overrides: tuple[tuple[str, Any], ...], seed: int, models: Path, progress: bool) -> Any:
     """A policy-conditioned GHM of FB's family (the same recipe as ``tdflow train-ghm``), cached."""
-    import tdflow
-    from tdflow.planning.train_ghm import file_sha256
-    from tdflow.training.checkpoint import checkpoint_step, resume_cadence
-
     path = models / f"ghm_{method}_g{gamma}_s{seed}.pt"
     over = dict(p.ghm_overrides)
     over.update(overrides)
@@ -242,8 +246,6 @@ def ensure_ghm(p: StudyPreset, data: Any, fb: Any, fb_path: Path, method: str, g
 
 def _check_cached_ghm(ghm: Any, path: Path, preset: str, method: str, over: dict[str, Any]) -> None:
     """A GHM found in ``models/`` must have been trained with the preset's settings (one-line error if not)."""
-    from tdflow.api import config_difference, expected_configs
-
     diff = config_difference(ghm.meta, *expected_configs(preset, method, over))
     if diff:
         k, have, want = diff
@@ -252,15 +254,13 @@ def _check_cached_ghm(ghm: Any, path: Path, preset: str, method: str, over: dict
 
 
 def ensure_dynamics(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool) -> Any:
-    from tdflow.planning.dynamics import load_dynamics, train_dynamics
-
     path = models / f"dynamics_s{seed}.safetensors"
     if path.is_file():
         return load_dynamics(path, obs_dim=data.state_dim, action_dim=data.action_dim)
     print(f"[dynamics] seed {seed}: training the one-step model ({p.dynamics_preset})", flush=True)
     model, wall, cpu = _timed(lambda: train_dynamics(data, p.dynamics_preset, seed=seed, progress=progress))
     model.save(path)
-    _atomic_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu})
+    atomic_write_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu})
     return model
 
 
@@ -268,13 +268,6 @@ def ensure_dynamics(p: StudyPreset, data: Any, seed: int, models: Path, progress
 def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: bool = False,
              threads: int = 1) -> list[dict[str, Any]]:
     """Train the seed's models (cached) and evaluate every pending (task, planner) row of that seed."""
-    import torch
-
-    from tdflow.data import load
-    from tdflow.planning.cli import infer_task
-    from tdflow.planning.gpi import gpi_preset
-    from tdflow.policies.evaluate import evaluate_return
-
     torch.set_num_threads(max(1, threads))
     rows_dir, models = out / "rows", out / "models"
     todo = [(t, r) for t in p.tasks for r in planner_rows(p) if not (rows_dir / f"{row_id(t, r[0], r[2], seed)}.json").is_file()]
@@ -315,7 +308,7 @@ def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: boo
                    "return_std": float(np.std(returns)), "eval_wall_s": wall, "eval_cpu_s": cpu,
                    "latency": lat, "choices": choices, "reward_samples": n_r,
                    "config": _config_dict(cfg)}
-            _atomic_json(rows_dir / f"{row_id(task, name, cand, seed)}.json", row)
+            atomic_write_json(rows_dir / f"{row_id(task, name, cand, seed)}.json", row)
             print(f"[row] {task} {name}{'/' + cand if cand else ''} s{seed}: return {row['return_mean']:.1f} ± "
                   f"{row['return_std']:.1f} ({wall:.0f} s wall, {cpu:.0f} s CPU)", flush=True)
             done.append(row)
@@ -330,8 +323,6 @@ def _seed_job(args: tuple[StudyPreset, str, str, int, int]) -> int:
 def run_study(p: StudyPreset, out: Path, cache: Path, seeds: int | None = None, jobs: int = 1,
               data_path: Path | None = None, threads: int = 1, progress: bool = True) -> int:
     """Prepare the data, then run the seeds (``jobs`` at a time in spawned processes). Returns rows computed."""
-    from tdflow.experiments.runner import ensure_data
-
     n = p.seeds if seeds is None else int(seeds)
     if n < 1:
         raise TdflowError(f"--seeds must be >= 1, got {n}")
@@ -345,15 +336,12 @@ def run_study(p: StudyPreset, out: Path, cache: Path, seeds: int | None = None, 
         # a run of some planners (--planners) adds to the folder's rows: record every planner run there
         ran = set(old.get("planners", ())) | set(p.planners)
         mine["planners"] = [k for k in PLANNERS if k in ran] + sorted(ran - set(PLANNERS))
-    _atomic_json(preset_file, mine)
+    atomic_write_json(preset_file, mine)
     data_dir, _ = ensure_data(p.domain, p.data, cache, data_path)
     print(f"[study] {p.name}: {len(p.tasks)} tasks x {len(planner_rows(p))} planners x {n} seeds -> {out}\n"
           f"[study] {p.note}", flush=True)
     if jobs <= 1 or n == 1:
         return sum(len(run_seed(p, out, data_dir, s, progress, threads)) for s in range(n))
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
     with ProcessPoolExecutor(max_workers=min(jobs, n), mp_context=mp.get_context("spawn")) as pool:
         return sum(pool.map(_seed_job, [(p, str(out), str(data_dir), s, threads) for s in range(n)]))
 
@@ -380,8 +368,6 @@ def _order(r: dict[str, Any]) -> tuple[int, str]:
 
 def study_tables(rows: list[dict[str, Any]], reps: int = 2000) -> tuple[list[str], list[list[Any]]]:
     """Markdown lines (per-task returns, domain mean, % improvement over FB) and CSV records."""
-    from tdflow.experiments.stats import bootstrap_ci
-
     tasks = sorted({r["task"] for r in rows})
     labels = [lab for _, lab in sorted({_order(r) for r in rows})]
     seeds = sorted({r["seed"] for r in rows})
@@ -447,8 +433,6 @@ def write_report(out: Path) -> Path:
              *[f"* {k}: {1e3 * float(np.mean(v)):.0f} ms" for k, v in sorted(lat.items())], "",
              "The paper's Table 17 / Table 9 numbers (GPU, 100 episodes, 256 x 128) are in docs/planning_study.md."]
     (out / "report.md").write_text("\n".join(lines) + "\n")
-    import csv as csvmod
-
     with open(out / "report.csv", "w", newline="") as f:
         csvmod.writer(f).writerows(csv)
     return out / "report.md"
@@ -470,10 +454,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from tdflow.experiments.cli import default_cache
-
     torch.set_num_threads(max(1, args.threads))
     p = get_study_preset(args.domain, args.preset)
     if args.planners:
