@@ -15,6 +15,7 @@ from tdflow.data import envs_adapter as ea
 from tdflow.data.collect import ALGOS, OGBENCH_ALGOS, CollectConfig, collect
 from tdflow.data.rnd import PRESETS, RNDConfig
 from tdflow.errors import TdflowError
+from tdflow.training.logging import Logger, add_logging_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override one RNDConfig field of the preset, e.g. --set lr=3e-4 (repeatable)")
     parser.add_argument("--threads", type=positive_int, default=1,
                         help="torch CPU threads (default 1: the simulator runs in between, on the same core)")
+    add_logging_arguments(parser, "OUT/logs")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,8 +48,13 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("datasets") / args.domain / args.algo
     cfg = CollectConfig(args.domain, args.algo, args.steps, out, args.seed, args.preset, args.device,
                         overrides=parse_overrides(args.overrides))
-    result = collect(cfg)
-    print(f"wrote {result.num_episodes} episodes ({result.steps} transitions) to {result.buffer}")
+    log_dir = Path(args.log_dir) if args.log_dir else out / "logs"
+    logger = Logger(log_dir, wandb=args.wandb, name=f"collect-{args.domain}-{args.algo}-s{args.seed}",
+                    config={**vars(cfg), "out": str(out)})
+    result = collect(cfg, logger=logger)
+    curves = log_dir / "metrics.csv"
+    print(f"wrote {result.num_episodes} episodes ({result.steps} transitions) to {result.buffer}"
+          + (f"; explorer curves in {curves}" if curves.is_file() else ""))
     print(f"collector throughput: {result.steps_per_s:.0f} env steps/s overall ({result.wall_s:.1f} s); "
           f"simulator only ({args.domain}): {result.sim_steps_per_s:.0f} steps/s")
     if args.domain == "maze":

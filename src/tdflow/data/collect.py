@@ -27,6 +27,7 @@ from tdflow.data.rnd import EpisodeReplay, RNDAgent, RNDConfig, get_preset
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.progress import progress_bar
+from tdflow.training.logging import Logger, make_logger
 
 ALGOS = ("rnd", "random")
 # OGBench's point mazes have their own generator (tdflow.data.ogbench, OGBench's data recipe)
@@ -116,6 +117,8 @@ class _Explorer:
                                         self.rnd_cfg.nstep, self.rnd_cfg.gamma)
         self.metrics: dict[str, float] = {}
         self.num_updates = 0
+        self._sums: dict[str, float] = {}  # the update metrics since the last logged row
+        self._count = 0
 
     def act(self, obs: np.ndarray, step: int) -> np.ndarray:
         if self.agent is None:
@@ -132,14 +135,30 @@ class _Explorer:
             obs, action, next_obs, discount = (torch.as_tensor(x, device=self.device) for x in batch)
             self.metrics = self.agent.update(obs, action, next_obs, discount)
             self.num_updates += 1
+            for k, v in self.metrics.items():
+                self._sums[k] = self._sums.get(k, 0.0) + v
+            self._count += 1
+
+    def mean_metrics(self) -> dict[str, float]:
+        """The update metrics averaged since the last call (empty before the first update, or for random)."""
+        out = {k: v / self._count for k, v in self._sums.items()} if self._count else {}
+        self._sums, self._count = {}, 0
+        return out
 
     def end_episode(self, observation: np.ndarray, action: np.ndarray) -> None:
         if self.agent is not None and observation.shape[0] > self.replay.nstep:
             self.replay.add(observation, action)
 
 
-def collect(cfg: CollectConfig, progress: bool = True) -> CollectResult:
-    """Collect ``cfg.steps`` transitions into ``cfg.out`` (see the module docstring)."""
+def collect(cfg: CollectConfig, progress: bool = True, log_dir: str | Path | None = None,
+            logger: Logger | None = None) -> CollectResult:
+    """Collect ``cfg.steps`` transitions into ``cfg.out`` (see the module docstring).
+
+    ``log_dir`` / ``logger``: where the explorer's curves go, one row per episode at its last environment step:
+    the RND, critic and actor losses and the intrinsic reward averaged over the episode's updates, the
+    number of updates and episodes so far and env steps/s (a :class:`~tdflow.training.logging.Logger` of
+    ``log_dir``, or ``logger``; neither: none).
+    """
     if cfg.domain in ea.OGBENCH_DOMAINS:
         from tdflow.data.ogbench import collect_ogbench
 
@@ -152,29 +171,37 @@ def collect(cfg: CollectConfig, progress: bool = True) -> CollectResult:
     episode_len = min(cfg.episode_len or spec.episode_len, spec.episode_len)
     explorer = _Explorer(cfg, spec.obs_dim, spec.action_dim, episode_len)
     step, index = 0, 0
+    log = make_logger(log_dir, logger, config={"domain": cfg.domain, "algo": cfg.algo, "steps": cfg.steps,
+                                               "seed": cfg.seed, "preset": cfg.preset, **cfg.overrides})
     start = time.perf_counter()
     bar = progress_bar(total=cfg.steps, desc=f"collect {cfg.domain}/{cfg.algo}", unit="step", disable=not progress,
                mininterval=1.0, smoothing=0.05)
-    while step < cfg.steps:
-        length = min(episode_len, cfg.steps - step)  # the last episode may be shorter
-        obs_rows = np.zeros((length + 1, spec.obs_dim), np.float32)
-        act_rows = np.zeros((length + 1, spec.action_dim), np.float32)
-        rew_rows = np.zeros((length + 1, 1), np.float32)
-        phys_rows = np.zeros((length + 1, spec.physics_dim), np.float64)
-        obs_rows[0], phys_rows[0] = env.reset(), env.get_state()  # row 0: reset, zero action, reward 0
-        for k in range(1, length + 1):
-            a = explorer.act(obs_rows[k - 1], step)
-            obs, reward, _ = env.step(a)
-            obs_rows[k], act_rows[k], rew_rows[k], phys_rows[k] = obs, a, reward, env.get_state()
-            step += 1
-            explorer.after_step(step)
-        write_episode(buffer, index, make_episode(obs_rows, act_rows, rew_rows, phys_rows))
-        explorer.end_episode(obs_rows, act_rows)
-        index += 1
-        bar.update(length)
-        if explorer.metrics:
-            bar.set_postfix(intr=f"{explorer.metrics['intr_reward']:.2f}", upd=explorer.num_updates)
-    bar.close()
+    log.start(0)
+    try:
+        while step < cfg.steps:
+            length = min(episode_len, cfg.steps - step)  # the last episode may be shorter
+            obs_rows = np.zeros((length + 1, spec.obs_dim), np.float32)
+            act_rows = np.zeros((length + 1, spec.action_dim), np.float32)
+            rew_rows = np.zeros((length + 1, 1), np.float32)
+            phys_rows = np.zeros((length + 1, spec.physics_dim), np.float64)
+            obs_rows[0], phys_rows[0] = env.reset(), env.get_state()  # row 0: reset, zero action, reward 0
+            for k in range(1, length + 1):
+                a = explorer.act(obs_rows[k - 1], step)
+                obs, reward, _ = env.step(a)
+                obs_rows[k], act_rows[k], rew_rows[k], phys_rows[k] = obs, a, reward, env.get_state()
+                step += 1
+                explorer.after_step(step)
+            write_episode(buffer, index, make_episode(obs_rows, act_rows, rew_rows, phys_rows))
+            explorer.end_episode(obs_rows, act_rows)
+            index += 1
+            bar.update(length)
+            if explorer.metrics:
+                bar.set_postfix(intr=f"{explorer.metrics['intr_reward']:.2f}", upd=explorer.num_updates)
+            log.log(step, {**explorer.mean_metrics(), "updates": explorer.num_updates, "episodes": index,
+                           "steps_per_s": step / (time.perf_counter() - start)})
+    finally:
+        bar.close()
+        log.close()
     wall = time.perf_counter() - start
     sim = ea.throughput(cfg.domain, cfg.sim_steps) if cfg.sim_steps > 0 else None
     meta = _metadata(cfg, explorer, spec, index, wall, sim)

@@ -21,6 +21,7 @@ from typing import Any
 from tdflow.cliargs import nonneg_int, out_file, positive_int
 from tdflow.errors import TdflowError
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
+from tdflow.training.logging import Logger, add_logging_arguments, log_dir_beside
 
 ORTHO_SAMPLES = 20_000  # dataset states on which the orthonormality error is measured
 
@@ -49,6 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--json", type=out_file, default=None,
                         help="also write the results (returns, timings) to this JSON file")
+    add_logging_arguments(parser, "logs/<model file name> beside the model file")
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -153,17 +155,20 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError(f"{data_dir}: dataset not found; pass --data DIR or set ${DATA_ENV_VAR} "
                           f"(make one with `tdflow collect {domain} --algo rnd --steps 200000 --out DIR`)")
     out = Path(args.out) if args.out else Path("policies") / f"fb-{domain}_s{args.seed}.safetensors"
+    log_dir = Path(args.log_dir) if args.log_dir else log_dir_beside(out)
+    logger = Logger(log_dir, wandb=args.wandb, name=f"fb-{domain}-s{args.seed}", config=config.to_dict())
     t_start, c_start = time.perf_counter(), time.process_time()
     ds = load(data_dir, domain=domain)
     data = Transitions(*(torch.from_numpy(np.array(x)) for x in (ds.obs, ds.action, ds.next_obs)))
     print(f"{domain}: {len(data)} transitions from {data_dir}; preset {args.preset}: {config.steps} steps, "
           f"batch {config.batch_size}, d {config.z_dim}, gamma {config.gamma}, goal_prob {config.goal_prob}")
-    fb = train_fb(data, domain, preset=config, seed=args.seed, device=device, progress=not args.no_progress)
+    fb = train_fb(data, domain, preset=config, seed=args.seed, device=device, progress=not args.no_progress,
+                  logger=logger)
     fb.meta["data"] = str(data_dir)
     fb.save(out)
     tr = fb.meta["train"]
     print(f"saved {out}  (train {tr['train_seconds']:.0f} s wall, {tr['cpu_seconds']:.0f} s CPU, "
-          f"{tr['steps_per_second']:.1f} steps/s)")
+          f"{tr['steps_per_second']:.1f} steps/s); curves in {log_dir / 'metrics.csv'}")
     fb.to("cpu")
     g = np.random.default_rng(args.seed)
     sample = np.sort(g.choice(len(ds), size=min(ORTHO_SAMPLES, len(ds)), replace=False))

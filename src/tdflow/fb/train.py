@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import sys
 import time
 from contextlib import nullcontext
@@ -34,6 +35,7 @@ from tdflow.fb.losses import (
 )
 from tdflow.fb.model import FBModel, build_networks
 from tdflow.policies.td3 import _frozen_copy
+from tdflow.training.logging import Logger, make_logger
 from tdflow.training.polyak import polyak_update
 from tdflow.training.precision import resolve_amp
 from tdflow.types import Transitions
@@ -156,6 +158,8 @@ def train_fb(
     device: str | torch.device = "cpu",
     progress: bool = True,
     log_every: int = 100,
+    log_dir: str | os.PathLike[str] | None = None,
+    logger: Logger | None = None,
     **overrides: Any,
 ) -> FBModel:
     """Train FB offline on ``data`` (env observations, actions in [-1, 1]) of ``domain``.
@@ -165,6 +169,9 @@ def train_fb(
         domain: maze, walker, cheetah or quadruped (the dims are checked against its env).
         preset: ``"paper"``, ``"cpu"`` or ``"tiny"`` (per domain, :func:`get_fb_preset`), or an FBConfig.
         steps: overrides ``config.steps``; ``overrides``: any other :class:`FBConfig` field.
+        log_dir, logger: where the curves go, every ``log_every`` steps: the FB, orthonormality and actor
+            losses and Q averaged over those steps, and steps/s (a :class:`~tdflow.training.logging.Logger`
+            of ``log_dir``, or ``logger``; neither: none).
 
     Returns:
         The :class:`FBModel` (on ``device``); ``model.meta["train"]`` holds the losses averaged over the
@@ -180,23 +187,29 @@ def train_fb(
     else:
         config = get_fb_preset(domain, preset, **overrides)
     learner = FBLearner(data, config, seed=seed, device=device)
+    log = make_logger(log_dir, logger, config=config.to_dict())
     t0, c0 = time.perf_counter(), time.process_time()
     sums: dict[str, torch.Tensor] = {}
     last: dict[str, float] = {}
     bar = progress_bar(range(config.steps), desc=f"fb {domain}", disable=not progress, file=sys.stderr,
                mininterval=1.0)
-    for i in bar:
-        for k, v in learner.update().items():
-            sums[k] = sums[k] + v if k in sums else v
-        if (i + 1) % log_every == 0 or i + 1 == config.steps:
-            n = (i % log_every) + 1
-            last = {k: float(v) / n for k, v in sums.items()}  # host sync only here
-            sums = {}
-            if not math.isfinite(last["fb_loss"]):
-                raise TdflowError(f"FB diverged at step {i + 1}: fb loss {last['fb_loss']}")
-            bar.set_postfix(fb=f"{last['fb_loss']:.3g}", orth=f"{last['orth_loss']:.3g}",
-                            q=f"{last.get('q', float('nan')):.3g}",
-                            sps=f"{(i + 1) / (time.perf_counter() - t0):.1f}", refresh=False)
+    log.start(0)
+    try:
+        for i in bar:
+            for k, v in learner.update().items():
+                sums[k] = sums[k] + v if k in sums else v
+            if (i + 1) % log_every == 0 or i + 1 == config.steps:
+                n = (i % log_every) + 1
+                last = {k: float(v) / n for k, v in sums.items()}  # host sync only here
+                sums = {}
+                if not math.isfinite(last["fb_loss"]):
+                    raise TdflowError(f"FB diverged at step {i + 1}: fb loss {last['fb_loss']}")
+                sps = (i + 1) / (time.perf_counter() - t0)
+                bar.set_postfix(fb=f"{last['fb_loss']:.3g}", orth=f"{last['orth_loss']:.3g}",
+                                q=f"{last.get('q', float('nan')):.3g}", sps=f"{sps:.1f}", refresh=False)
+                log.log(i + 1, {**last, "steps_per_s": sps})
+    finally:
+        log.close()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     summary = {**last, "train_seconds": wall, "cpu_seconds": cpu,
                "steps_per_second": config.steps / max(wall, 1e-9), "threads": torch.get_num_threads()}

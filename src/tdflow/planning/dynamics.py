@@ -39,6 +39,7 @@ from tdflow.errors import TdflowError
 from tdflow.models.activations import mish
 from tdflow.models.ensemble import EnsembleLinear
 from tdflow.runs.artifact import load_artifact, save_artifact
+from tdflow.training.logging import Logger, make_logger
 from tdflow.types import Transitions
 
 FORMAT = "tdflow-dynamics"
@@ -279,6 +280,7 @@ def _config_from(d: dict[str, Any]) -> DynamicsConfig:
 
 def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed: int = 0,
                    steps: int | None = None, device: str | torch.device = "cpu", progress: bool = True,
+                   log_dir: str | os.PathLike[str] | None = None, logger: Logger | None = None,
                    **overrides: Any) -> DynamicsModel:
     """Fit a :class:`DynamicsModel` to ``data`` by MSE on standardised ``Δs`` (AdamW, uniform minibatches).
 
@@ -287,6 +289,9 @@ def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed
         preset: a name in :data:`PRESETS` or a :class:`DynamicsConfig`; ``steps`` and ``**overrides``
             (any config field) replace its values.
         seed: seeds the initialisation (under ``fork_rng``: the global RNG is left alone) and minibatches.
+        log_dir, logger: where the curve goes, every 200 steps: the MSE averaged over those steps (per
+            member, standardised units), the learning rate and steps/s (a
+            :class:`~tdflow.training.logging.Logger` of ``log_dir``, or ``logger``; neither: none).
 
     Returns:
         The model in eval mode; ``model.meta["train"]`` holds the final loss, wall and CPU seconds.
@@ -319,23 +324,30 @@ def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed
     n, t0, c0 = cfg.ensemble, time.perf_counter(), time.process_time()
     running: list[torch.Tensor] = []
     last = float("nan")
+    log = make_logger(log_dir, logger, config=cfg.to_dict())
     bar = progress_bar(range(cfg.steps), desc="dynamics", disable=not progress, file=sys.stderr, mininterval=1.0)
-    for i in bar:
-        # Each member draws its own minibatch, so the members see different data orders.
-        idx = torch.randint(x.shape[0], (n, cfg.batch_size), generator=g, device=dev)
-        loss = ((model.net(x[idx]) - y[idx]) ** 2).mean(dim=(1, 2)).sum()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if sched is not None:
-            sched.step()
-        running.append(loss.detach() / n)
-        if len(running) == 200 or i + 1 == cfg.steps:
-            last = float(torch.stack(running).mean())  # host sync only here
-            running.clear()
-            if not math.isfinite(last):
-                raise TdflowError(f"train_dynamics diverged at step {i + 1}: loss {last}")
-            bar.set_postfix(mse=f"{last:.3g}", refresh=False)
+    log.start(0)
+    try:
+        for i in bar:
+            # Each member draws its own minibatch, so the members see different data orders.
+            idx = torch.randint(x.shape[0], (n, cfg.batch_size), generator=g, device=dev)
+            loss = ((model.net(x[idx]) - y[idx]) ** 2).mean(dim=(1, 2)).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            lr = opt.param_groups[0]["lr"]  # the rate this step used
+            opt.step()
+            if sched is not None:
+                sched.step()
+            running.append(loss.detach() / n)
+            if len(running) == 200 or i + 1 == cfg.steps:
+                last = float(torch.stack(running).mean())  # host sync only here
+                running.clear()
+                if not math.isfinite(last):
+                    raise TdflowError(f"train_dynamics diverged at step {i + 1}: loss {last}")
+                bar.set_postfix(mse=f"{last:.3g}", refresh=False)
+                log.log(i + 1, {"mse": last, "lr": lr, "steps_per_s": (i + 1) / (time.perf_counter() - t0)})
+    finally:
+        log.close()
     model.eval()
     model.meta.update(seed=int(seed), train={
         "final_mse_normalised": last, "steps": cfg.steps, "transitions": len(data),

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ from tdflow.cliargs import discount, nonneg_int, out_file, positive_int
 from tdflow.errors import TdflowError
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
 from tdflow.runs.hashing import file_sha256
+from tdflow.training.logging import WANDB_ENV_VAR, Logger, add_logging_arguments, log_dir_beside
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,6 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_logging_arguments(parser, "logs/<model file name> beside the model file")
 
 
 def load_fb_file(path: str | Path, domain: str, device: str = "cpu") -> Any:
@@ -108,16 +111,22 @@ def run(args: argparse.Namespace) -> int:
     pool = data.next_obs.to(device)
     default = Path("models") / f"ghm-{args.domain}_{args.method}_g{gamma}_s{args.seed}.pt"
     out = Path(args.out) if args.out else default
+    log_dir = Path(args.log_dir) if args.log_dir else log_dir_beside(out)
+    if args.wandb:
+        # The GHM trainer's logger reads the W&B project from the environment (tdflow.training.logging).
+        os.environ[WANDB_ENV_VAR] = args.wandb
+        Logger(None, wandb=args.wandb)  # wandb missing: the one-line error now, before any training
     print(f"{args.domain}: {data.obs.shape[0]} transitions from {data_dir}; FB z_dim {fb.z_dim}; "
           f"{args.method} at gamma {gamma}, preset {args.preset}")
     t0, c0 = time.perf_counter(), time.process_time()
     ghm = tdflow.train(data, fb.act, method=args.method, gamma=gamma, steps=args.steps, seed=args.seed,
-                       device=device, preset=args.preset, progress=not args.no_progress,
+                       device=device, preset=args.preset, progress=not args.no_progress, log_dir=log_dir,
                        z_sampler=lambda n, g: fb.sample_z(n, g, obs_pool=pool), **ckpt)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ghm.meta.update(domain=args.domain, data=str(data_dir),
                     fb={"path": str(args.fb), "sha256": file_sha256(args.fb), "z_dim": int(fb.z_dim)},
                     train_seconds={"wall": wall, "cpu": cpu})
     ghm.save(out)
-    print(f"saved {out}  ({ghm.meta['step']} steps, {wall:.0f} s wall, {cpu:.0f} s CPU)")
+    print(f"saved {out}  ({ghm.meta['step']} steps, {wall:.0f} s wall, {cpu:.0f} s CPU); "
+          f"curves in {log_dir / 'metrics.csv'}")
     return 0

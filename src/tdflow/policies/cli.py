@@ -19,6 +19,7 @@ from typing import Any
 
 from tdflow.cliargs import int_list, nonneg_float, nonneg_int, out_file, positive_int
 from tdflow.errors import TdflowError
+from tdflow.training.logging import Logger, add_logging_arguments, log_dir_beside
 
 DATA_ENV_VAR = "TDFLOW_DATA"
 
@@ -44,6 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="torch CPU threads (default 1: small MLPs gain little, and shared cores lose a lot)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--json", type=out_file, default=None, help="also write the results (returns, timings) to this JSON file")
+    add_logging_arguments(parser, "logs/<policy file name> beside the policy file")
 
 
 def default_data_dir(domain: str) -> Path:
@@ -87,13 +89,17 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError(f"{data_dir}: dataset not found; pass --data DIR or set ${DATA_ENV_VAR} "
                           f"(make one with `tdflow collect {domain} --algo rnd --steps 200000 --out DIR`)")
     out = Path(args.out) if args.out else Path("policies") / f"{args.task}_s{args.seed}.safetensors"
+    log_dir = Path(args.log_dir) if args.log_dir else log_dir_beside(out)
+    logger = Logger(log_dir, wandb=args.wandb, name=f"td3-{args.task}-s{args.seed}", config=config.to_dict())
     data = load_offline(data_dir, args.task, device=device, reward=args.reward)
     print(f"{args.task}: {data.obs.shape[0]} transitions from {data_dir}; preset {args.preset}: "
           f"{config.steps} steps, batch {config.batch_size}, hidden {config.hidden}, alpha_bc {config.alpha_bc}")
-    policy, summary = train_policy(data, args.task, config, seed=args.seed, progress=not args.no_progress)
+    policy, summary = train_policy(data, args.task, config, seed=args.seed, progress=not args.no_progress,
+                                   logger=logger)
     policy.meta["data"] = str(data_dir)
     policy.save(out)
-    print(f"saved {out}  ({summary['train_seconds']:.0f} s, {summary['steps_per_second']:.0f} steps/s)")
+    print(f"saved {out}  ({summary['train_seconds']:.0f} s, {summary['steps_per_second']:.0f} steps/s); "
+          f"curves in {log_dir / 'metrics.csv'}")
     result: dict[str, Any] = {"task": args.task, "policy": str(out), "config": config.to_dict(), **summary}
     if args.episodes > 0:
         spec = make(args.task).spec

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ from torch import nn
 
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.models.ensemble import EnsembleLinear
+from tdflow.training.logging import Logger, make_logger
 from tdflow.training.polyak import polyak_update
 
 
@@ -340,22 +342,39 @@ def train_td3(
     seed: int = 0,
     progress: bool = True,
     log_every: int = 200,
+    log_dir: str | os.PathLike[str] | None = None,
+    logger: Logger | None = None,
 ) -> tuple[TD3, dict[str, float]]:
-    """Run ``config.steps`` updates with a progress bar (loss, steps/s). Returns (learner, summary)."""
+    """Run ``config.steps`` updates with a progress bar (loss, steps/s). Returns (learner, summary).
+
+    Every ``log_every`` steps the latest critic and actor losses, Q, the BC term and steps/s go to ``logger``
+    (or a :class:`~tdflow.training.logging.Logger` of ``log_dir``; neither: no curves).
+    """
     from tdflow.progress import progress_bar
 
     agent = TD3(data, config, seed=seed)
+    log = make_logger(log_dir, logger, config=config.to_dict())
     t0 = time.perf_counter()
     last: dict[str, float] = {}
+    actor_m: dict[str, torch.Tensor] = {}  # the latest actor step's metrics (every policy_delay steps)
     bar = progress_bar(range(config.steps), desc="td3", disable=not progress, file=sys.stderr, mininterval=1.0)
-    for i in bar:
-        m = agent.update()
-        if (i + 1) % log_every == 0 or i + 1 == config.steps:
-            last = {k: float(v) for k, v in m.items()}  # host sync only here
-            if not math.isfinite(last["critic_loss"]):
-                raise TdflowError(f"TD3 diverged at step {i + 1}: critic loss {last['critic_loss']}")
-            bar.set_postfix(critic=f"{last['critic_loss']:.3g}", q=f"{last['q']:.3g}",
-                            sps=f"{(i + 1) / (time.perf_counter() - t0):.0f}", refresh=False)
+    log.start(0)
+    try:
+        for i in bar:
+            m = agent.update()
+            if "actor_loss" in m:
+                actor_m = {k: m[k] for k in ("actor_loss", "bc")}
+            if (i + 1) % log_every == 0 or i + 1 == config.steps:
+                last = {k: float(v) for k, v in m.items()}  # host sync only here
+                if not math.isfinite(last["critic_loss"]):
+                    raise TdflowError(f"TD3 diverged at step {i + 1}: critic loss {last['critic_loss']}")
+                sps = (i + 1) / (time.perf_counter() - t0)
+                bar.set_postfix(critic=f"{last['critic_loss']:.3g}", q=f"{last['q']:.3g}", sps=f"{sps:.0f}",
+                                refresh=False)
+                log.log(i + 1, {"critic_loss": last["critic_loss"], "q": last["q"],
+                                **{k: float(v) for k, v in actor_m.items()}, "steps_per_s": sps})
+    finally:
+        log.close()
     wall = time.perf_counter() - t0
     summary = {**last, "train_seconds": wall, "steps_per_second": config.steps / max(wall, 1e-9)}
     return agent, summary

@@ -10,6 +10,7 @@ import numpy as np
 from tdflow.errors import TdflowError
 from tdflow.policies.io import TD3Policy
 from tdflow.policies.td3 import OfflineArrays, TD3Config, train_td3
+from tdflow.training.logging import Logger
 
 REWARD_MODES = ("online", "exorl")
 _CHUNK = 200_000
@@ -43,9 +44,12 @@ def load_offline(path: str | Path, task: str, device: str = "cpu", reward: str =
 
 
 def train_policy(
-    data: OfflineArrays, task: str, config: TD3Config, seed: int = 0, progress: bool = True
+    data: OfflineArrays, task: str, config: TD3Config, seed: int = 0, progress: bool = True,
+    log_dir: str | Path | None = None, logger: Logger | None = None,
 ) -> tuple[TD3Policy, dict[str, float]]:
-    """Train TD3(+BC) on ``data`` and wrap the actor as a frozen CPU :class:`TD3Policy` for ``task``."""
+    """Train TD3(+BC) on ``data`` and wrap the actor as a frozen CPU :class:`TD3Policy` for ``task``.
+
+    ``log_dir`` / ``logger``: where the training curves go (:func:`~tdflow.policies.td3.train_td3`)."""
     from tdflow.envs import domain_of, make
 
     spec = make(task).spec
@@ -54,7 +58,7 @@ def train_policy(
             f"{task}: dataset has obs_dim {data.obs.shape[1]}, action_dim {data.action.shape[1]}; "
             f"the env has {spec.obs_dim}, {spec.action_dim}"
         )
-    agent, summary = train_td3(data, config, seed=seed, progress=progress)
+    agent, summary = train_td3(data, config, seed=seed, progress=progress, log_dir=log_dir, logger=logger)
     actor = agent.actor.to("cpu")
     meta: dict[str, Any] = {
         "task": task,
