@@ -33,6 +33,7 @@ from tdflow.validation import (
     check_bool,
     check_int,
     validate_checkpoint_target,
+    validate_log_dir,
     validate_method_config,
     validate_train_config,
 )
@@ -511,6 +512,7 @@ def train(
     check_bool("resume", resume)
     check_bool("force_resume", force_resume)
     validate_checkpoint_target(checkpoint, cfg)
+    validate_log_dir(log_dir)
     if not callable(policy):
         raise TdflowError(f"policy must be callable, got {type(policy).__name__}")
     for name, fn in (("z_sampler", z_sampler), ("callback", callback)):

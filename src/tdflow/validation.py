@@ -11,12 +11,12 @@ import dataclasses
 import math
 import numbers
 import typing
-from pathlib import Path
 from typing import Any
 
 from tdflow.config import LR_SCHEDULES, TrainConfig
 from tdflow.errors import TdflowError
 from tdflow.models.vector_field import NetConfig
+from tdflow.training.checkpoint import check_dir_target, check_file_target
 
 
 def check_int(name: str, value: Any, minimum: int = 1) -> int:
@@ -150,13 +150,10 @@ def validate_checkpoint_target(checkpoint: Any, cfg: TrainConfig) -> None:
             raise TdflowError(f"checkpoint_every={cfg.checkpoint_every} needs a checkpoint path "
                               f"(pass checkpoint=...)")
         return
-    if not isinstance(checkpoint, (str, Path)) or str(checkpoint) == "":
-        raise TdflowError(f"checkpoint must be a file path, got {checkpoint!r}")
-    path = Path(checkpoint)
-    if path.is_dir():
-        raise TdflowError(f"checkpoint {path}: is a folder, expected a file path")
-    parent = path.parent
-    while not parent.exists() and parent != parent.parent:
-        parent = parent.parent
-    if parent.exists() and not parent.is_dir():
-        raise TdflowError(f"checkpoint {path}: {parent} is not a folder")
+    check_file_target(checkpoint, "checkpoint")
+
+
+def validate_log_dir(log_dir: Any) -> None:
+    """Refuse, before training, a ``log_dir`` that is a file or lies under one."""
+    if log_dir is not None:
+        check_dir_target(log_dir, "log_dir")

@@ -153,6 +153,10 @@ TRAIN_CASES = [
     Case("train-checkpoint-is-dir", lambda c, _: train(c, checkpoint=c.root), ("checkpoint", "folder")),
     Case("train-checkpoint-under-file", lambda c, _: train(c, checkpoint=c.ckpt / "x.ckpt"),
          ("good.ckpt", "not a folder")),
+    Case("train-checkpoint-not-a-path", lambda c, _: train(c, checkpoint=3), ("checkpoint", "3")),
+    Case("train-log-dir-is-file", lambda c, _: train(c, log_dir=c.ckpt), ("log_dir", "good.ckpt", "is a file")),
+    Case("train-log-dir-under-file", lambda c, _: train(c, log_dir=c.ckpt / "logs"),
+         ("log_dir", "good.ckpt", "not a folder")),
     # resume refuses what it cannot continue
     Case("train-resume-other-lr", lambda c, _: train(c, checkpoint=c.ckpt, resume=True, steps=6, lr=5e-4),
          ("good.ckpt", "lr")),
@@ -219,6 +223,9 @@ def _load(c: Ctx, p: Path) -> Any:
 LOAD_CASES = [
     Case("load-missing", lambda c, _: tdflow.load(c.root / "nope.ckpt"), ("nope.ckpt", "no such file")),
     Case("load-folder", lambda c, _: tdflow.load(c.root), ("folder",)),
+    Case("load-not-a-path", lambda c, _: tdflow.load(3), ("checkpoint", "file path", "3")),
+    Case("save-to-folder", lambda c, _: c.ghm.save(c.root), ("<root>", "is a folder")),
+    Case("save-under-file", lambda c, _: c.ghm.save(c.ghm_file / "x.pt"), ("good.ghm", "not a folder")),
     Case("load-zero-bytes", _load, ("bad.ckpt", "empty"), _bytes(lambda b: b"")),
     Case("load-truncated-half", _load, ("bad.ckpt", "truncated"), _bytes(lambda b: b[: len(b) // 2])),
     Case("load-truncated-10-bytes", _load, ("bad.ckpt", "truncated"), _bytes(lambda b: b[:10])),

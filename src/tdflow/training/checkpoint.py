@@ -108,10 +108,46 @@ def remove_stale_tmp(path: str | os.PathLike, min_age_s: float = 60.0) -> list[P
     return removed
 
 
+def _nearest_existing(path: Path) -> Path:
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    return parent
+
+
+def check_file_target(path: Any, what: str = "checkpoint") -> Path:
+    """``path`` as a :class:`Path` a file can be written to, else one-line TdflowError: not a path, a folder,
+    or a path under a file (checked before anything is written)."""
+    if not isinstance(path, (str, os.PathLike)) or str(path) == "":
+        raise TdflowError(f"{what} must be a file path, got {path!r}")
+    path = Path(path)
+    if path.is_dir():
+        raise TdflowError(f"{what} {path}: is a folder, expected a file path")
+    parent = _nearest_existing(path)
+    if parent.exists() and not parent.is_dir():
+        raise TdflowError(f"{what} {path}: {parent} is not a folder")
+    return path
+
+
+def check_dir_target(path: Any, what: str) -> Path:
+    """``path`` as a :class:`Path` a folder can be made at, else one-line TdflowError: not a path, a file, or
+    a path under a file."""
+    if not isinstance(path, (str, os.PathLike)) or str(path) == "":
+        raise TdflowError(f"{what} must be a folder path, got {path!r}")
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise TdflowError(f"{what} {path}: is a file, expected a folder")
+    parent = _nearest_existing(path)
+    if parent.exists() and not parent.is_dir():
+        raise TdflowError(f"{what} {path}: {parent} is not a folder")
+    return path
+
+
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
     """Atomically write ``payload`` (plain data and tensors only) to ``path``; temporary files that killed
-    saves to the same path left behind are removed first (:func:`remove_stale_tmp`)."""
-    path = Path(path)
+    saves to the same path left behind are removed first (:func:`remove_stale_tmp`). A ``path`` that is a
+    folder or lies under a file is one-line TdflowError, before anything is written."""
+    path = check_file_target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_tmp(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f"{path.name}.pid{os.getpid()}.", suffix=".tmp")
@@ -126,6 +162,8 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> None:
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint` (no code is executed)."""
+    if not isinstance(path, (str, os.PathLike)) or str(path) == "":
+        raise TdflowError(f"checkpoint must be a file path, got {path!r}")
     path = Path(path)
     if not path.is_file():
         raise TdflowError(f"checkpoint {path}: " + ("is a folder, not a file" if path.is_dir() else "no such file"))
