@@ -47,19 +47,19 @@ def test_weights_poisoned_after_a_finite_loss_are_not_saved(tmp_path, world, whi
     ckpt = tmp_path / "m.ckpt"
 
     def poison(trainer):
-        if trainer.step == 30:
+        if trainer.step == 6:
             nets = {"online": trainer.nets, "target": trainer.target, "averaged": trainer.averaged}[which]
             with torch.no_grad():
                 next(iter(nets.parameters())).view(-1)[0] = float("nan")
 
     with pytest.raises(tdflow.TdflowError) as e:
-        tdflow.train(d, w.policy, method="td2-cfm", preset="tiny", steps=50, checkpoint=ckpt, checkpoint_every=10,
-                     log_every=10, progress=False, device="cpu", sample_ema=0.1, callback=poison)
+        tdflow.train(d, w.policy, method="td2-cfm", preset="tiny", steps=10, checkpoint=ckpt, checkpoint_every=2,
+                     log_every=2, progress=False, device="cpu", sample_ema=0.1, callback=poison)
     msg = str(e.value)
     assert "\n" not in msg
-    assert f"non-finite {which} weights after step 30" in msg
-    assert "(step 20)" in msg and str(ckpt) in msg
-    _assert_finite_checkpoint(ckpt, 20)
+    assert f"non-finite {which} weights after step 6" in msg
+    assert "(step 4)" in msg and str(ckpt) in msg
+    _assert_finite_checkpoint(ckpt, 4)
 
 
 def _samples_finite(path) -> bool:
