@@ -37,20 +37,21 @@ TASKS = tuple(f"{DOMAIN}-task{k}" for k in range(1, 6))
 METHODS = ("td2-cfm", "td-cfm")
 _NET = (("batch_size", 128), ("widths", (128, 128, 128)), ("cond_widths", (128, 128)))
 
-# cpu: sized from measured costs on a 2-core AVX2 EPYC shared with other jobs (docs/ogbench.md): 1500 GHM steps
+# cpu: sized from measured costs on a 2-core AVX2 EPYC shared with other jobs (docs/ogbench.md): 1000 GHM steps
 # (the demo's net: batch 128, 128 wide; its horizon curriculum 10 -> 100 over the first half, since short runs
 # gain from it), TD²-CFM's bootstrap in 2 midpoint steps (as every cpu preset), 100k navigate steps, 32 starts
-# x 512 samples, task1 (OGBench's default single task) for the GHM rows.
+# x 256 samples. The rows run on task3, the task whose goal is nearest its start (~85 steps): at 1500 steps a
+# TD²-CFM row on task1 (goal ~145 steps away) had an effective horizon of 42 steps and put no mass at the goal.
 PRESETS: dict[str, ExperimentPreset] = {
     "cpu": ExperimentPreset(
-        "ogbench", "cpu", tasks=(TASKS[0],), methods=METHODS, seeds=3, variants=(Variant("g0.99", 0.99),),
-        ghm_preset="cpu", ghm_overrides=(("steps", 1500), *_NET, ("horizon_warmup", 0.5), ("gamma_start", 0.9)),
+        "ogbench", "cpu", tasks=(TASKS[2],), methods=METHODS, seeds=3, variants=(Variant("g0.99", 0.99),),
+        ghm_preset="cpu", ghm_overrides=(("steps", 1000), *_NET, ("horizon_warmup", 0.5), ("gamma_start", 0.9)),
         method_overrides=(("td2-cfm", _TD2_CPU),),
         data=DataSpec(algo="oracle-noisy", steps=100_000, preset="cpu"), policy=PolicySpec("waypoint-bc"),
-        eval=EvalSpec(num_starts=32, num_samples=512, horizon=1000, keep_samples=0),
-        note="ogbench cpu: pointmaze-medium task1, 1500 GHM steps (batch 128, 128 wide, horizon curriculum "
+        eval=EvalSpec(num_starts=32, num_samples=256, horizon=1000, keep_samples=0),
+        note="ogbench cpu: pointmaze-medium task3, 1000 GHM steps (batch 128, 128 wide, horizon curriculum "
              "10 -> 100 over the first half; TD²-CFM's bootstrap in 2 midpoint steps), 100k oracle-noisy steps, "
-             "waypoint oracle distilled to a policy file, 32 starts x 512 samples"),
+             "waypoint oracle distilled to a policy file, 32 starts x 256 samples"),
     # paper: the paper's GHM settings (Table 5: 3M steps, batch 1024, width 512) and protocol (64 x 2048) on all
     # 5 tasks, with OGBench's dataset size (1M navigate transitions). Not run here.
     "paper": ExperimentPreset(
