@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from tdflow.errors import TdflowError
-from tdflow.runs.jsonio import atomic_write_json
+from tdflow.runs.jsonio import atomic_write_json, read_json
 
 Result = dict[str, Any]
 RowFn = Callable[[Any, dict[str, Any]], Result]
@@ -152,13 +152,11 @@ class LocalExecutor:
 def _ray_row(fn: RowFn, job: Any) -> Result:
     import ray  # optional dependency (the `ray` extra), imported only where Ray runs
 
-    ctx = ray.get_runtime_context()
-    attempt = 0
-    try:  # a retried task has another task attempt; the row records which one produced it
-        attempt = int(getattr(ctx, "get_task_attempt_number", lambda: 0)() or 0)
-    except Exception:  # noqa: BLE001 - older Ray: the attempt is informational only
-        attempt = 0
-    return call_row(fn, job, {"executor": "ray", "node_id": ctx.get_node_id(), "attempt": attempt})
+    # Ray gives a task no attempt number; a start that finds the running marker of an earlier start of the
+    # same row (a worker that died keeps its marker) is a retry of it.
+    attempt = int(read_json(running_marker(job)).get("attempt", -1)) + 1
+    return call_row(fn, job, {"executor": "ray", "node_id": ray.get_runtime_context().get_node_id(),
+                              "attempt": attempt})
 
 
 class RayExecutor:
