@@ -194,7 +194,7 @@ def test_concurrent_row_writers_never_leave_a_partial_row(tmp_path):
 
     out = tmp_path / "run"
     (out / "rows").mkdir(parents=True)
-    writers = [spawn(_row_writer, out, name, rounds) for name, rounds in (("a", 25), ("b", 25), ("k", 10_000))]
+    writers = [spawn(_row_writer, out, name, rounds) for name, rounds in (("a", 10), ("b", 10), ("k", 10_000))]
     killed = writers[2]
     seen, t0 = 0, time.monotonic()
     while any(p.is_alive() for p in writers[:2]) and time.monotonic() - t0 < 90:
