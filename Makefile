@@ -13,10 +13,15 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install -q -c constraints.txt torch==2.13.0 -e '.[dev,all]'
 	touch $(STAMP)
 
+# The tests run in $(WORKERS) pytest-xdist processes (the CI machine has 2 cores; each process runs torch on
+# one thread, tests/conftest.py). --dist loadfile keeps each test file in one process, so a module's
+# fixtures (a collected dataset, a trained model) are built once. WORKERS=0 runs them in this process.
+WORKERS ?= 2
+
 test: $(STAMP)
 	$(BIN)/ruff check src tests
 	$(BIN)/mypy
-	MUJOCO_GL=disable $(BIN)/python -m pytest -q
+	MUJOCO_GL=disable $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
 
 test-slow: $(STAMP)
 	MUJOCO_GL=disable $(BIN)/python -m pytest -q -m slow
