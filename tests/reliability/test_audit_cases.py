@@ -321,6 +321,19 @@ def poor_row_json(e: Env) -> None:
     cli_refused(e, ["report", str(run), "--no-figures"], "maze-loop__td2-cfm__g0.99__s0.json", "not a row", "list")
 
 
+def poor_run_row_json(e: Env) -> None:
+    """``tdflow run`` whose run folder holds a planned row's file of the wrong shape: one line naming the file
+    before any work (the first call writes the run's preset.json; the second must change nothing)."""
+    run = e.root / "run"
+    bad = run / "rows" / "maze-loop__td2-cfm__g0.99__s0.json"
+    bad.parent.mkdir(parents=True)
+    bad.write_text(json.dumps(["not", "a", "row"]))
+    argv = ["run", "table1", "--preset", "tiny", "--tasks", "maze-loop", "--methods", "td2-cfm", "--seeds", "1",
+            "--out", str(run), "--cache", str(e.root / "cache")]
+    assert main(argv) == 2
+    cli_refused(e, argv, bad.name, "not a row", "list")
+
+
 def poor_run_out_file(e: Env) -> None:
     (e.root / "a_file").write_text("keep me")
     cli_refused(e, ["run", "table1", "--preset", "tiny", "--out", str(e.root / "a_file")], "--out", "is a file")
@@ -456,6 +469,8 @@ AUDIT = [
     Audit("cache-truncated-file", "a truncated file in .tdflow_cache gave 'ValueError: EOF', no path, no recovery",
           poor_truncated_cache),
     Audit("report-row-json-wrong-shape", "a row JSON of the wrong shape ended in a traceback", poor_row_json),
+    Audit("run-row-json-wrong-shape", "a row JSON of the wrong shape in a run folder ended tdflow run in a traceback",
+          poor_run_row_json),
     Audit("run-out-is-a-file", "tdflow run --out pointing at a file ended in a traceback", poor_run_out_file),
     Audit("train-policy-episodes-neg", "train-policy --episodes -2 silently skipped evaluation",
           lambda e: cli_refused(e, ["train-policy", "maze-loop", "--episodes", "-2"], "--episodes", "'-2'")),
