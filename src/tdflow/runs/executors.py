@@ -175,37 +175,43 @@ class RayExecutor:
                               f"got {cpus}, {gpus}, {retries}")
         self.address, self.cpus, self.gpus, self.retries = address, float(cpus), float(gpus), int(retries)
 
-    def _init(self) -> Any:
+    def _init(self) -> tuple[Any, bool]:
+        """The ray module, connected; and whether this call connected it (then :meth:`run` disconnects)."""
         try:
             import ray  # optional dependency: `pip install tdflow[ray]`
         except ImportError:
             raise TdflowError("--executor ray needs Ray: pip install 'tdflow[ray]'") from None
-        if not ray.is_initialized():
-            try:
-                ray.init(address=self.address, include_dashboard=False, log_to_driver=True,
-                         logging_level=logging.WARNING, configure_logging=True)
-            except (ConnectionError, ValueError, RuntimeError) as e:
-                raise TdflowError(f"--executor ray: cannot reach Ray at {self.address or 'a new local instance'} "
-                                  f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
-        return ray
+        if ray.is_initialized():
+            return ray, False
+        try:
+            ray.init(address=self.address, include_dashboard=False, log_to_driver=True,
+                     logging_level=logging.WARNING, configure_logging=True)
+        except (ConnectionError, ValueError, RuntimeError) as e:
+            raise TdflowError(f"--executor ray: cannot reach Ray at {self.address or 'a new local instance'} "
+                              f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        return ray, True
 
     def run(self, fn: RowFn, jobs: Sequence[Any], on_result: Callable[[Result], None]) -> list[Result]:
-        ray = self._init()
-        task = ray.remote(num_cpus=self.cpus, num_gpus=self.gpus, max_retries=self.retries,
-                          retry_exceptions=False)(_ray_row)
-        refs = {task.remote(fn, j): j for j in jobs}
-        results = []
-        while refs:
-            done, _ = ray.wait(list(refs), num_returns=1)
-            job = refs.pop(done[0])
-            try:
-                result = ray.get(done[0])
-            except ray.exceptions.RayError as e:  # retries used up: the worker or its node kept dying
-                running_marker(job).unlink(missing_ok=True)
-                result = _died(job, f"{type(e).__name__}, {self.retries + 1} attempts")
-            results.append(result)
-            on_result(result)
-        return results
+        ray, connected = self._init()
+        try:
+            task = ray.remote(num_cpus=self.cpus, num_gpus=self.gpus, max_retries=self.retries,
+                              retry_exceptions=False)(_ray_row)
+            refs = {task.remote(fn, j): j for j in jobs}
+            results = []
+            while refs:
+                done, _ = ray.wait(list(refs), num_returns=1)
+                job = refs.pop(done[0])
+                try:
+                    result = ray.get(done[0])
+                except ray.exceptions.RayError as e:  # retries used up: the worker or its node kept dying
+                    running_marker(job).unlink(missing_ok=True)
+                    result = _died(job, f"{type(e).__name__}, {self.retries + 1} attempts")
+                results.append(result)
+                on_result(result)
+            return results
+        finally:
+            if connected:  # a local instance this run started stops with it; a cluster is only left
+                ray.shutdown()
 
 
 def make_executor(name: str, jobs: int = 1, address: str | None = None, cpus_per_row: float = 1.0,
