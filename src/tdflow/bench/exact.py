@@ -19,9 +19,12 @@ from typing import Any
 import torch
 
 import tdflow
+from tdflow.cliargs import parse_set
 from tdflow.envs.toy import ExactWorld, make_world
+from tdflow.errors import TdflowError
 from tdflow.eval import exact as ex
 from tdflow.methods import METHODS
+from tdflow.training.settings import check_settings
 
 
 @dataclass(frozen=True)
@@ -141,6 +144,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jobs", type=int, default=2, help="methods trained in parallel (one thread each)")
     p.add_argument("--paper-net", action="store_true", help="use the preset's network instead of the bench's")
     p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override one training, network or method setting (checked by tdflow.train), e.g. "
+                        "--set lr=1e-4 (repeatable; values are JSON where they parse)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -153,6 +159,13 @@ def run(args: argparse.Namespace) -> int:
         overrides["ema"] = args.ema
     if args.horizon_warmup > 0:
         overrides.update(horizon_warmup=args.horizon_warmup, gamma_start=args.gamma_start)
+    settings = parse_set(args.settings)
+    for reserved in ("steps", "seed", "gamma", "method", "preset"):
+        if reserved in settings:
+            raise TdflowError(f"--set {reserved}=...: use --{reserved.replace('method', 'methods')} instead")
+    overrides.update(settings)
+    for m in methods:  # every method's settings checked before any training, as tdflow.train checks them
+        check_settings(cfg.preset, m, overrides)
     result = run_exact(cfg, methods, jobs=args.jobs, **overrides)
     print(format_table(result))
     if args.out:

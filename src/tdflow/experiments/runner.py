@@ -27,8 +27,7 @@ import numpy as np
 import torch
 
 from tdflow import envs
-from tdflow.config import NetConfig, TrainConfig, apply_overrides, field_names
-from tdflow.config import get_preset as get_train_preset
+from tdflow.config import NetConfig, TrainConfig, field_names
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import ExperimentPreset, Variant
@@ -40,8 +39,7 @@ from tdflow.runs.cache import ensure_data, ensure_ground_truth, ensure_policy
 from tdflow.runs.executors import Executor, LocalExecutor, Result
 from tdflow.runs.jsonio import atomic_write_json, read_json
 from tdflow.runs.store import ROW_FORMAT, RowKey, check_out_dir, check_row_shape, read_row, row_path
-from tdflow.training.precision import check_amp
-from tdflow.validation import validate_method_config, validate_train_config
+from tdflow.training.settings import check_settings
 
 # Old import paths of names that moved to tdflow.runs (used by tests and scripts that predate it).
 __all__ = ["ROW_FORMAT", "ObsPolicy", "Prepared", "RowKey", "atomic_write_json", "check_row_shape",
@@ -131,11 +129,7 @@ def with_settings(preset: ExperimentPreset, settings: dict[str, Any]) -> Experim
     out = dataclasses.replace(preset, ghm_overrides=(*preset.ghm_overrides, *shared.items()),
                               method_overrides=tuple(new_methods), settings=tuple(settings.items()))
     for m in out.methods:  # what tdflow.train would check, before any work
-        cfg, mcfg = apply_overrides(get_train_preset(out.ghm_preset), get_method(m).config_cls(),
-                                    out.row_overrides(m, Variant("")))
-        validate_train_config(cfg)
-        validate_method_config(mcfg)
-        check_amp(cfg.amp)
+        check_settings(out.ghm_preset, m, out.row_overrides(m, Variant("")))
     return out
 
 
