@@ -174,8 +174,9 @@ def _dead_pid() -> int:
 
 
 # ------------------------------------------------------------------------------------------- the checks
-def bad_divergence(e: Env, method: str) -> None:
-    """The reported reproduction: lr = 0.1 on 2000 transitions, a checkpoint every 10 steps."""
+def bad_divergence(e: Env, method: str, must_keep: bool) -> None:
+    """The reported reproduction: lr = 0.1 on 2000 transitions, a checkpoint every 10 steps. ``must_keep``: the
+    run diverges after its first checkpoint (td-cfm, at step 40), so one must be kept and named."""
     d = e.world.dataset(2000, seed=0)
     ckpt = e.root / "div.ckpt"
     with pytest.raises(tdflow.TdflowError) as info:
@@ -185,7 +186,7 @@ def bad_divergence(e: Env, method: str) -> None:
     assert "\n" not in msg and "non-finite" in msg and re.search(r"after step \d+", msg), msg
     kept = re.search(r"checkpoint \(step (\d+)\) is kept at (\S+)$", msg)
     if kept is None:  # stopped at its first logged step: says so, and no checkpoint that samples NaN exists
-        assert "no checkpoint had been written yet" in msg and not ckpt.exists(), msg
+        assert not must_keep and "no checkpoint had been written yet" in msg and not ckpt.exists(), msg
         return
     assert kept.group(2) == str(ckpt), msg
     payload = load_checkpoint(ckpt)
@@ -407,9 +408,9 @@ AUDIT = [
     # -- the five bad ones: silently wrong results or a lost guarantee
     Audit("divergence-td-cfm-keeps-a-finite-checkpoint",
           "NaN divergence kept a checkpoint with 26,464 non-finite parameters and called it the last good one",
-          lambda e: bad_divergence(e, "td-cfm")),
+          lambda e: bad_divergence(e, "td-cfm", must_keep=True)),
     Audit("divergence-td2-cfm-nan-samples",
-          "td2-cfm kept finite parameters whose samples are NaN", lambda e: bad_divergence(e, "td2-cfm")),
+          "td2-cfm kept finite parameters whose samples are NaN", lambda e: bad_divergence(e, "td2-cfm", must_keep=False)),
     Audit("resume-other-data", "tdflow.train(resume=True) with other data resumed and rewrote the provenance",
           lambda e: bad_resume_api(e, {"data": lambda e: e.world.dataset(300, seed=1)}, "data differs")),
     Audit("resume-other-seed", "resume with another seed resumed silently",
