@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -94,9 +96,6 @@ def run_exact(cfg: ExactBenchConfig, methods: list[str], progress: bool = True, 
     world, s, a = _setup(cfg)
     base = baselines(world, s, a, cfg.gamma, cfg.eval_samples, cfg.seed)
     if jobs > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
         with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
             futures = [pool.submit(run_one, cfg, m, False, 1, **overrides) for m in methods]
             rows = [f.result() for f in futures]

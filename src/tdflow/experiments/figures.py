@@ -7,14 +7,14 @@ from typing import Any
 
 import numpy as np
 
-from tdflow.experiments.report import METHOD_NAMES, _method_key
+from tdflow.experiments.cells import METHOD_NAMES, _method_key
 
 
 def _plt() -> Any:
-    import matplotlib
+    import matplotlib  # start-up cost: matplotlib only where a figure is drawn
 
     matplotlib.use("Agg")  # no display; figures go to files
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # start-up cost (after the backend is chosen)
 
     return plt
 

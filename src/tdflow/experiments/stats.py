@@ -163,7 +163,7 @@ def stratified_bootstrap_ci(groups: Sequence[Sequence[float] | np.ndarray], stat
         return CI(point, nan, nan, n, k, "none", values, reason)
     if all(np.all(a == a[0]) for a in arrs) and (statistic == "mean" or all(a[0] == arrs[0][0] for a in arrs)):
         return CI(point, point, point, n, k, "equal")
-    from scipy import stats
+    from scipy import stats  # start-up cost: scipy.stats only where an interval is computed
 
     with warnings.catch_warnings():
         # scipy warns (and returns NaN) where BCa's jackknife is degenerate; that case is handled below

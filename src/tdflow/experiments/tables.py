@@ -8,8 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from tdflow.experiments.paper_numbers import lookup
-from tdflow.experiments.report import (
+from tdflow.experiments.cells import (
     COMPARED_METRICS,
     LABELS,
     METHOD_NAMES,
@@ -18,6 +17,7 @@ from tdflow.experiments.report import (
     domain_coverage,
     results_table,
 )
+from tdflow.experiments.paper_numbers import lookup
 from tdflow.experiments.stats import CI, MIN_N, bootstrap_ci, describe_n, stratified_bootstrap_ci
 
 
