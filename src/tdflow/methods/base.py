@@ -104,8 +104,6 @@ class Method:
     has_density: ClassVar[bool] = False
     # Networks whose parameters each group's optimiser steps.
     group_nets: ClassVar[dict[str, tuple[str, ...]]] = {"model": ("field",)}
-    # Whether training needs the TD target network (False only for the Monte-Carlo reference).
-    uses_target: ClassVar[bool] = True
     # Whether TrainConfig.compile may compile the online networks too (the target ones always can).
     compile_online: ClassVar[bool] = True
 
