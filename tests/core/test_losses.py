@@ -7,6 +7,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from tdflow.methods.diffusion import Sampler
 from tdflow.methods.gan import gan_losses
 from tdflow.methods.mc_cfm import mc_cfm_loss
 from tdflow.methods.td2_cfm import td2_cfm_loss
@@ -87,12 +88,18 @@ def _ddim_np(c, x, sched, steps, stop=None):
     return x, grid
 
 
+PAPER_DDIM = Sampler(VPSchedule(), 20, "uniform", 1, None)  # the paper's sampler: uniform, first order
+
+
+def _ab(tau):
+    return np.exp(-(0.1 * tau + 0.5 * 19.9 * tau**2))
+
+
 def test_td_dd_hand_computed():
-    sched = VPSchedule()
     tau = torch.tensor([0.25, 0.6], dtype=D)
-    loss, _ = td_dd_loss(lin(A_ON), lin(B_TG), sched, S_NEXT, tau, X0_ONE, X0_PATH, X0_BOOT, GAMMA, 20)
-    x0b, _ = _ddim_np(B_TG, np_(X0_BOOT), sched, 20)
-    ab = np.exp(-(0.1 * np_(tau) + 0.5 * 19.9 * np_(tau) ** 2))[:, None]
+    loss, _ = td_dd_loss(lin(A_ON), lin(B_TG), PAPER_DDIM, S_NEXT, tau, X0_ONE, X0_PATH, X0_BOOT, GAMMA)
+    x0b, _ = _ddim_np(B_TG, np_(X0_BOOT), PAPER_DDIM.schedule, 20)
+    ab = _ab(np_(tau))[:, None]
     x_one = np.sqrt(ab) * np_(S_NEXT) + np.sqrt(1 - ab) * np_(X0_ONE)
     x_boot = np.sqrt(ab) * x0b + np.sqrt(1 - ab) * np_(X0_PATH)
     l_one = ((A_ON * x_one - np_(X0_ONE)) ** 2).sum(1)
@@ -100,17 +107,62 @@ def test_td_dd_hand_computed():
     assert math.isclose(float(loss), ((1 - GAMMA) * l_one + GAMMA * l_boot).mean(), rel_tol=1e-10)
 
 
+def test_td_dd_v_prediction_hand_computed():
+    """v-prediction: the net's output is regressed on v = sqrt(ab) eps - sqrt(1 - ab) x0; the target's DDIM
+    sample uses the implied eps = sqrt(1 - ab) x + sqrt(ab) v of a linear v-field v = c x."""
+    tau = torch.tensor([0.25, 0.6], dtype=D)
+    loss, _ = td_dd_loss(lin(A_ON), lambda x, t: (1 - PAPER_DDIM.schedule.alpha_bar(t)[:, None]).sqrt() * x
+                         + PAPER_DDIM.schedule.alpha_bar(t)[:, None].sqrt() * (B_TG * x),
+                         PAPER_DDIM, S_NEXT, tau, X0_ONE, X0_PATH, X0_BOOT, GAMMA, prediction="v")
+    grid = PAPER_DDIM.schedule.ddim_grid(20, torch.device("cpu"), torch.float64).numpy()
+    ab_g = _ab(grid)
+    ab_g[-1] = 1.0
+    x = np_(X0_BOOT)
+    for k in range(20):
+        eps = np.sqrt(1 - ab_g[k]) * x + np.sqrt(ab_g[k]) * B_TG * x
+        x0 = (x - np.sqrt(1 - ab_g[k]) * eps) / np.sqrt(ab_g[k])
+        x = np.sqrt(ab_g[k + 1]) * x0 + np.sqrt(1 - ab_g[k + 1]) * eps
+    ab = _ab(np_(tau))[:, None]
+    x_one = np.sqrt(ab) * np_(S_NEXT) + np.sqrt(1 - ab) * np_(X0_ONE)
+    x_boot = np.sqrt(ab) * x + np.sqrt(1 - ab) * np_(X0_PATH)
+    v_one = np.sqrt(ab) * np_(X0_ONE) - np.sqrt(1 - ab) * np_(S_NEXT)
+    v_boot = np.sqrt(ab) * np_(X0_PATH) - np.sqrt(1 - ab) * x
+    l_one = ((A_ON * x_one - v_one) ** 2).sum(1)
+    l_boot = ((A_ON * x_boot - v_boot) ** 2).sum(1)
+    assert math.isclose(float(loss), ((1 - GAMMA) * l_one + GAMMA * l_boot).mean(), rel_tol=1e-10)
+
+
 def test_td2_dd_hand_computed():
-    sched = VPSchedule()
+    """The paper's grid bootstrap: stop on the uniform sub-grid, target eps at the stop level."""
     tau = torch.tensor([0.25, 0.6], dtype=D)
     stop = torch.tensor([3, 0])
-    loss, _ = td2_dd_loss(lin(A_ON), lin(B_TG), sched, S_NEXT, tau, X0_ONE, X0_BOOT, stop, GAMMA, 20)
-    x_hat, grid = _ddim_np(B_TG, np_(X0_BOOT), sched, 20, stop.numpy())
+    loss, _ = td2_dd_loss(lin(A_ON), lin(B_TG), PAPER_DDIM, S_NEXT, tau, X0_ONE, X0_BOOT, GAMMA, stop=stop)
+    x_hat, grid = _ddim_np(B_TG, np_(X0_BOOT), PAPER_DDIM.schedule, 20, stop.numpy())
     assert np.allclose(x_hat[1], np_(X0_BOOT)[1])  # stop = 0 leaves the noise untouched (level tau = 1)
-    ab = np.exp(-(0.1 * np_(tau) + 0.5 * 19.9 * np_(tau) ** 2))[:, None]
+    ab = _ab(np_(tau))[:, None]
     x_one = np.sqrt(ab) * np_(S_NEXT) + np.sqrt(1 - ab) * np_(X0_ONE)
     l_one = ((A_ON * x_one - np_(X0_ONE)) ** 2).sum(1)
     l_boot = ((A_ON * x_hat - B_TG * x_hat) ** 2).sum(1)
+    assert math.isclose(float(loss), ((1 - GAMMA) * l_one + GAMMA * l_boot).mean(), rel_tol=1e-10)
+
+
+def test_td2_dd_level_bootstrap_hand_computed():
+    """tdflow's default bootstrap: each sample's chain runs from tau = 1 to its own one-step level in
+    ``bootstrap_steps`` uniform first-order steps here, and the target is scored at that level."""
+    tau = torch.tensor([0.25, 0.6], dtype=D)
+    loss, _ = td2_dd_loss(lin(A_ON), lin(B_TG), PAPER_DDIM, S_NEXT, tau, X0_ONE, X0_BOOT, GAMMA, bootstrap_steps=4)
+    x = np_(X0_BOOT).copy()
+    for i, t_end in enumerate(np_(tau)):
+        levels = 1.0 + np.linspace(0, 1, 5) * (t_end - 1.0)
+        ab_g = _ab(levels)
+        for k in range(4):
+            eps = B_TG * x[i]
+            x0 = (x[i] - np.sqrt(1 - ab_g[k]) * eps) / np.sqrt(ab_g[k])
+            x[i] = np.sqrt(ab_g[k + 1]) * x0 + np.sqrt(1 - ab_g[k + 1]) * eps
+    ab = _ab(np_(tau))[:, None]
+    x_one = np.sqrt(ab) * np_(S_NEXT) + np.sqrt(1 - ab) * np_(X0_ONE)
+    l_one = ((A_ON * x_one - np_(X0_ONE)) ** 2).sum(1)
+    l_boot = ((A_ON * x - B_TG * x) ** 2).sum(1)
     assert math.isclose(float(loss), ((1 - GAMMA) * l_one + GAMMA * l_boot).mean(), rel_tol=1e-10)
 
 

@@ -136,3 +136,69 @@ def test_ddim_clip_bounds_the_clean_prediction(gen):
     clipped = ddim_sample(wild, x_T, s, 20, clip_x0=6.0)
     assert free.abs().max() > 6.0
     assert clipped.abs().max() <= 6.0 + 1e-6  # the last step returns the (clipped) x0 prediction
+
+
+def _gaussian_eps(s, mu, sigma):
+    def eps(x, tau):
+        ab = s.alpha_bar(tau)[:, None]
+        return (1 - ab).sqrt() * (x - ab.sqrt() * mu) / (ab * sigma**2 + 1 - ab)
+    return eps
+
+
+@pytest.mark.parametrize("kind", ["linear", "cosine"])
+def test_schedule_log_snr_inverse_and_beta(kind):
+    s = VPSchedule(kind=kind)
+    tau = torch.linspace(1e-3, 1.0, 50, dtype=torch.float64)
+    torch.testing.assert_close(s.tau_of_log_snr(s.log_snr(tau)), tau)
+    assert bool((s.log_snr(tau).diff() < 0).all())
+    h = 1e-6  # beta = -d log alpha_bar / d tau
+    num = -(torch.log(s.alpha_bar(tau[1:-1] + h)) - torch.log(s.alpha_bar(tau[1:-1] - h))) / (2 * h)
+    torch.testing.assert_close(s.beta(tau[1:-1]), num, rtol=1e-5, atol=1e-6)
+    # both schedules start from the same signal fraction at tau = 1
+    assert math.isclose(float(s.alpha_bar(torch.tensor(1.0, dtype=torch.float64))), math.exp(-10.05), rel_tol=1e-9)
+
+
+def test_log_snr_grid_ends_and_floor():
+    s = VPSchedule()
+    grid = s.ddim_grid(20, torch.device("cpu"), torch.float64, spacing="log-snr")
+    assert len(grid) == 21 and grid[0] == 1.0 and grid[-2] == 1e-3 and grid[-1] == 0.0
+    assert bool((grid.diff() < 0).all())
+    lam = s.log_snr(grid[1:-1])
+    assert math.isclose(float(lam[0]), -6.0, abs_tol=1e-9)  # one step from pure noise to the floor
+    torch.testing.assert_close(lam.diff(), torch.full_like(lam.diff(), float(lam.diff()[0])))  # then even
+
+
+def test_partial_grid_per_sample_ends():
+    s = VPSchedule()
+    end = torch.tensor([1.0, 0.5, 1e-3], dtype=torch.float64)
+    for spacing in ("uniform", "log-snr"):
+        g = s.partial_grid(end, 5, spacing)
+        assert g.shape == (6, 3)
+        torch.testing.assert_close(g[0], torch.ones(3, dtype=torch.float64))
+        torch.testing.assert_close(g[-1], end)
+        assert bool((g[:, 1:].diff(dim=0) < 0).all()) and bool((g[:, 0] == 1.0).all())
+
+
+def test_ddim_to_tau_one_is_the_identity(gen):
+    """A chain whose end level is tau = 1 (TD²-DD's bootstrap at the top level) returns its start, no NaN."""
+    s = VPSchedule()
+    x_T = torch.randn(4, 2, generator=gen, dtype=torch.float64)
+    out = ddim_sample(_gaussian_eps(s, 0.5, 0.3), x_T, s, 6, spacing="log-snr", order=2,
+                      tau_end=torch.tensor([1.0, 1.0, 0.4, 0.01], dtype=torch.float64))
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out[:2], x_T[:2])
+
+
+@pytest.mark.parametrize("sigma", [0.1, 0.3, 1.0])
+def test_second_order_log_snr_ddim_keeps_the_variance(gen, sigma):
+    """With the exact noise predictor of N(mu, sigma^2), 20 steps of the default sampler (log-SNR grid,
+    second order) reproduce the variance within 3 %; the paper's 20 uniform first-order DDIM steps lose
+    more than 15 % of it at sigma <= 0.3 (the last step jumps from tau = 0.05 to clean data)."""
+    s, mu = VPSchedule(), 1.5
+    x_T = torch.randn(50_000, 1, generator=gen, dtype=torch.float64)
+    ours = ddim_sample(_gaussian_eps(s, mu, sigma), x_T, s, 20, spacing="log-snr", order=2)
+    assert abs(float(ours.var()) / sigma**2 - 1) < 0.03
+    assert abs(float(ours.mean()) - mu) < 0.02 * max(sigma, 0.5)
+    paper = ddim_sample(_gaussian_eps(s, mu, sigma), x_T, s, 20, spacing="uniform", order=1)
+    if sigma <= 0.3:
+        assert float(paper.var()) / sigma**2 < 0.85

@@ -344,6 +344,18 @@ class LinearGaussianWorld(ExactWorld):
             out[i : i + chunk] = torch.logsumexp(const[:, None, None] - 0.5 * (z * z).sum(-1), dim=0)
         return out
 
+    def successor_mixture(self, s: Array, a: Array, gamma: float
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``m^π(·|s, a)`` as its Gaussian mixture: log-weights ``(K,)``, means ``(B, K, d)`` and
+        covariances ``(K, d, d)`` (float64), the form the exact noise predictor of
+        :func:`tdflow.eval.exact.gaussian_mixture_eps` takes."""
+        gamma = check_gamma(gamma)
+        s_t, a_t = _as_batch(s, self.state_dim, "s"), _as_batch(a, self.action_dim, "a")
+        k_max = self.k_max(gamma)
+        tab = self._table(k_max)
+        means = torch.einsum("kij,bj->bki", tab["P"], self._mean1(s_t, a_t))
+        return self._log_weights(gamma, k_max), means, tab["L"] @ tab["L"].transpose(-1, -2)
+
     def successor_moments(self, s: Array, a: Array, gamma: float) -> tuple[torch.Tensor, torch.Tensor]:
         gamma = check_gamma(gamma)
         s_t, a_t = _as_batch(s, self.state_dim, "s"), _as_batch(a, self.action_dim, "a")

@@ -24,6 +24,7 @@ import torch
 from tdflow.envs.toy import ExactWorld, _positive_int
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.eval.emd import Cost, batched_emd
+from tdflow.paths.schedules import VPSchedule
 
 SampleFn = Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor]
 """``(s (B, ds), a (B, da), n) -> (n, B, ds)`` samples, e.g. ``ghm.sample``."""
@@ -174,3 +175,39 @@ def baselines(world: ExactWorld, s: torch.Tensor, a: torch.Tensor, gamma: float,
         "kl_per_dim_constant_gaussian": kl_per_dim(world, gaussian_log_prob(mean, cov), s, a, gamma, n,
                                                    generator),
     }
+
+
+def gaussian_mixture_eps(log_w: torch.Tensor, means: torch.Tensor, covs: torch.Tensor, schedule: VPSchedule
+                         ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The exact noise predictor ``eps*(x, tau) = -sqrt(1 - ab) grad log p_tau(x)`` of one Gaussian mixture
+    ``sum_k w_k N(mu_k, Sigma_k)`` under the VP forward process, whose marginal at level ``tau`` is
+    ``sum_k w_k N(sqrt(ab) mu_k, ab Sigma_k + (1 - ab) I)``.
+
+    Args:
+        log_w: ``(K,)`` log-weights (normalised). means: ``(K, d)``. covs: ``(K, d, d)``.
+
+    Returns:
+        ``eps(x (n, d), tau (n,)) -> (n, d)``, in float64. Used to run the project's samplers with a
+        perfect model, which separates the sampler's error from the learning error.
+    """
+    log_w, means, covs = log_w.double(), means.double(), covs.double()
+    d = means.shape[-1]
+    eye = torch.eye(d, dtype=torch.float64)
+
+    def eps(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        x64, ab = x.double(), schedule.alpha_bar(tau.double())  # (n, d), (n,)
+        # One level for all rows (a shared sampling grid): invert the K covariances once.
+        lv = ab[:1] if bool((tau == tau[0]).all()) else ab
+        c = lv[:, None, None, None] * covs + (1 - lv)[:, None, None, None] * eye  # (n or 1, K, d, d)
+        c_inv, log_det = torch.linalg.inv(c), torch.linalg.slogdet(c)[1]  # (n or 1, K, d, d), (n or 1, K)
+        diff = x64[:, None, :] - ab.sqrt()[:, None, None] * means  # (n, K, d)
+        if c_inv.shape[0] == 1:  # C_k^-1 (x - sqrt(ab) mu_k), as K matmuls when the level is shared
+            sol = torch.einsum("kij,nkj->nki", c_inv[0], diff)
+        else:
+            sol = torch.einsum("nkij,nkj->nki", c_inv, diff)
+        logits = log_w - 0.5 * (diff * sol).sum(-1) - 0.5 * log_det  # (n, K), up to a constant
+        resp = torch.softmax(logits, dim=-1)
+        score = -(resp.unsqueeze(-1) * sol).sum(1)
+        return (-(1 - ab).sqrt()[:, None] * score).to(x.dtype)
+
+    return eps

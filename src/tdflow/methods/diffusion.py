@@ -1,45 +1,142 @@
-"""Shared pieces of the denoising-diffusion methods (TD-DD, TD²-DD): DDPM with epsilon-prediction on
-the paper's VP schedule, DDIM sampling, and the probability-flow-ODE likelihood (§2.4, §5.3)."""
+"""Shared pieces of the denoising-diffusion methods (TD-DD, TD²-DD): the VP schedule, the network's
+parametrisation (epsilon, v or x0 prediction), the DDIM sampler and the probability-flow-ODE likelihood
+(paper §2.4, §5.3).
+
+The defaults are tdflow's measured choice (``docs/methods.md``, "Diffusion"): a log-SNR-spaced,
+second-order DDIM (DPM-Solver++(2M)), v-prediction, and TD²-DD's bootstrap level drawn like the one-step
+term's, reached by the target's own reverse chain. :data:`PAPER_FORMULATION` is the paper's reading
+(epsilon prediction, 20 uniform first-order DDIM steps, the bootstrap stopped on the DDIM sub-grid), kept
+so the ablation can be re-run: ``tdflow.train(..., **PAPER_FORMULATION)``.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
 
+from tdflow.errors import TdflowError
 from tdflow.methods.base import Method
 from tdflow.models.vector_field import VectorField
-from tdflow.paths.schedules import VPSchedule
+from tdflow.paths.schedules import SCHEDULES, SPACINGS, VPSchedule
 from tdflow.paths.solvers import EpsFn, ddim_sample, ode_log_prob
+
+PREDICTIONS = ("eps", "v", "x0")
+BOOTSTRAPS = ("level", "grid")
+
+PAPER_FORMULATION: dict[str, Any] = {"prediction": "eps", "schedule": "linear", "spacing": "uniform",
+                                     "solver_order": 1, "bootstrap": "grid"}
+"""The paper's diffusion formulation, as overrides of :class:`DiffusionConfig`."""
 
 
 @dataclass(frozen=True)
 class DiffusionConfig:
-    """DDPM/DDIM settings (Table 5)."""
+    """DDPM/DDIM settings (Table 5 where the paper gives them)."""
 
     beta_min: float = 0.1
     beta_max: float = 20.0
     num_levels: int = 1000
     """Discretisation of the VP SDE (T)."""
+    schedule: str = "linear"
+    """``linear`` (the paper's VP schedule) or ``cosine`` (same end point)."""
+    prediction: str = "v"
+    """What the network outputs: ``eps`` (the paper's), ``v = sqrt(ab) eps - sqrt(1 - ab) x0``, or ``x0``."""
     ddim_steps: int = 20
-    """DDIM steps for training targets and for sampling (§9 item 2: 20, as Table 5; eta = 0)."""
+    """DDIM steps for sampling and for TD-DD's bootstrap samples (§9 item 2: 20, as Table 5; eta = 0)."""
+    spacing: str = "log-snr"
+    """DDIM levels: ``uniform`` in tau (the paper's sub-grid) or evenly spaced in the log-SNR."""
+    solver_order: int = 2
+    """1: DDIM; 2: DDIM with the second-order multistep correction (DPM-Solver++(2M)); same cost."""
+    bootstrap: str = "level"
+    """TD²-DD's bootstrap level. ``level``: the one-step term's level, reached by the target's reverse chain
+    in ``bootstrap_steps`` steps. ``grid`` (the paper's): a uniform stop on the ``ddim_steps`` sampling grid."""
+    bootstrap_steps: int = 10
+    """Steps of the target's reverse chain to the bootstrap level (``bootstrap="level"``)."""
     pf_ode_steps: int = 20
     """Midpoint steps for the probability-flow likelihood ODE."""
     clip_x0: float | None = 6.0
     """Clamp DDIM's clean-data prediction to +-clip_x0 training-data standard deviations (None = off)."""
 
+    def __post_init__(self) -> None:
+        for name, value, allowed in (("schedule", self.schedule, SCHEDULES), ("prediction", self.prediction, PREDICTIONS),
+                                     ("spacing", self.spacing, SPACINGS), ("bootstrap", self.bootstrap, BOOTSTRAPS)):
+            if value not in allowed:
+                raise TdflowError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+        if self.solver_order not in (1, 2):
+            raise TdflowError(f"solver_order must be 1 or 2, got {self.solver_order!r}")
+        if self.spacing == "log-snr" and isinstance(self.ddim_steps, int) and self.ddim_steps < 2:
+            raise TdflowError(f"ddim_steps must be >= 2 with log-snr spacing, got {self.ddim_steps}")
+
     @property
-    def schedule(self) -> VPSchedule:
-        return VPSchedule(self.beta_min, self.beta_max, self.num_levels)
+    def schedule_obj(self) -> VPSchedule:
+        return VPSchedule(self.beta_min, self.beta_max, self.num_levels, self.schedule)
 
 
-def eps_fn(net: VectorField, cond: torch.Tensor, repeat: int = 1) -> EpsFn:
-    """Bind the noise-prediction net to a condition (FiLM condition part computed once)."""
+@dataclass(frozen=True)
+class Sampler:
+    """The DDIM settings a method samples with (bootstrap chains and evaluation alike)."""
+
+    schedule: VPSchedule
+    steps: int = 20
+    spacing: str = "log-snr"
+    order: int = 2
+    clip_x0: float | None = 6.0
+
+    def __call__(self, eps: EpsFn, x_T: torch.Tensor, steps: int | None = None, stop_step: torch.Tensor | None = None,
+                 tau_end: torch.Tensor | None = None) -> torch.Tensor:
+        """:func:`tdflow.paths.solvers.ddim_sample` from ``x_T`` ``(B, d)`` with these settings."""
+        return ddim_sample(eps, x_T, self.schedule, steps or self.steps, stop_step=stop_step, clip_x0=self.clip_x0,
+                           spacing=self.spacing, order=self.order, tau_end=tau_end)
+
+
+def eps_from_prediction(prediction: str, schedule: VPSchedule, out: torch.Tensor, x: torch.Tensor,
+                        tau: torch.Tensor) -> torch.Tensor:
+    """The noise ``eps`` implied by a network output ``out`` ``(B, d)`` at ``x_tau`` ``(B, d)``, levels ``(B,)``.
+
+    With ``x = sqrt(ab) x0 + sqrt(1 - ab) eps``: ``v = sqrt(ab) eps - sqrt(1 - ab) x0`` gives
+    ``eps = sqrt(1 - ab) x + sqrt(ab) v``, and an ``x0`` output gives ``eps = (x - sqrt(ab) x0) / sqrt(1 - ab)``.
+    """
+    if prediction == "eps":
+        return out
+    ab = schedule.alpha_bar(tau).unsqueeze(-1)
+    if prediction == "v":
+        return (1 - ab).sqrt() * x + ab.sqrt() * out
+    return (x - ab.sqrt() * out) / (1 - ab).sqrt()
+
+
+def prediction_target(prediction: str, schedule: VPSchedule, x_0: torch.Tensor, eps: torch.Tensor,
+                      tau: torch.Tensor) -> torch.Tensor:
+    """The regression target of the one-step term: what the network should output for data ``x_0`` and noise
+    ``eps`` ``(B, d)`` at levels ``tau`` ``(B,)``."""
+    if prediction == "eps":
+        return eps
+    if prediction == "x0":
+        return x_0
+    ab = schedule.alpha_bar(tau).unsqueeze(-1)
+    return ab.sqrt() * eps - (1 - ab).sqrt() * x_0
+
+
+def raw_fn(net: VectorField, cond: torch.Tensor, repeat: int = 1) -> EpsFn:
+    """Bind the network to a condition; it returns its raw output (FiLM condition part computed once)."""
     encoded = net.encode(cond)
     if repeat > 1:
         encoded = encoded.repeat(repeat, 1)
     return lambda x, tau: net(x, tau, encoded=encoded)
+
+
+def as_eps(fn: EpsFn, prediction: str, schedule: VPSchedule) -> EpsFn:
+    """Wrap a raw-output function so that it returns the implied noise (what the samplers take)."""
+    if prediction == "eps":
+        return fn
+    return lambda x, tau: eps_from_prediction(prediction, schedule, fn(x, tau), x, tau)
+
+
+def eps_fn(net: VectorField, cond: torch.Tensor, repeat: int = 1, prediction: str = "eps",
+           schedule: VPSchedule | None = None) -> EpsFn:
+    """The network's noise prediction at a condition (its raw output converted from ``prediction``)."""
+    return as_eps(raw_fn(net, cond, repeat), prediction, schedule or VPSchedule())
 
 
 class DiffusionMethod(Method):
@@ -48,22 +145,25 @@ class DiffusionMethod(Method):
 
     def __init__(self, cfg: DiffusionConfig, net):
         super().__init__(cfg, net)
-        self.schedule = cfg.schedule
+        self.schedule = cfg.schedule_obj
+        self.sampler = Sampler(self.schedule, cfg.ddim_steps, cfg.spacing, cfg.solver_order, cfg.clip_x0)
 
     def build(self, state_dim: int, cond_dim: int) -> nn.ModuleDict:
         return nn.ModuleDict({"field": VectorField(state_dim, cond_dim, self.net)})
 
+    def eps(self, net: VectorField, cond: torch.Tensor, repeat: int = 1) -> EpsFn:
+        return eps_fn(net, cond, repeat, self.cfg.prediction, self.schedule)
+
     def sample(self, nets, cond, generator, num_steps=None, noise=None):
         net = nets["field"]
         x_T = self.source_noise(noise, cond.shape[0], net.state_dim, generator, cond.device)  # DDIM is deterministic
-        return ddim_sample(eps_fn(net, cond), x_T, self.schedule, num_steps or self.cfg.ddim_steps,
-                           clip_x0=self.cfg.clip_x0)
+        return self.sampler(self.eps(net, cond), x_T, num_steps)
 
     def log_prob(self, nets, x, cond, num_steps, divergence, num_probes, generator):
         """PF-ODE likelihood. Flow time ``s in [0, 1]`` maps to ``tau = 1 - s (1 - tau_min)``, with
         ``tau_min = 1/T`` the smallest trained level (the ODE is singular at ``tau = 0``) and the source
         ``N(0, I)`` at ``tau = 1`` (exact up to ``alpha_bar(1) = 4.3e-5``)."""
-        eps = eps_fn(nets["field"], cond)
+        eps = self.eps(nets["field"], cond)
         sched, tau_min = self.schedule, 1.0 / self.cfg.num_levels
 
         def v(x_s: torch.Tensor, s: torch.Tensor) -> torch.Tensor:

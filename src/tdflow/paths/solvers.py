@@ -150,26 +150,55 @@ def ddim_sample(
     num_steps: int,
     stop_step: torch.Tensor | None = None,
     clip_x0: float | None = None,
+    spacing: str = "uniform",
+    order: int = 1,
+    tau_end: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Deterministic DDIM (eta = 0) from noise ``x_T`` ``(B, d)`` down the ``num_steps`` sub-grid.
+    """Deterministic DDIM (eta = 0) from noise ``x_T`` ``(B, d)``, first or second order.
+
+    ``eps_fn(x, tau)`` predicts the noise at levels ``tau`` ``(B,)``. Each step forms the clean-data
+    prediction ``x0 = (x - sqrt(1 - ab) eps) / sqrt(ab)`` and moves to the next level along the DDIM
+    update ``x' = sqrt(ab') D + sqrt(1 - ab') (x - sqrt(ab) D) / sqrt(1 - ab)``: ``D = x0`` for
+    ``order=1`` (DDIM) and, for ``order=2``, the multistep extrapolation of the last two ``x0``
+    predictions in log-SNR (DPM-Solver++(2M), Lu et al. 2022), which costs no extra network call.
+    The step that lands on ``tau = 0`` is always first order (it returns the clean prediction).
 
     ``clip_x0`` clamps each step's clean-data prediction to ``[-clip_x0, clip_x0]`` (in the GHM's
     normalised units), the usual guard against the ``1/sqrt(alpha_bar)`` amplification at high noise.
 
-    ``eps_fn(x, tau)`` predicts the noise at levels ``tau`` ``(B,)``. With ``stop_step`` ``(B,)`` of
-    integers in ``[0, num_steps]``, sample ``i`` stops after ``stop_step[i]`` steps, i.e. at level
-    ``grid[stop_step[i]]`` (TD²-DD's randomly selected noise level); otherwise all run to ``tau = 0``.
+    The levels: ``schedule.ddim_grid(num_steps, spacing=spacing)`` from 1 to 0, or with ``tau_end``
+    ``(B,)`` per-sample grids ``schedule.partial_grid`` from 1 down to each ``tau_end`` (TD²-DD's
+    continuous bootstrap level). With ``stop_step`` ``(B,)`` of integers in ``[0, num_steps]``, sample
+    ``i`` stops after ``stop_step[i]`` steps of the shared grid, at level ``grid[stop_step[i]]`` (the
+    paper's TD²-DD bootstrap on the DDIM sub-grid).
     """
-    grid = schedule.ddim_grid(num_steps, x_T.device, x_T.dtype)
-    ab = schedule.alpha_bar(grid)
-    ab[-1] = 1.0  # tau = 0 is clean data
+    if order not in (1, 2):
+        raise TdflowError(f"DDIM order must be 1 or 2, got {order!r}")
+    b = x_T.shape[0]
+    if tau_end is None:
+        grid = schedule.ddim_grid(num_steps, x_T.device, x_T.dtype, spacing)[:, None].expand(-1, b)
+    else:
+        grid = schedule.partial_grid(tau_end.to(x_T.dtype), num_steps, spacing)
+    ab = torch.where(grid > 0, schedule.alpha_bar(grid), torch.ones_like(grid))  # tau = 0 is clean data
+    sqrt_ab, sqrt_1m = ab.sqrt().unsqueeze(-1), (1 - ab).sqrt().unsqueeze(-1)
+    log_snr = torch.log(sqrt_ab / sqrt_1m.clamp_min(1e-30))  # half the log-SNR; only differences are used
     x = x_T
+    x0_prev: torch.Tensor | None = None
     last = num_steps if stop_step is None else int(stop_step.max())
     for k in range(last):
-        eps = eps_fn(x, grid[k].expand(x.shape[0]))
-        x0_hat = (x - (1 - ab[k]).sqrt() * eps) / ab[k].sqrt()
+        eps = eps_fn(x, grid[k])
+        x0_hat = (x - sqrt_1m[k] * eps) / sqrt_ab[k]
         if clip_x0 is not None:
             x0_hat = x0_hat.clamp(-clip_x0, clip_x0)
-        x_next = ab[k + 1].sqrt() * x0_hat + (1 - ab[k + 1]).sqrt() * eps
+        d_hat = x0_hat
+        if order == 2 and x0_prev is not None:
+            h, h_prev = log_snr[k + 1] - log_snr[k], log_snr[k] - log_snr[k - 1]
+            # D = x0 + (x0 - x0_prev) / (2 r), r = h_prev / h; zero-length steps (a grid ending at
+            # tau = 1) and the step onto clean data stay first order.
+            ok = (h_prev > 0) & (grid[k + 1] > 0).unsqueeze(-1)
+            coef = torch.where(ok, h / (2 * torch.where(ok, h_prev, torch.ones_like(h_prev))), torch.zeros_like(h))
+            d_hat = x0_hat + coef * (x0_hat - x0_prev)
+        x0_prev = x0_hat
+        x_next = sqrt_ab[k + 1] * d_hat + sqrt_1m[k + 1] * (x - sqrt_ab[k] * d_hat) / sqrt_1m[k]
         x = x_next if stop_step is None else torch.where((stop_step > k).unsqueeze(-1), x_next, x)
     return x
