@@ -8,6 +8,7 @@ import importlib
 
 BENCHES: dict[str, tuple[str, str]] = {
     "exact": ("tdflow.bench.exact", "all methods on worlds with exact successor measures: KL/dim, EMD, ratios"),
+    "sampler": ("tdflow.bench.sampler", "the diffusion samplers with the exact noise predictor: variance kept or lost"),
     "speed": ("tdflow.bench.speed", "matmul rate, train-step throughput and FLOP utilisation, sampling/NLL"),
     "horizon": ("tdflow.bench.horizon", "time and error of V at horizon 100: GHM (10 ODE steps) vs one-step rollouts"),
     "gradvar": ("tdflow.bench.gradvar", "per-step gradient variance of the TD losses against gamma"),

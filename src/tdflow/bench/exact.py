@@ -22,7 +22,7 @@ import torch
 
 import tdflow
 from tdflow.cliargs import parse_set
-from tdflow.envs.toy import ExactWorld, make_world
+from tdflow.envs.toy import ExactWorld, RingWorld, make_world
 from tdflow.errors import TdflowError
 from tdflow.eval import exact as ex
 from tdflow.methods import METHODS
@@ -62,6 +62,8 @@ def evaluate_ghm(ghm: tdflow.GHM, world: ExactWorld, s: torch.Tensor, a: torch.T
     out = {"emd": ex.emd_to_exact(world, lambda s_, a_, n_: ghm.sample(s_, a_, n_, seed=seed), s, a, gamma, n, g)}
     if ghm.has_density:
         out["kl_per_dim"] = ex.kl_per_dim(world, ghm.log_prob, s, a, gamma, kl_samples or n, g)
+    if isinstance(world, RingWorld):  # the mass on each mode against the exact weights
+        out["modes"] = ex.ring_mode_test(world, ghm.sample(s, a, n, seed=seed + 3), s, a, gamma)
     return out
 
 

@@ -19,9 +19,10 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+import scipy.stats
 import torch
 
-from tdflow.envs.toy import ExactWorld, _positive_int
+from tdflow.envs.toy import ExactWorld, RingWorld, _positive_int
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.eval.emd import Cost, batched_emd
 from tdflow.paths.schedules import VPSchedule
@@ -211,3 +212,53 @@ def gaussian_mixture_eps(log_w: torch.Tensor, means: torch.Tensor, covs: torch.T
         return (-(1 - ab).sqrt()[:, None] * score).to(x.dtype)
 
     return eps
+
+
+def ring_mode_test(world: RingWorld, samples: torch.Tensor, s: torch.Tensor, a: torch.Tensor, gamma: float,
+                   min_expected: float = 5.0) -> dict:
+    """Does a model put mass on the ring's modes in the exact proportions?
+
+    Each sample is assigned to its nearest blob; a sample outside every blob's disc is "off the ring"
+    (the exact measure has no mass there). Per condition, Pearson's chi-square test compares the counts
+    on the ring with the exact blob weights ``w`` (cells with an expected count below ``min_expected``
+    pooled into one, the usual validity rule).
+
+    Args:
+        samples: ``(n, B, 2)`` model samples at the ``B`` conditions ``s (B, 2)``, ``a (B, 1)``.
+
+    Returns:
+        ``chi2`` and ``p_value`` per condition (lists), ``median_p``, ``frac_p_below_0.01``, the mean total
+        variation distance ``tv`` between the observed and exact proportions, ``off_ring`` (fraction of
+        samples off every disc), and ``modes_hit`` (fraction of the blobs of weight >= 0.05 that received
+        at least one sample).
+    """
+    x = samples.detach().to(torch.float64)
+    n, b = x.shape[:2]
+    w = world.successor_weights(s, a, gamma)  # (B, N)
+    node = world.node(x)  # (n, B)
+    d2 = ((x - world.centres[node]) ** 2).sum(-1)
+    on = d2 <= world.config.noise_radius**2
+    counts = torch.zeros_like(w)
+    for j in range(b):
+        counts[j] = torch.bincount(node[on[:, j], j], minlength=w.shape[1]).to(torch.float64)
+    chi2, p = [], []
+    for j in range(b):
+        m = counts[j].sum()
+        expected = w[j] * m
+        big = expected >= min_expected
+        obs_cells = torch.cat([counts[j][big], counts[j][~big].sum().reshape(1)])
+        exp_cells = torch.cat([expected[big], expected[~big].sum().reshape(1)])
+        if float(exp_cells[-1]) < min_expected:  # too little pooled mass for a cell of its own: merge it
+            obs_cells, exp_cells = obs_cells[:-1].clone(), exp_cells[:-1].clone()
+            obs_cells[-1] += counts[j][~big].sum()
+            exp_cells[-1] += expected[~big].sum()
+        stat, pv = scipy.stats.chisquare(obs_cells.numpy(), exp_cells.numpy())
+        chi2.append(float(stat))
+        p.append(float(pv))
+    props = counts / counts.sum(1, keepdim=True).clamp_min(1)
+    heavy = w >= 0.05
+    p_t = torch.tensor(p)
+    return {"chi2": chi2, "p_value": p, "median_p": float(p_t.median()),
+            "frac_p_below_0.01": float((p_t < 0.01).double().mean()),
+            "tv": float(0.5 * (props - w).abs().sum(1).mean()), "off_ring": float(1 - on.double().mean()),
+            "modes_hit": float(((counts > 0) & heavy).sum() / heavy.sum())}

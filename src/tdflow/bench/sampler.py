@@ -1,0 +1,129 @@
+"""``tdflow bench sampler``: the diffusion samplers with a *perfect* model.
+
+The project's DDIM code is run with the exact noise predictor ``eps*`` of known distributions, so its
+error is the sampler's alone, separate from anything learned:
+
+* 1-D Gaussians ``N(1.5, sigma^2)`` for several ``sigma`` (in the GHM's standardised units, where the
+  data's std is 1), ``eps*`` in closed form;
+* the linear-Gaussian world's successor measures (a mixture of Gaussians per condition, standardised
+  with the world's dataset statistics as a GHM is), ``eps*`` from
+  :func:`tdflow.eval.exact.gaussian_mixture_eps`.
+
+For each sampler setting (spacing x order x steps) it prints the ratio of the sample variance to the true
+variance (the trace of the covariance for the world), with the sampling noise of that ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from tdflow.cliargs import discount, int_list, positive_int
+from tdflow.envs.toy import LinearGaussianWorld
+from tdflow.eval.exact import evaluation_points, gaussian_mixture_eps
+from tdflow.paths.schedules import SCHEDULES, SPACINGS, VPSchedule
+from tdflow.paths.solvers import EpsFn, ddim_sample
+from tdflow.progress import progress_bar
+
+SIGMAS = (0.03, 0.1, 0.3, 1.0)
+
+
+def gaussian_eps(schedule: VPSchedule, mu: float, sigma: float) -> EpsFn:
+    """``eps*`` of ``N(mu, sigma^2)`` per coordinate: ``sqrt(1-ab) (x - sqrt(ab) mu) / (ab sigma^2 + 1 - ab)``."""
+    def eps(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        ab = schedule.alpha_bar(tau)[:, None]
+        return (1 - ab).sqrt() * (x - ab.sqrt() * mu) / (ab * sigma**2 + 1 - ab)
+    return eps
+
+
+def settings(spacings: list[str], orders: list[int], steps: tuple[int, ...] | list[int]) -> list[tuple[str, int, int]]:
+    return [(sp, o, n) for sp in spacings for o in orders for n in steps]
+
+
+def run_sampler_bench(schedule: VPSchedule, configs: list[tuple[str, int, int]], samples: int, conditions: int,
+                      gamma: float, seed: int, progress: bool = True) -> dict:
+    """Variance ratios of every sampler setting, on the 1-D Gaussians and the world's successor measures."""
+    g = torch.Generator().manual_seed(seed)
+    noise_1d = torch.randn(samples, 1, generator=g, dtype=torch.float64)
+    world = LinearGaussianWorld()
+    data = world.dataset(100_000, seed=seed)
+    both = torch.cat([data.obs, data.next_obs]).double()
+    mean, std = both.mean(0), both.std(0)
+    s, a = evaluation_points(world, conditions, torch.Generator().manual_seed(10_000 + seed))
+    log_w, means, covs = world.successor_mixture(s, a, gamma)
+    _, cov_true = world.successor_moments(s, a, gamma)
+    covs_n = covs / (std[:, None] * std[None, :])
+    noise_w = torch.randn(conditions, samples, world.state_dim, generator=g, dtype=torch.float64)
+    rows = []
+    bar = progress_bar(total=len(configs) * (len(SIGMAS) + conditions), desc="sampler bench", unit="run",
+                       disable=not progress)
+    for spacing, order, n in configs:
+        row: dict = {"spacing": spacing, "order": order, "steps": n, "gaussian": {}, "world": []}
+        for sigma in SIGMAS:
+            x = ddim_sample(gaussian_eps(schedule, 1.5, sigma), noise_1d, schedule, n, spacing=spacing, order=order)
+            row["gaussian"][str(sigma)] = float(x.var()) / sigma**2
+            bar.update()
+        for b in range(conditions):
+            eps = gaussian_mixture_eps(log_w, (means[b] - mean) / std, covs_n, schedule)
+            x = ddim_sample(eps, noise_w[b], schedule, n, spacing=spacing, order=order) * std + mean
+            row["world"].append(float(torch.cov(x.T).trace() / cov_true[b].trace()))
+            bar.update()
+        w = torch.tensor(row["world"])
+        row["world_mean"], row["world_min"], row["world_max"] = float(w.mean()), float(w.min()), float(w.max())
+        rows.append(row)
+    bar.close()
+    return {"schedule": schedule.kind, "samples": samples, "conditions": conditions, "gamma": gamma, "seed": seed,
+            "ratio_noise_sd": math.sqrt(2 / (samples - 1)), "rows": rows}
+
+
+def format_table(result: dict) -> str:
+    head = " ".join(f"{'s=' + k:>7s}" for k in map(str, SIGMAS))
+    lines = [f"sample variance / true variance, schedule {result['schedule']}, {result['samples']} samples "
+             f"(noise sd of a ratio ~{result['ratio_noise_sd']:.3f}); world: linear-gaussian, gamma "
+             f"{result['gamma']}, {result['conditions']} conditions",
+             f"{'spacing':8s} {'order':>5s} {'steps':>5s} {head}  {'world mean':>10s} {'min':>6s} {'max':>6s}"]
+    for r in result["rows"]:
+        gauss = " ".join(f"{r['gaussian'][str(s)]:7.3f}" for s in SIGMAS)
+        lines.append(f"{r['spacing']:8s} {r['order']:5d} {r['steps']:5d} {gauss}  {r['world_mean']:10.3f} "
+                     f"{r['world_min']:6.3f} {r['world_max']:6.3f}")
+    return "\n".join(lines)
+
+
+def _csv_of(kind, choices=None):
+    def parse(text: str):
+        items = [kind(v) for v in text.split(",") if v]
+        for v in items:
+            if choices is not None and v not in choices:
+                raise argparse.ArgumentTypeError(f"{v!r} is not one of {', '.join(map(str, choices))}")
+        if not items:
+            raise argparse.ArgumentTypeError("empty list")
+        return items
+    return parse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--spacings", type=_csv_of(str, SPACINGS), default=list(SPACINGS),
+                   help=f"comma list of grid spacings (default {','.join(SPACINGS)})")
+    p.add_argument("--orders", type=_csv_of(int, (1, 2)), default=[1, 2], help="comma list of solver orders (default 1,2)")
+    p.add_argument("--steps", type=int_list(), default=(20,), help="comma list of step counts (default 20)")
+    p.add_argument("--schedule", default="linear", choices=SCHEDULES, help="the VP schedule (default linear)")
+    p.add_argument("--samples", type=positive_int, default=16_384, help="samples per distribution (default 16384)")
+    p.add_argument("--conditions", type=positive_int, default=8, help="world conditions (default 8)")
+    p.add_argument("--gamma", type=discount, default=0.95, help="the world's discount (default 0.95)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the noise and the conditions (default 0)")
+    p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(1)
+    result = run_sampler_bench(VPSchedule(kind=args.schedule), settings(args.spacings, args.orders, args.steps),
+                               args.samples, args.conditions, args.gamma, args.seed)
+    print(format_table(result))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=1))
+    return 0
