@@ -26,9 +26,11 @@ from tdflow.runs.executors import LocalExecutor, RayExecutor, make_executor
 
 ray = pytest.importorskip("ray")
 
-# Long enough (a checkpoint every 5 of 60 steps) that a worker can be killed after its first checkpoint.
+# TD-CFM's row long enough (a checkpoint every 5 of 40 steps) that its worker can be killed after its first
+# checkpoint; the GAN's row (10 steps) runs beside it and must not be disturbed.
 KILL_PRESET = dataclasses.replace(get_preset("table1", "tiny"), methods=("td-cfm", "gan"), seeds=1,
-                                  ghm_overrides=(("steps", 60), ("log_every", 5)))
+                                  ghm_overrides=(("steps", 40), ("log_every", 5)),
+                                  method_overrides=(("gan", (("steps", 10),)),))
 KILLED = "maze-loop__td-cfm__g0.99__s0"
 # What a row computes (everything but when, where and how long).
 SAME = ("key", "metrics", "per_start", "effective_discount", "ghm_meta", "train_fingerprint", "eval", "inputs",
@@ -55,7 +57,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 @pytest.fixture(scope="module")
 def local_ray() -> Any:
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR", configure_logging=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="ERROR", configure_logging=False)
     yield ray
     ray.shutdown()
 

@@ -184,7 +184,8 @@ class RayExecutor:
         if ray.is_initialized():
             return ray, False
         try:
-            ray.init(address=self.address, include_dashboard=False, log_to_driver=True,
+            # "local": a new instance of its own, even where `ray start` left one this process could join
+            ray.init(address=self.address or "local", include_dashboard=False, log_to_driver=True,
                      logging_level=logging.WARNING, configure_logging=True)
         except (ConnectionError, ValueError, RuntimeError) as e:
             raise TdflowError(f"--executor ray: cannot reach Ray at {self.address or 'a new local instance'} "
