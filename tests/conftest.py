@@ -1,9 +1,20 @@
+import atexit
 import os
+import shutil
+import tempfile
 
 import pytest
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "disable")
+# The caches that default to the home folder (~/.cache/tdflow: ground truths, read-only datasets' arrays) or to
+# the working directory (runs/cache) go to a folder of this test process instead, so that no test reads
+# what an earlier run left there and the pytest-xdist workers of `make test` never share a cache.
+# (A worker inherits the controller's folder, marked by TDFLOW_TEST_CACHE, and makes its own; a TDFLOW_CACHE
+# set by the user is kept.)
+if os.environ.get("TDFLOW_CACHE", "") in ("", os.environ.get("TDFLOW_TEST_CACHE")):
+    os.environ["TDFLOW_CACHE"] = os.environ["TDFLOW_TEST_CACHE"] = tempfile.mkdtemp(prefix="tdflow-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["TDFLOW_CACHE"], True)
 # TrainConfig.amp defaults to "auto", which probes the CPU's bf16 speed: force fp32 so every test trains in
 # the same precision on every machine (tests/core/test_amp_auto.py unsets it to test the probe itself).
 os.environ.setdefault("TDFLOW_AMP_PROBE", "none")
