@@ -54,7 +54,9 @@ def test_cli_refuses_before_any_work(tmp_path: Path, capsys: pytest.CaptureFixtu
     out = tmp_path / "r"
     for argv in (["run", "table1", "--preset", "tiny", "--set", "lr=-2", "--out", str(out)],
                  ["bench", "quality", "--preset", "tiny", "--set", "widths=oops", "--out", str(out)],
-                 ["bench", "exact", "--set", "nope=1"]):
+                 ["bench", "exact", "--set", "nope=1"],
+                 ["bench", "accuracy", "--preset", "tiny", "--set", "lr=-1", "--out", str(out)],
+                 ["bench", "horizon", "--set", "widths=3"]):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("tdflow: error: ") and "\n" not in err, err

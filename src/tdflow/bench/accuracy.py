@@ -25,26 +25,19 @@ from typing import Any
 
 import numpy as np
 
+from tdflow.cliargs import parse_set
 from tdflow.errors import TdflowError
+from tdflow.experiments.presets import get_preset as get_experiment_preset
+from tdflow.training.settings import check_settings
 
 # The paper's maze-loop TD²-CFM row (Table 11): what the scaling figure extrapolates to.
 PAPER_TARGETS: dict[str, float] = {"emd": 0.020, "mse_v": 1.75}
 
 
 def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """``FIELD=VALUE`` strings -> overrides; values are JSON where they parse (``0.1``, ``[256, 256]``,
-    ``null``, ``true``), else strings (``cosine``). Lists become tuples (config fields are tuples)."""
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise TdflowError(f"--set takes FIELD=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            val: Any = json.loads(v)
-        except json.JSONDecodeError:
-            val = v
-        out[k.strip()] = tuple(val) if isinstance(val, list) else val
-    return out
+    """``FIELD=VALUE`` strings -> overrides (:func:`tdflow.cliargs.parse_set`: values are JSON where they parse,
+    lists become tuples, else strings)."""
+    return parse_set(items)
 
 
 def milestones(spec: str, steps: int) -> list[int]:
@@ -416,6 +409,9 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError("--gt-seed 0 are the protocol's evaluation starts; tune on others (default 1), or pass "
                           "--protocol-starts for a final report")
     overrides = parse_overrides(args.set)
+    exp = get_experiment_preset(args.experiment, args.preset)
+    # the settings tdflow.train will get, checked before the data, policy and ground truth are prepared
+    check_settings(exp.ghm_preset, args.method, {**exp.row_overrides(args.method, exp.variants[0]), **overrides})
     name = args.name or ("default" if not overrides else ",".join(f"{k}={v}" for k, v in overrides.items()))
     try:
         seeds = [int(s) for s in str(args.seeds).split(",") if s.strip()]

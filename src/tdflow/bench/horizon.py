@@ -32,9 +32,11 @@ import torch
 from torch import nn
 
 import tdflow
+from tdflow.cliargs import parse_set
 from tdflow.envs.toy import LinearGaussianWorld
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.progress import progress_bar
+from tdflow.training.settings import check_settings
 
 
 @dataclass(frozen=True)
@@ -63,6 +65,8 @@ class HorizonConfig:
     timing_repeats: int = 3
     """Each estimate is timed this many times (the best is reported; the error is the first's)."""
     seed: int = 0
+    ghm_settings: tuple[tuple[str, Any], ...] = ()
+    """``--set`` overrides of the GHM's training (applied after the settings above)."""
 
 
 def bump_reward(center: torch.Tensor, sigma: float) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -150,11 +154,12 @@ def run_horizon(cfg: HorizonConfig, progress: bool = True) -> dict:
 
     t0 = time.perf_counter()
     w = cfg.width
+    settings: dict[str, Any] = dict(batch_size=cfg.batch_size, widths=(w, w), cond_widths=(w,), time_freq_dim=64,
+                                    time_widths=(64,), train_ode_steps=cfg.ghm_train_ode_steps,
+                                    horizon_warmup=cfg.horizon_warmup, gamma_start=cfg.gamma_start)
+    settings.update(cfg.ghm_settings)  # --set comes last
     ghm = tdflow.train(data, world.policy, method="td2-cfm", gamma=gamma, steps=cfg.ghm_steps, seed=cfg.seed,
-                       device="cpu", preset="cpu", progress=progress, batch_size=cfg.batch_size,
-                       widths=(w, w), cond_widths=(w,), time_freq_dim=64, time_widths=(64,),
-                       train_ode_steps=cfg.ghm_train_ode_steps, horizon_warmup=cfg.horizon_warmup,
-                       gamma_start=cfg.gamma_start)
+                       device="cpu", preset="cpu", progress=progress, **settings)
     ghm_train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     model = train_dynamics(data, cfg.model_steps, w, cfg.batch_size, cfg.seed, progress)
@@ -221,6 +226,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=d.seed, help=f"seed of data, training and estimates (default {d.seed})")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--json", type=Path, default=None, help="write the result as JSON here")
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override one setting of the GHM (TD²-CFM) on top of the flags above, checked as "
+                        "tdflow.train checks it, e.g. --set lr=1e-4 (repeatable)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -238,7 +246,11 @@ def run(args: argparse.Namespace) -> int:
                         model_steps=args.model_steps, width=args.width,
                         batch_size=args.batch_size,
                         eval_points=args.eval_points, samples=args.samples, true_samples=args.true_samples,
-                        horizons=horizons, seed=args.seed)
+                        horizons=horizons, seed=args.seed, ghm_settings=tuple(parse_set(args.settings).items()))
+    for reserved in ("steps", "seed", "gamma", "method", "preset"):
+        if reserved in dict(cfg.ghm_settings):
+            raise TdflowError(f"--set {reserved}=...: not a setting of this bench's GHM (see --help)")
+    check_settings("cpu", "td2-cfm", dict(cfg.ghm_settings))  # as tdflow.train checks it, before any work
     result = run_horizon(cfg)
     print(format_table(result))
     if args.json:
