@@ -219,6 +219,7 @@ def report_lines(out: Path, preset: ExperimentPreset) -> tuple[list[str], list[d
                      f"BCa interval over seeds]; with fewer than 3 seeds the values and no interval.")
     lines += ["", "| method | n | EMD (W1) | NLL | MSE(V) |", "|---|---|---|---|---|"]
     means: dict[str, float] = {}
+    cis: dict[str, Any] = {}
     for m in dict.fromkeys(r["method"] for r in recs):
         cells = []
         sel = [r for r in recs if r["method"] == m]
@@ -227,6 +228,7 @@ def report_lines(out: Path, preset: ExperimentPreset) -> tuple[list[str], list[d
             cells.append(bootstrap_ci(vals).format(with_n=False) if len(vals) else "—")
             if k == "mse_v" and len(vals):
                 means[m] = float(vals.mean())
+                cis[m] = bootstrap_ci(vals)
         lines.append(f"| {m} | {len(sel)} | " + " | ".join(cells) + " |")
     lines += ["", "Per seed:", "", "| method | seed | EMD (W1) | NLL | MSE(V) | V̂ mean | V_MC mean | train s | eval s |",
               "|---|---|---|---|---|---|---|---|---|"]
@@ -236,8 +238,14 @@ def report_lines(out: Path, preset: ExperimentPreset) -> tuple[list[str], list[d
     if "td2-cfm" in means and "td-cfm" in means:
         a, b = means["td2-cfm"], means["td-cfm"]
         ratio = f"; ratio TD-CFM / TD²-CFM = {b / a:.3g}" if a > 0 else ""
+        x, y = cis["td2-cfm"], cis["td-cfm"]
+        if x.has_interval and y.has_interval:
+            sep = ("the 95 % intervals are disjoint" if x.hi < y.lo or y.hi < x.lo
+                   else "the 95 % intervals overlap, so the seeds do not separate the two")
+        else:
+            sep = "no intervals (fewer than 3 seeds)"
         lines += ["", f"Acceptance: TD²-CFM's mean MSE(V) {a:.4g} {'<' if a < b else '>='} TD-CFM's {b:.4g} "
-                      f"({'met' if a < b else 'NOT met'}{ratio})."]
+                      f"({'met' if a < b else 'NOT met'}{ratio}); {sep}."]
     return lines, recs
 
 
