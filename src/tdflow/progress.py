@@ -152,6 +152,7 @@ def progress_bar(iterable: Iterable[Any] | None = None, *, file: IO[str] | None 
     """
     stream = file if file is not None else sys.stderr
     if not disable and is_terminal(stream):
+        # start-up cost: tqdm.auto probes for IPython; only a terminal needs it
         from tqdm.auto import tqdm
 
         return tqdm(iterable, file=stream, **kwargs)

@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from tdflow.config import get_preset
 from tdflow.errors import TdflowError, brief
 
 FORMAT_VERSION = 1
@@ -29,8 +30,6 @@ def resume_cadence(preset: str, overrides: dict[str, Any], parts: int = 20) -> d
     The Trainer saves only on logged steps (where it has checked the losses are finite), so the cadence
     is a multiple of the run's ``log_every``. Returns ``{"checkpoint_every": n}`` to pass to ``tdflow.train``.
     """
-    from tdflow.config import get_preset
-
     base = get_preset(preset)
     steps, log_every = int(overrides.get("steps", base.steps)), int(overrides.get("log_every", base.log_every))
     return {"checkpoint_every": log_every * max(1, round(steps / parts / log_every))}

@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from tdflow.cliargs import out_dir
 from tdflow.errors import TdflowError
 
 if TYPE_CHECKING:
@@ -96,6 +97,7 @@ class Logger:
                 tmp.write_text("".join(kept))
                 tmp.replace(path)
             if self.tensorboard:
+                # start-up cost: tensorboard loads slowly and only logging with --tensorboard needs it
                 from torch.utils.tensorboard import SummaryWriter
 
                 # purge_step: TensorBoard discards earlier files' events at steps >= it.
@@ -188,8 +190,6 @@ def make_logger(log_dir: str | os.PathLike | None = None, logger: Logger | None 
 
 def add_logging_arguments(parser: argparse.ArgumentParser, default: str) -> None:
     """``--log-dir`` and ``--wandb`` for a training command (``default``: where its logs go without --log-dir)."""
-    from tdflow.cliargs import out_dir
-
     parser.add_argument("--log-dir", type=out_dir, default=None,
                         help=f"training curves: metrics.csv and a TensorBoard event file (default {default})")
     parser.add_argument("--wandb", default=None, metavar="PROJECT",

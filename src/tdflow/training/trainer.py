@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import copy
 import math
+import shutil
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -65,9 +67,6 @@ def horizon_schedule(gamma: float, step: int, steps: int, warmup: float, gamma_s
 def can_compile(device: torch.device) -> bool:
     """Whether ``torch.compile`` can build kernels here: on CPU Inductor needs a C++ compiler. Without one,
     ``TrainConfig.compile`` falls back to eager training with a warning (same numbers, slower)."""
-    import shutil
-    import warnings
-
     if device.type != "cpu" or any(shutil.which(c) for c in ("c++", "g++", "clang++")):
         return True
     warnings.warn("TrainConfig.compile: no C++ compiler (c++/g++/clang++) on PATH, so torch.compile cannot "
