@@ -3,9 +3,10 @@
 Thresholds were fixed before the first run and are never loosened:
 - TD²-CFM's EMD to the exact successor measure is below 1/4 of the one-step predictor's and below
   1/2 of the best constant Gaussian's (that weak model itself beats the one-step predictor);
-- at an equal budget TD²-CFM's EMD is below TD-CFM's;
-- TD²-DD (tdflow's default diffusion formulation) meets the same EMD bar as TD²-CFM (below 1/4 of the
-  one-step predictor's) and its KL/dim is below 0.5 (the paper's formulation measured 2.3 at 2,500 steps).
+- at an equal budget TD²-CFM's EMD is below TD-CFM's.
+
+The diffusion methods' learning test is `test_exact_worlds_diffusion.py` (its own file, so the two
+fixtures train in parallel under pytest-xdist).
 """
 
 import pytest
@@ -19,7 +20,7 @@ NET = dict(widths=(64, 64), cond_widths=(64,), time_freq_dim=32, time_widths=(32
 def result():
     cfg = ExactBenchConfig(world="linear-gaussian", gamma=0.95, steps=1500, dataset_size=50_000, eval_points=16,
                            eval_samples=256, seed=0, preset="cpu")
-    out = run_exact(cfg, ["td2-cfm", "td-cfm", "td2-dd"], progress=False, **NET)
+    out = run_exact(cfg, ["td2-cfm", "td-cfm"], progress=False, **NET)
     print("\n" + format_table(out))  # shown with `pytest -s` (and on failure)
     return out
 
@@ -37,9 +38,3 @@ def test_td2_cfm_beats_td_cfm_at_equal_budget(result):
     assert rows["td2-cfm"]["emd"] < rows["td-cfm"]["emd"], rows
     assert rows["td2-cfm"]["kl_per_dim"] < rows["td-cfm"]["kl_per_dim"], rows
 
-
-def test_td2_dd_learns_the_successor_measure(result):
-    b = result["baselines"]
-    dd = next(r for r in result["rows"] if r["method"] == "td2-dd")
-    assert dd["emd"] < 0.25 * b["one_step"], (dd, b)
-    assert dd["kl_per_dim"] < 0.5, dd

@@ -120,6 +120,14 @@ def format_table(result: dict) -> str:
         kl = f"{r['kl_per_dim']:.4f}" if "kl_per_dim" in r else "—"
         lines.append(f"{r['method']:10s} {kl:>9s} {r['emd']:9.4f} {r['emd_ratio_one_step']:13.3f} "
                      f"{r['ema']:7.4f} {r['train_seconds']:8.1f} {r['train_cpu_seconds']:7.1f}")
+    if any("modes" in r for r in result["rows"]):
+        lines.append(f"ring modes: {'method':10s} {'TV':>6s} {'off ring':>8s} {'modes hit':>9s} {'p<0.01':>7s} "
+                     f"{'median p':>9s}  (chi-square per condition against the exact blob weights)")
+        for r in result["rows"]:
+            if "modes" in r:
+                m = r["modes"]
+                lines.append(f"            {r['method']:10s} {m['tv']:6.3f} {m['off_ring']:8.3f} {m['modes_hit']:9.2f} "
+                             f"{m['frac_p_below_0.01']:7.2f} {m['median_p']:9.2g}")
     return "\n".join(lines)
 
 
