@@ -12,6 +12,7 @@ Public API::
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 _LAZY = {
@@ -40,8 +41,6 @@ __all__ = list(_LAZY)
 def __getattr__(name: str) -> Any:
     # Lazy, so that reading episode files does not import torch or dm_control.
     if name in _LAZY:
-        import importlib
-
         module, attr = _LAZY[name]
         return getattr(importlib.import_module(module), attr)
     raise AttributeError(f"module 'tdflow.data' has no attribute {name!r}")

@@ -4,6 +4,7 @@ point mazes ``--algo oracle-noisy|explore`` (OGBench's data recipe, docs/ogbench
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ import torch
 from tdflow.cliargs import nonneg_int, out_dir, positive_int
 from tdflow.data import envs_adapter as ea
 from tdflow.data.collect import ALGOS, OGBENCH_ALGOS, CollectConfig, collect
+from tdflow.data.coverage import dataset_coverage, format_fractions
 from tdflow.data.rnd import PRESETS, RNDConfig
 from tdflow.errors import TdflowError
 from tdflow.training.logging import Logger, add_logging_arguments
@@ -58,8 +60,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"collector throughput: {result.steps_per_s:.0f} env steps/s overall ({result.wall_s:.1f} s); "
           f"simulator only ({args.domain}): {result.sim_steps_per_s:.0f} steps/s")
     if args.domain == "maze":
-        from tdflow.data.coverage import dataset_coverage, format_fractions
-
         fractions, fig = dataset_coverage(out, out / "coverage.png")
         print(f"coverage (visited fraction of 0.02 m cells per room): {format_fractions(fractions)}")
         print(f"figure: {fig}")
@@ -90,8 +90,6 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 
 def _add_coverage(out: Path, fractions: dict[str, float]) -> None:
-    import json
-
     meta_path = out / "metadata.json"
     meta = json.loads(meta_path.read_text())
     meta["coverage"] = {"cell": 0.02, "rooms": fractions}

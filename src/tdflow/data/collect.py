@@ -21,8 +21,10 @@ from typing import Any
 import numpy as np
 import torch
 
+import tdflow
 from tdflow.data import envs_adapter as ea
 from tdflow.data.exorl import make_episode, write_episode
+from tdflow.data.ogbench import collect_ogbench
 from tdflow.data.rnd import EpisodeReplay, RNDAgent, RNDConfig, get_preset
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
@@ -78,8 +80,6 @@ class CollectResult:
 
 def versions() -> dict[str, str]:
     """Versions of the libraries that define the data (MuJoCo drift makes datasets version-bound)."""
-    import tdflow
-
     out = {"tdflow": tdflow.__version__, "python": platform.python_version()}
     for dist in ("mujoco", "dm-control", "torch", "numpy"):
         try:
@@ -160,8 +160,6 @@ def collect(cfg: CollectConfig, progress: bool = True, log_dir: str | Path | Non
     ``log_dir``, or ``logger``; neither: none).
     """
     if cfg.domain in ea.OGBENCH_DOMAINS:
-        from tdflow.data.ogbench import collect_ogbench
-
         return collect_ogbench(cfg, progress)
     _check(cfg)
     out = Path(cfg.out)

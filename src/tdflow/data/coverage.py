@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from tdflow.cliargs import out_file, positive_float
+from tdflow.data.dataset import load
 from tdflow.errors import TdflowError
 
 HALF = 0.3  # outer box half-size
@@ -67,11 +68,17 @@ def room_coverage(positions: np.ndarray, cell: float = 0.02) -> tuple[dict[str, 
 
 def plot_coverage(counts: np.ndarray, fractions: dict[str, float], path: str | Path, title: str) -> Path:
     """Write the visit histogram (log colour scale) with the walls drawn, to ``path`` (PNG)."""
+    # start-up cost: matplotlib, only for the figure
     import matplotlib
 
     matplotlib.use("Agg")
+    # start-up cost: matplotlib, only for the figure
     import matplotlib.pyplot as plt
+
+    # start-up cost: matplotlib, only for the figure
     from matplotlib.colors import LogNorm
+
+    # start-up cost: matplotlib, only for the figure
     from matplotlib.patches import Rectangle
 
     fig, ax = plt.subplots(figsize=(5.6, 5))
@@ -99,8 +106,6 @@ def plot_coverage(counts: np.ndarray, fractions: dict[str, float], path: str | P
 def dataset_coverage(path: str | Path, out: str | Path | None = None, cell: float = 0.02,
                      progress: bool = True) -> tuple[dict[str, float], Path | None]:
     """Coverage of a maze dataset folder: per-room fractions, and the figure written to ``out``."""
-    from tdflow.data.dataset import load
-
     ds = load(path, domain="maze", progress=progress)
     # s' of every transition plus the reset states: every state the dataset holds.
     first = ds.obs[np.asarray(ds.step) == 1, :2]

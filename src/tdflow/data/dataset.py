@@ -112,9 +112,10 @@ class OfflineDataset:
 
     def transitions(self) -> Any:
         """All transitions as ``tdflow.Transitions(state, action, next_state)`` (GHM states)."""
+        # start-up cost: torch (here and through tdflow.types); reading a dataset's arrays needs none
         import torch
 
-        from tdflow.types import Transitions
+        from tdflow.types import Transitions  # start-up cost: torch
 
         # np.array copies: the memmaps are read-only, and torch wants writable memory
         arrays = (self.state, self.action, self.next_state)

@@ -25,6 +25,7 @@ EXORL_DOMAINS: dict[str, str] = {"point_mass_maze": "maze", "maze": "maze", "wal
 
 
 def _envs() -> Any:
+    # start-up cost: tdflow.envs loads MuJoCo and dm_control; reading data needs neither
     import tdflow.envs
 
     return tdflow.envs
@@ -91,6 +92,7 @@ def throughput(domain: str, steps: int = 2000) -> float:
 def envs_hash() -> str:
     """Short hash of the ``tdflow.envs`` sources and assets; derived caches (GHM states, relabelled
     rewards) carry it in their names, so a change to a reward or state definition invalidates them."""
+    # start-up cost: tdflow.envs loads MuJoCo and dm_control; reading data needs neither
     import tdflow.envs
 
     root = Path(tdflow.envs.__file__).parent

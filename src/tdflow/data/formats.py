@@ -37,6 +37,9 @@ from typing import Any
 
 import numpy as np
 
+from tdflow.data.dataset import load
+from tdflow.data.exorl import find_buffer, is_episode_file, is_urlb_name
+from tdflow.data.ogbench import looks_like_ogbench, read_ogbench
 from tdflow.errors import TdflowError, brief
 
 FORMATS: tuple[str, ...] = ("exorl", "urlb", "npz", "parquet", "minari", "ogbench")
@@ -111,8 +114,6 @@ def _minari_data_dir(p: Path) -> Path | None:
 
 def detect_format(path: str | Path) -> str:
     """The format of ``path`` (see the module docstring); one line when it is none of them."""
-    from tdflow.data.exorl import find_buffer, is_episode_file, is_urlb_name
-
     p = Path(path)
     if not p.exists():
         raise TdflowError(f"{p}: no such file or folder")
@@ -138,8 +139,6 @@ def detect_format(path: str | Path) -> str:
 
 def _is_ogbench_file(p: Path) -> bool:
     """Whether a ``.npz``'s arrays are OGBench's dataset layout (read from the archive's names only)."""
-    from tdflow.data.ogbench import looks_like_ogbench
-
     try:
         with zipfile.ZipFile(p) as z:
             names = [n.removesuffix(".npy") for n in z.namelist()]
@@ -166,8 +165,6 @@ def read_data(path: str | Path, *, format: str = "auto", task: str | None = None
     if fmt == "parquet":
         return read_parquet(path)
     if fmt == "ogbench":
-        from tdflow.data.ogbench import read_ogbench
-
         return read_ogbench(path)
     return read_minari(path)
 
@@ -180,6 +177,7 @@ def load_any(path: str | Path, *, format: str = "auto", task: str | None = None,
 
 # ---------------------------------------------------------------------------------------------- checks
 def _transitions(where: Path | str, obs: Any, action: Any, next_obs: Any) -> Any:
+    # start-up cost: torch; reading the arrays needs none
     from tdflow.types import Transitions
 
     try:
@@ -393,8 +391,6 @@ def read_minari(path: str | Path) -> LoadedData:
 
 # ---------------------------------------------------------------------------------------------- episodes
 def _read_episodes(path: Path, fmt: str, task: str | None, domain: str | None, progress: bool) -> LoadedData:
-    from tdflow.data.dataset import load
-
     ds = load(path, task=task, domain=domain, progress=progress)
     return LoadedData(ds.transitions(), fmt, path, np.array(ds.reward, np.float32),
                       np.asarray(ds.discount) == 0, ds.domain)

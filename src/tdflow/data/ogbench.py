@@ -33,12 +33,15 @@ import time
 import zipfile
 import zlib
 from dataclasses import dataclass
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tdflow.data.exorl import find_buffer, list_episodes, make_episode, read_episode, write_episode
 from tdflow.errors import TdflowError, brief
+from tdflow.progress import progress_bar
 
 ALGOS: tuple[str, ...] = ("oracle-noisy", "explore")
 REQUIRED: tuple[str, ...] = ("observations", "actions", "terminals")
@@ -55,6 +58,7 @@ class Recipe:
 
 
 def is_ogbench_domain(domain: str) -> bool:
+    # start-up cost: tdflow.envs loads MuJoCo and dm_control; reading data needs neither
     from tdflow.envs.ogbench import DOMAINS
 
     return domain in DOMAINS
@@ -109,9 +113,9 @@ class _Explorer:
 def collect_ogbench(cfg: Any, progress: bool = True, recipe: Recipe | None = None) -> Any:
     """Run the generator for ``cfg`` (a :class:`tdflow.data.collect.CollectConfig` of an OGBench domain)."""
     from tdflow.data.collect import CollectResult, versions
-    from tdflow.data.exorl import make_episode, write_episode
+
+    # start-up cost: tdflow.envs loads MuJoCo and dm_control; reading data needs neither
     from tdflow.envs import ogbench as og
-    from tdflow.progress import progress_bar
 
     recipe = recipe or Recipe()
     if cfg.algo not in ALGOS:
@@ -153,7 +157,6 @@ def collect_ogbench(cfg: Any, progress: bool = True, recipe: Recipe | None = Non
     wall = time.perf_counter() - start
     env.close()
     sim = og_throughput(cfg.domain, cfg.sim_steps) if cfg.sim_steps > 0 else None
-    from importlib.metadata import version
 
     meta = {"format": "exorl", "domain": cfg.domain, "env": f"{og.MAZES[cfg.domain]}-navigate-v0 (ogbench)",
             "algo": cfg.algo, "recipe": recipe.__dict__, "seed": cfg.seed, "steps": cfg.steps,
@@ -168,6 +171,7 @@ def collect_ogbench(cfg: Any, progress: bool = True, recipe: Recipe | None = Non
 
 def og_throughput(domain: str, steps: int = 2000, seed: int = 0) -> float:
     """Simulator steps/s of an OGBench maze under uniform random actions (episode resets included)."""
+    # start-up cost: tdflow.envs loads MuJoCo and dm_control; reading data needs neither
     from tdflow.envs.registry import throughput
 
     return throughput(domain, steps, seed)
@@ -252,8 +256,6 @@ def save_ogbench(path: str | Path, episodes_folder: str | Path) -> Path:
     """Write a tdflow episode folder (an OGBench domain's, from ``tdflow collect``) in OGBench's dataset layout:
     each episode's states ``s_0 .. s_L`` as rows, its actions ``a_0 .. a_{L-1}`` (the last row's action is
     zero: it starts no transition), ``terminals`` 1 on each last row, ``qpos`` and ``qvel``."""
-    from tdflow.data.exorl import find_buffer, list_episodes, read_episode
-
     obs, act, term, qpos, qvel = [], [], [], [], []
     for f in list_episodes(find_buffer(episodes_folder)):
         ep = read_episode(f)

@@ -21,6 +21,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 import numpy as np  # noqa: E402
 
 from tdflow.cliargs import nonneg_int, positive_int
+from tdflow.envs import domain_of, domains, ghm_state, make, reward_fn, task_names, throughput
 from tdflow.errors import TdflowError  # noqa: E402
 from tdflow.progress import progress_bar  # noqa: E402
 
@@ -50,8 +51,6 @@ def random_maze_state(rng: np.random.Generator) -> np.ndarray:
 def rollout(name: str, steps: int, episode_steps: int, seed: int) -> dict[str, np.ndarray]:
     """Random-policy rollout of ``steps`` steps: post-step obs (float32 and float64), physics, actions,
     simulator rewards, each with ``steps`` rows."""
-    from tdflow.envs import make
-
     env, rng = make(name, seed), np.random.default_rng(seed)
     per_episode = max(1, min(episode_steps, env.spec.episode_len))
     rec: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "obs64", "physics", "action", "reward")}
@@ -73,8 +72,6 @@ def rollout(name: str, steps: int, episode_steps: int, seed: int) -> dict[str, n
 
 def check_task(name: str, steps: int, episode_steps: int, seed: int) -> dict[str, float]:
     """Max |batched reward - simulator reward| over a random rollout of task ``name``."""
-    from tdflow.envs import domain_of, ghm_state, reward_fn
-
     domain, data, f = domain_of(name), rollout(name, steps, episode_steps, seed), reward_fn(name)
     s32 = ghm_state(domain, data["obs"], data["physics"])
     s64 = ghm_state(domain, data["obs64"], data["physics"])
@@ -87,8 +84,6 @@ def check_task(name: str, steps: int, episode_steps: int, seed: int) -> dict[str
 
 
 def _list() -> int:
-    from tdflow.envs import make, task_names
-
     print(f"{'task':30s} {'obs':>4s} {'act':>4s} {'phys':>5s} {'state':>6s} {'len':>5s}")
     for name in task_names():
         s = make(name).spec
@@ -97,8 +92,6 @@ def _list() -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tdflow.envs import domain_of, domains, task_names, throughput
-
     if not args.check:
         return _list()
     if args.steps < 1 or not 1 <= args.episode_steps <= 1000:

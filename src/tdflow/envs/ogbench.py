@@ -59,6 +59,7 @@ def split(name: str) -> tuple[str, str] | None:
 def require_ogbench() -> Any:
     """The ``ogbench`` module, or a one-line error naming the extra that installs it."""
     try:
+        # optional dependency: the ogbench extra
         import ogbench
     except ImportError:
         raise TdflowError("the OGBench worlds need the optional package 'ogbench': pip install 'tdflow[ogbench]'") from None
@@ -323,6 +324,7 @@ class WaypointPolicy:
 
     def __call__(self, obs: Any) -> Any:
         if type(obs).__module__.startswith("torch"):
+            # start-up cost: torch is imported only for torch inputs
             import torch
 
             a = self.act_np(obs.detach().cpu().double().numpy())

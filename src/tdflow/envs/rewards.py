@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from tdflow.envs import ogbench as og
+from tdflow.envs.dmc import Kinematics
 from tdflow.envs.tolerance import tolerance
 from tdflow.errors import TdflowError
 
@@ -55,6 +57,7 @@ def _where(cond: Any, a: Any, b: Any) -> Any:
     if isinstance(cond, (bool, np.bool_)):  # unbatched (simulator) path: no 0-d arrays
         return a if cond else b
     if _is_torch(cond):
+        # start-up cost: torch is imported only for torch inputs
         import torch
 
         return torch.where(cond, a, b)
@@ -221,8 +224,6 @@ DMC_REWARDS: dict[str, tuple[tuple[str, ...], Callable[[dict[str, np.ndarray]], 
 
 @cache
 def _kinematics(domain: str) -> Any:
-    from tdflow.envs.dmc import Kinematics
-
     return Kinematics(domain)
 
 
@@ -242,6 +243,7 @@ def _dmc_reward_fn(name: str) -> RewardFn:
         flat = arr.reshape(-1, kin.state_dim)
         r = np.asarray(reward(kin.quantities(flat, needs)), dtype=np.float64).reshape(arr.shape[:-1])
         if torch_in:
+            # start-up cost: torch is imported only for torch inputs
             import torch
 
             return torch.as_tensor(r, dtype=ref.dtype, device=ref.device)
@@ -264,7 +266,6 @@ def reward_fn(name: str, variant: str | None = None) -> RewardFn:
     from tdflow.envs.registry import resolve
 
     domain, task = resolve(name)
-    from tdflow.envs import ogbench as og
 
     if domain in og.DOMAINS:
         if variant not in (None, "default"):

@@ -52,6 +52,7 @@ _MATH = _MathOps()
 def _ops_for(x: Any) -> _Ops:
     """numpy ops for numpy / scalars, torch ops for torch tensors (torch is imported only if used)."""
     if type(x).__module__.startswith("torch"):
+        # start-up cost: torch is imported only for torch inputs
         import torch
 
         return _Ops(torch)

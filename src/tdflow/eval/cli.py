@@ -11,9 +11,11 @@ from typing import Any
 
 import numpy as np
 
+from tdflow import envs
 from tdflow.cliargs import discount, nonneg_int, out_dir, positive_int
 from tdflow.errors import TdflowError
 from tdflow.eval.ground_truth import DEFAULT_CACHE_DIR, ground_truth
+from tdflow.policies.io import load_policy
 
 
 class ConstantPolicy:
@@ -40,8 +42,6 @@ class UniformRandomPolicy:
 
 def resolve_policy(spec: str, task: str, seed: int) -> tuple[Callable[[Any], Any], str]:
     """``zero`` | ``random`` | ``const:a1,a2,...`` | a policy file path -> ``(policy, policy_id)``."""
-    from tdflow import envs
-
     action_dim = envs.make(task, seed=seed).spec.action_dim
     if spec == "zero":
         return ConstantPolicy(np.zeros(action_dim)), "zero"
@@ -58,10 +58,6 @@ def resolve_policy(spec: str, task: str, seed: int) -> tuple[Callable[[Any], Any
     path = Path(spec).expanduser()
     if not path.is_file():
         raise TdflowError(f"--policy {spec!r}: not zero/random/const:... and no such policy file")
-    try:
-        from tdflow.policies.io import load_policy
-    except ImportError:
-        raise TdflowError(f"--policy {spec}: loading trained policy files is not available yet") from None
     # The file's hash is part of the id, so retraining into the same path never reuses a stale cache.
     digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
     return load_policy(path, task=task), f"file:{path.name}:{digest}"

@@ -39,6 +39,8 @@ from torch.func import functional_call, grad, vmap
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.methods import get_method
 from tdflow.methods.base import Batch, Context, Method
+from tdflow.methods.flow import field_fn  # flow-only helper
+from tdflow.paths.solvers import midpoint
 from tdflow.progress import progress_bar
 
 if TYPE_CHECKING:
@@ -325,9 +327,6 @@ def path_curvature(target: nn.ModuleDict, batch: Batch, generator: torch.Generat
     ``t ~ U[0, 1)``: the squared difference between TD²-CFM's and TD-CFM(C)'s bootstrap regression
     targets at TD²-CFM's point, relative to the squared transport length.
     """
-    from tdflow.methods.flow import field_fn  # flow-only helper
-    from tdflow.paths.solvers import midpoint
-
     v = field_fn(cast("VectorField", target["field"]), batch.next_cond)
     n = batch.next_obs.shape[0]
     x_0 = torch.randn(batch.next_obs.shape, generator=generator)

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow import envs
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.eval.geometric import resample_trajectories
 from tdflow.progress import progress_bar
@@ -238,8 +239,6 @@ def rollout(task: str, policy: Policy, num_starts: int, horizon: int, seed: int 
         ``start_actions (S, da)``, ``trajectory (S, H+1, ds)`` GHM states ``S_0..S_H`` (float32) and
         ``sim_rewards (S, H)``.
     """
-    from tdflow import envs
-
     domain = envs.domain_of(task)  # unknown task names raise TdflowError here
     drawer = envs.make(task, seed=seed)
     spec = drawer.spec
@@ -277,8 +276,6 @@ def rollout(task: str, policy: Policy, num_starts: int, horizon: int, seed: int 
 def compute_ground_truth(key: GroundTruthKey, policy: Policy, keep_trajectory: bool = True,
                          progress: bool = True) -> GroundTruth:
     """Run the protocol for ``key`` (no cache). See :func:`ground_truth`."""
-    from tdflow import envs
-
     roll = rollout(key.task, policy, key.num_starts, key.horizon, key.seed, key.policy_id, progress)
     traj = roll["trajectory"]
     S, H1, ds = traj.shape
@@ -319,7 +316,6 @@ def ground_truth(task: str, policy: Policy, gamma: float, seed: int = 0, policy_
                          seed=int(seed), num_starts=_check_positive(num_starts, "num_starts"),
                          num_samples=_check_positive(num_samples, "num_samples"),
                          horizon=_check_positive(horizon, "horizon"))
-    from tdflow import envs
 
     envs.domain_of(key.task)  # validate the name before touching the cache
     path = None if cache_dir is None else Path(cache_dir).expanduser() / key.filename()

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow import envs
 from tdflow.errors import TdflowError
 from tdflow.eval.effective_discount import SCALARS as EFFECTIVE_SCALARS
 from tdflow.eval.effective_discount import effective_discount
@@ -158,8 +159,6 @@ def evaluate(ghm: Any, gt: GroundTruth, reward_fn: RewardFn | None = None, num_s
     if "mse_v" in metrics:
         assert model_samples is not None
         if reward_fn is None:
-            from tdflow import envs
-
             reward_fn = envs.reward_fn(gt.task)
         part = value_metrics(model_samples, gt, reward_fn)
         result["per_start"].update(part.pop("per_start"))
