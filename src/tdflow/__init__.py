@@ -5,6 +5,7 @@ The top-level names are imported lazily so that ``import tdflow`` stays cheap.
 
 from __future__ import annotations
 
+import importlib
 import os
 from typing import Any
 
@@ -25,8 +26,6 @@ __all__ = list(_LAZY) + ["__version__"]
 
 def __getattr__(name: str) -> Any:
     if name in _LAZY:
-        import importlib
-
         module, attr = _LAZY[name]
         return getattr(importlib.import_module(module), attr)
     raise AttributeError(f"module 'tdflow' has no attribute {name!r}")

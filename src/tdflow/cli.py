@@ -17,6 +17,10 @@ import importlib
 import os
 import sys
 
+from tdflow import __version__
+from tdflow.cliargs import OneLineParser, harden
+from tdflow.errors import TdflowError
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "tasks": ("tdflow.envs.cli", "list every task; --check compares batched rewards with the simulator"),
@@ -39,8 +43,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def _version() -> str:
-    from tdflow import __version__
-
     return f"tdflow {__version__}"
 
 
@@ -79,7 +81,6 @@ def _discard_stdout() -> None:
 def _main(argv: list[str] | None) -> int:
     os.environ.setdefault("MUJOCO_GL", "disable")  # never open a window; rendering is not used
     argv = sys.argv[1:] if argv is None else argv
-    from tdflow.errors import TdflowError
 
     top = build_parser()
     if argv and argv[0] in ("-V", "--version"):
@@ -95,7 +96,6 @@ def _main(argv: list[str] | None) -> int:
         return 0
     name = argv[0]
     module_name, help_ = COMMANDS[name]
-    from tdflow.cliargs import OneLineParser, harden
 
     module = importlib.import_module(module_name)
     parser = OneLineParser(prog=f"tdflow {name}", description=help_)

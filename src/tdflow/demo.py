@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -28,6 +29,16 @@ from typing import Any
 import torch
 
 from tdflow.cliargs import nonneg_int, out_dir, positive_int
+from tdflow.data.collect import CollectConfig, collect
+from tdflow.data.coverage import dataset_coverage, format_fractions
+from tdflow.errors import TdflowError
+from tdflow.experiments.figures import samples_figure
+from tdflow.experiments.presets import get_preset
+from tdflow.experiments.report import cells, load_rows, protocol_lines, results_table
+from tdflow.experiments.runner import run_experiment
+from tdflow.experiments.tables import ratio_lines
+from tdflow.policies import load_policy
+from tdflow.runs.cache import ensure_ground_truth, ensure_policy
 
 # 150k maze steps: ~4 min on an idle core. Measured on one RND run (seed 0): at 30k steps the bottom-right
 # room is 1% covered and TD3 cannot learn loops; at 150k every room is >= 94% covered (200k: >= 95%).
@@ -50,8 +61,6 @@ class DemoState:
 
 def step_data(st: DemoState) -> None:
     """Collect ``st.steps`` maze steps with RND (cpu preset) into ``out/data``, or reuse them."""
-    from tdflow.data.collect import CollectConfig, collect
-
     data = st.out / "data"
     meta_path = data / "metadata.json"
     if not st.fresh and meta_path.exists():
@@ -63,8 +72,6 @@ def step_data(st: DemoState) -> None:
             return
         raise_if_foreign(data)
     if st.fresh:
-        import shutil
-
         for sub in ("data", "cache", "run"):  # everything downstream of the data is stale too
             if (st.out / sub).exists():
                 shutil.rmtree(st.out / sub)
@@ -76,23 +83,18 @@ def step_data(st: DemoState) -> None:
 
 def raise_if_foreign(data: Path) -> None:
     """Refuse to overwrite a ``demo/data`` made with other settings unless ``--fresh`` is given."""
-    from tdflow.errors import TdflowError
-
     if data.exists() and any(data.rglob("episode_*.npz")):
         raise TdflowError(f"{data}: holds episodes from other settings or an unfinished run; pass --fresh to replace them")
 
 
 def step_coverage(st: DemoState) -> None:
     """Per-room visited fractions and ``out/coverage.png``."""
-    from tdflow.data.coverage import dataset_coverage, format_fractions
-
     fractions, fig = dataset_coverage(st.out / "data", st.out / "coverage.png")
     print(f"[coverage] {format_fractions(fractions)} -> {fig}")
     st.results["coverage"] = {"rooms": fractions, "figure": str(fig)}
 
 
 def _preset(st: DemoState):  # noqa: ANN202 - ExperimentPreset, imported lazily
-    from tdflow.experiments.presets import get_preset
 
     return get_preset("demo", st.preset)
 
@@ -102,8 +104,6 @@ TASK = "maze-loop"
 
 def step_policy(st: DemoState) -> None:
     """Train (or reuse) the TD3 policy of maze-loop on ``out/data``; print its return vs random."""
-    from tdflow.runs.cache import ensure_policy
-
     p = _preset(st)
     path, pid, info = ensure_policy(TASK, p.policy, st.out / "data", st.out / "cache", episodes=10)
     print(f"[policy] {path.name}: return {info['return_mean']:.1f} ± {info['return_std']:.1f} over "
@@ -113,9 +113,6 @@ def step_policy(st: DemoState) -> None:
 
 def step_ground_truth(st: DemoState) -> None:
     """Monte-Carlo ground truth of the policy's successor measure at gamma 0.99 (cached)."""
-    from tdflow.policies import load_policy
-    from tdflow.runs.cache import ensure_ground_truth
-
     p, pol = _preset(st), st.results["policy"]
     stem = ensure_ground_truth(TASK, load_policy(pol["path"], task=TASK), pol["policy_id"], p.variants[0].gamma,
                                p.eval, st.out / "cache")
@@ -125,9 +122,6 @@ def step_ground_truth(st: DemoState) -> None:
 
 def step_ghms(st: DemoState) -> None:
     """Train and evaluate TD²-CFM and TD-CFM (one process each) through the experiment runner."""
-    from tdflow.experiments.report import load_rows
-    from tdflow.experiments.runner import run_experiment
-
     p = _preset(st)
     run_experiment(p, st.out / "run", st.out / "cache", jobs=st.jobs, data_paths={"maze": st.out / "data"})
     st.results["rows"] = load_rows(st.out / "run")
@@ -135,10 +129,6 @@ def step_ghms(st: DemoState) -> None:
 
 def step_report(st: DemoState) -> None:
     """Write ``out/report.md`` and ``out/samples.png`` from what the previous steps recorded."""
-    from tdflow.experiments.figures import samples_figure
-    from tdflow.experiments.report import cells, protocol_lines, results_table
-    from tdflow.experiments.tables import ratio_lines
-
     d, cov, pol = st.results["data"], st.results["coverage"]["rooms"], st.results["policy"]
     rows = st.results["rows"]
     recs = cells(rows)

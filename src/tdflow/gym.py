@@ -23,7 +23,10 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 
+from tdflow import envs
+from tdflow.envs import toy
 from tdflow.errors import TdflowError
 
 try:
@@ -38,8 +41,6 @@ NAMESPACE = "tdflow"
 
 def names() -> list[str]:
     """Every world :func:`make` builds: the 23 tasks, then the toy worlds."""
-    from tdflow import envs
-
     return [*envs.task_names(), *TOY_WORLDS]
 
 
@@ -49,8 +50,6 @@ class TaskEnv(gymnasium.Env):
     metadata: dict[str, Any] = {"render_modes": []}
 
     def __init__(self, task: str, seed: int = 0, reward_variant: str | None = None) -> None:
-        from tdflow import envs
-
         self._task, self._variant = task, reward_variant
         self.env = envs.make(task, seed=seed, reward_variant=reward_variant)
         spec = self.env.spec
@@ -69,7 +68,6 @@ class TaskEnv(gymnasium.Env):
               ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         if seed is not None:  # the task's start-state RNG is seeded when the task is built
-            from tdflow import envs
 
             self.env = envs.make(self._task, seed=int(seed), reward_variant=self._variant)
         if options and options.get("physics") is not None:
@@ -89,8 +87,6 @@ class ToyEnv(gymnasium.Env):
     metadata: dict[str, Any] = {"render_modes": []}
 
     def __init__(self, world: Any, episode_len: int = 100, seed: int = 0) -> None:
-        import torch
-
         if isinstance(episode_len, bool) or not isinstance(episode_len, int) or episode_len < 1:
             raise TdflowError(f"episode_len must be an integer >= 1, got {episode_len!r}")
         self.world, self.episode_len = world, episode_len
@@ -126,8 +122,6 @@ def make(name: str, seed: int = 0, **kwargs: Any) -> gymnasium.Env:
     """A gymnasium environment of world ``name`` (:func:`names`); ``kwargs`` go to :class:`TaskEnv`
     (``reward_variant``) or :class:`ToyEnv` (``episode_len``) and, for the toy worlds, ``config``."""
     if name in TOY_WORLDS:
-        from tdflow.envs import toy
-
         config = kwargs.pop("config", None)
         world = toy.LinearGaussianWorld(config) if name == "toy-linear-gaussian" else toy.RingWorld(config)
         return ToyEnv(world, seed=seed, **kwargs)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from tdflow.errors import TdflowError
+
 BENCHES: dict[str, tuple[str, str]] = {
     "exact": ("tdflow.bench.exact", "all methods on worlds with exact successor measures: KL/dim, EMD, ratios"),
     "sampler": ("tdflow.bench.sampler", "the diffusion samplers with the exact noise predictor: variance kept or lost"),
@@ -50,7 +52,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if getattr(args, "_bench_missing", False):
-        from tdflow.errors import TdflowError
-
         raise TdflowError(f"benchmark {args.bench!r} is not implemented in this version")
     return int(importlib.import_module(args._bench_module).run(args) or 0)

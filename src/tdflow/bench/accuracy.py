@@ -24,11 +24,26 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+import tdflow
+from tdflow import envs
 from tdflow.cliargs import parse_set
+from tdflow.config import get_preset as ghm_preset
+from tdflow.data import load
 from tdflow.errors import TdflowError
+from tdflow.eval import GroundTruth
+from tdflow.eval.effective_discount import effective_discount
+from tdflow.eval.emd import batched_emd
+from tdflow.eval.ground_truth import rollout
+from tdflow.eval.metrics import sample_model, value_metrics
+from tdflow.experiments import runner
+from tdflow.experiments.presets import get_preset
 from tdflow.experiments.presets import get_preset as get_experiment_preset
+from tdflow.methods.mc_cfm import geometric_future_pairs
+from tdflow.policies import load_policy
 from tdflow.training.settings import check_settings
+from tdflow.types import Transitions
 
 # The paper's maze-loop TD²-CFM row (Table 11): what the scaling figure extrapolates to.
 PAPER_TARGETS: dict[str, float] = {"emd": 0.020, "mse_v": 1.75}
@@ -94,13 +109,6 @@ class MilestoneEvaluator:
 
     def metrics(self, trainer: Any, nets: Any, num_steps: int | None = None) -> dict[str, Any]:
         """W1, MSE(V), V̂, V and the effective discount of ``nets`` sampled with ``num_steps`` ODE steps."""
-        import torch
-
-        import tdflow
-        from tdflow.eval.effective_discount import effective_discount
-        from tdflow.eval.emd import batched_emd
-        from tdflow.eval.metrics import sample_model, value_metrics
-
         meta = trainer.meta
         ghm = tdflow.GHM(trainer.method, nets, meta, meta["norm"]["mean"], meta["norm"]["std"], trainer.device)
         model: Any = ghm if num_steps is None else _WithSteps(ghm, num_steps)
@@ -132,9 +140,6 @@ class MilestoneEvaluator:
 def on_policy_episodes(task: str, policy: Any, num_episodes: int, horizon: int, seed: int = 1000) -> np.ndarray:
     """``(E, horizon + 1, d)`` GHM states of ``num_episodes`` episodes of ``policy`` from fresh start states
     (``seed`` differs from the ground truths' 0 and 1), rolled out 128 at a time (one simulator each)."""
-    from tdflow import envs
-    from tdflow.eval.ground_truth import rollout
-
     if envs.domain_of(task) == "quadruped":
         raise TdflowError("on-policy data need GHM states that are observations (not the quadruped's)")
     chunk = 128
@@ -148,11 +153,6 @@ def with_on_policy_data(data: Any, task: str, policy: Any, num_starts: int, step
     the first ``steps`` of each (default: whole episodes). The *data-coverage* diagnostic: with them, the
     conditioning ``(s, pi(s))`` the bootstrap queries is in the training data along the policy's path
     (short episodes: where start states lie)."""
-    import torch
-
-    from tdflow import envs
-    from tdflow.types import Transitions
-
     traj = on_policy_episodes(task, policy, num_starts, steps or envs.make(task).spec.episode_len, seed)
     obs = traj[:, :-1].reshape(-1, traj.shape[-1])
     action = np.asarray(policy(obs), dtype=np.float32)
@@ -170,14 +170,6 @@ def monte_carlo_data(task: str, policy: Any, gamma: float, num_episodes: int, co
     states do (on the way to the policy's path, not only on it). Each episode runs ``conditions + 5/(1-gamma)``
     steps (at most the episode length), so a geometric future is cut by the end with probability at most
     ``gamma^(5/(1-gamma))`` (0.7 % at gamma 0.99), and is then re-drawn within the episode."""
-    import math
-
-    import torch
-
-    from tdflow import envs
-    from tdflow.methods.mc_cfm import geometric_future_pairs
-    from tdflow.types import Transitions
-
     spec = envs.make(task).spec
     horizon = min(spec.episode_len, conditions + math.ceil(5.0 / (1.0 - gamma)))
     if conditions < 1 or conditions >= horizon:
@@ -215,17 +207,6 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
                mc_conditions: int = 100, on_policy_steps: int | None = None) -> dict[str, Any]:
     """Train one GHM of ``task``'s policy with the preset's GHM settings plus ``overrides`` and evaluate it
     at the milestones; returns (and writes to ``out_dir/<name>__s<seed>.json``) the record."""
-    import torch
-
-    import tdflow
-    from tdflow import envs
-    from tdflow.config import get_preset as ghm_preset
-    from tdflow.data import load
-    from tdflow.eval import GroundTruth
-    from tdflow.experiments import runner
-    from tdflow.experiments.presets import get_preset
-    from tdflow.policies import load_policy
-
     torch.set_num_threads(threads)
     torch.set_flush_denormal(True)
     preset = get_preset(experiment, scale)
@@ -309,9 +290,11 @@ def summarise(records: list[dict[str, Any]], fit_from: float = 0.25) -> dict[str
 
 def plot(summary: dict[str, dict[str, Any]], path: Path) -> Path:
     """EMD and MSE(V) against training CPU-seconds, log-log, one line per recipe with its fitted law."""
+    # start-up cost: matplotlib, only for the figure
     import matplotlib
 
     matplotlib.use("Agg")
+    # start-up cost: matplotlib, only for the figure
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.4))

@@ -112,9 +112,11 @@ def format_table(rows: list[dict[str, Any]], methods: tuple[str, ...], key: str 
 
 
 def plot(rows: list[dict[str, Any]], methods: tuple[str, ...], path: str) -> None:
+    # start-up cost: matplotlib, only for the figure
     import matplotlib
 
     matplotlib.use("Agg")
+    # start-up cost: matplotlib, only for the figure
     import matplotlib.pyplot as plt
 
     gammas = [r["gamma"] for r in rows]

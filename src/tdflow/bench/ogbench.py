@@ -20,6 +20,7 @@ import argparse
 import csv
 import hashlib
 import json
+import os
 import subprocess
 import sys
 import time
@@ -28,9 +29,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from tdflow.data.collect import CollectConfig, collect
+from tdflow.envs.ogbench import WaypointPolicy, success_rate
+from tdflow.eval import ground_truth
+from tdflow.eval.ground_truth import GroundTruthKey
 from tdflow.experiments.presets import TD2_CFM_CPU as _TD2_CPU
 from tdflow.experiments.presets import DataSpec, EvalSpec, ExperimentPreset, PolicySpec, Variant
+from tdflow.experiments.report import load_rows
+from tdflow.experiments.rows import Prepared, RowJob, RowKey, run_row
+from tdflow.experiments.stats import bootstrap_ci
+from tdflow.policies import load_policy
+from tdflow.policies.waypoint import DistillConfig, distill_waypoint
 
 DOMAIN = "ogbench-pointmaze-medium"
 TASKS = tuple(f"{DOMAIN}-task{k}" for k in range(1, 6))
@@ -88,8 +99,6 @@ def data_folder(cache: Path, spec: DataSpec) -> Path:
 
 def ensure_data(cache: Path, spec: DataSpec) -> tuple[Path, float]:
     """The navigate dataset (collected once; ``metadata.json`` marks a finished one)."""
-    from tdflow.data.collect import CollectConfig, collect
-
     folder = data_folder(cache, spec)
     if (folder / "metadata.json").is_file():
         return folder, 0.0
@@ -105,10 +114,6 @@ def _sha(path: Path) -> str:
 
 def ensure_policy(task: str, spec: PolicySpec, cache: Path, episodes: int) -> tuple[Path, str, dict[str, Any]]:
     """The distilled waypoint oracle of ``task`` (cached by its settings) and its measured success rate."""
-    from tdflow.envs.ogbench import WaypointPolicy, success_rate
-    from tdflow.policies import load_policy
-    from tdflow.policies.waypoint import DistillConfig, distill_waypoint
-
     cfg = DistillConfig() if spec.steps is None else DistillConfig(steps=spec.steps)
     tag = hashlib.sha256(json.dumps(asdict(cfg), sort_keys=True).encode()).hexdigest()[:8]
     path = cache / "policies" / f"{task}__waypoint-bc-{tag}__s{spec.seed}.safetensors"
@@ -135,11 +140,6 @@ def ensure_policy(task: str, spec: PolicySpec, cache: Path, episodes: int) -> tu
 def run_rows(preset: ExperimentPreset, out: Path, cache: Path, methods: list[str], seeds: int, device: str,
              threads: int, episodes: int) -> dict[str, dict[str, Any]]:
     """Prepare and run every unfinished row; returns the policy summaries of the 5 tasks."""
-    from tdflow.eval import ground_truth
-    from tdflow.eval.ground_truth import GroundTruthKey
-    from tdflow.experiments.rows import Prepared, RowJob, RowKey, run_row
-    from tdflow.policies import load_policy
-
     out.mkdir(parents=True, exist_ok=True)
     (out / "preset.json").write_text(json.dumps({"name": preset.name, "preset": preset.to_dict()}, indent=1,
                                                 default=str))
@@ -194,9 +194,6 @@ def _git() -> str:
 
 def report_lines(out: Path, preset: ExperimentPreset) -> tuple[list[str], list[dict[str, Any]]]:
     """The markdown report and the per-row csv records of the rows in ``out``."""
-    from tdflow.experiments.report import load_rows
-    from tdflow.experiments.stats import bootstrap_ci
-
     rows = sorted(load_rows(out), key=lambda r: (r["method"], r["seed"]))
     tasks = json.loads((out / "tasks.json").read_text()) if (out / "tasks.json").is_file() else {}
     recs = [{"task": r["task"], "method": r["method"], "seed": r["seed"],
@@ -250,10 +247,6 @@ def report_lines(out: Path, preset: ExperimentPreset) -> tuple[list[str], list[d
 
 
 def run(args: argparse.Namespace) -> int:
-    import os
-
-    import torch
-
     torch.set_num_threads(max(1, args.threads))
     torch.set_flush_denormal(True)
     preset = PRESETS[args.preset]

@@ -16,16 +16,21 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+import tdflow
+from tdflow import envs
 from tdflow.cliargs import nonneg_int, out_dir, out_file, positive_int
 from tdflow.commands.common import read_sidecar, resolve_model, write_json
 from tdflow.errors import TdflowError
+from tdflow.eval import evaluate
+from tdflow.eval.ground_truth import DEFAULT_CACHE_DIR, ground_truth
+from tdflow.eval.metrics import METRICS
+from tdflow.experiments.stats import bootstrap_ci
+from tdflow.policies.spec import resolve_policy
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from tdflow.eval.ground_truth import DEFAULT_CACHE_DIR
-    from tdflow.eval.metrics import METRICS
-
     parser.add_argument("--model", required=True, metavar="PATH",
                         help="a folder written by `tdflow train` (or DIR/model, or a saved GHM file)")
     parser.add_argument("--task", default=None,
@@ -48,22 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _interval(values: Any) -> str:
     """``mean`` with a 95 % BCa interval over the start states, or the reason there is none."""
-    from tdflow.experiments.stats import bootstrap_ci
-
     v = np.asarray(values, np.float64)
     return bootstrap_ci(v[np.isfinite(v)]).format(4)
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    import tdflow
-    from tdflow import envs
-    from tdflow.eval import evaluate
-    from tdflow.eval.ground_truth import ground_truth
-    from tdflow.eval.metrics import METRICS
-    from tdflow.policies.spec import resolve_policy
-
     for name in ("num_starts", "num_samples", "horizon"):
         if getattr(args, name) < 1:
             raise TdflowError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")

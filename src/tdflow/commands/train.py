@@ -23,6 +23,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy
+import torch
+
+import tdflow
+from tdflow import envs
 from tdflow.cliargs import discount, nonneg_int, out_dir, positive_int
 from tdflow.commands.common import (
     CHECKPOINT,
@@ -36,14 +41,15 @@ from tdflow.commands.common import (
     write_json,
     write_text,
 )
+from tdflow.config import PRESETS
+from tdflow.data import envs_adapter as ea
+from tdflow.data.formats import FORMATS, detect_format, read_data
 from tdflow.errors import TdflowError
+from tdflow.methods import METHODS
+from tdflow.policies.spec import resolve_policy
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from tdflow.config import PRESETS
-    from tdflow.data.formats import FORMATS
-    from tdflow.methods import METHODS
-
     parser.add_argument("--data", required=True, metavar="PATH",
                         help="the transitions: a folder of ExORL or URLB episodes, a Minari dataset folder, or a "
                              ".npz / .parquet file of obs, action, next_obs arrays (docs/data.md)")
@@ -81,15 +87,11 @@ def _policy_obs_dim(loaded: Any) -> int:
     """The observation size the policy takes: a domain's observation for ExORL / URLB data (the quadruped's GHM
     state is longer), else the data's state size."""
     if loaded.domain is not None:
-        from tdflow.data import envs_adapter as ea
-
         return ea.domain_dims(loaded.domain)[0]
     return int(loaded.transitions.state_dim)
 
 
 def _check_task(task: str, loaded: Any) -> None:
-    from tdflow import envs
-
     spec = envs.make(task).spec
     t = loaded.transitions
     if (t.state_dim, t.action_dim) != (spec.state_dim, spec.action_dim):
@@ -100,11 +102,6 @@ def _check_task(task: str, loaded: Any) -> None:
 
 
 def _versions() -> dict[str, str]:
-    import numpy
-    import torch
-
-    import tdflow
-
     return {"tdflow": tdflow.__version__, "torch": torch.__version__, "numpy": numpy.__version__,
             "python": sys.version.split()[0]}
 
@@ -147,13 +144,6 @@ def _report(info: dict[str, Any], curves: list[tuple[str, str, str]], out: Path)
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    import tdflow
-    from tdflow.data.formats import read_data
-    from tdflow.experiments.runner import ObsPolicy
-    from tdflow.policies.spec import resolve_policy
-
     out = Path(args.out)
     if args.force_resume and not args.resume:
         raise TdflowError("--force-resume needs --resume")
@@ -176,8 +166,6 @@ def run(args: argparse.Namespace) -> int:
             raise TdflowError(f"--threads must be >= 1, got {args.threads}")
         torch.set_num_threads(args.threads)
     if args.task is not None:
-        from tdflow import envs
-
         envs.domain_of(args.task)  # an unknown task is one line, before the data is read
     # an ExORL / URLB folder is checked against the task's domain (and its rewards relabelled for it)
     loaded = read_data(args.data, format=args.format, progress=sys.stderr.isatty(),
@@ -186,6 +174,9 @@ def run(args: argparse.Namespace) -> int:
         _check_task(args.task, loaded)
     obs_dim = _policy_obs_dim(loaded)
     resolved = resolve_policy(args.policy, obs_dim, loaded.transitions.action_dim)
+    # start-up cost: experiments.runner loads POT (about 1.5 s), only for a policy of observations
+    from tdflow.experiments.runner import ObsPolicy
+
     policy = resolved.policy if obs_dim == loaded.transitions.state_dim else ObsPolicy(resolved.policy, obs_dim)
     print(f"data: {loaded.summary()}", flush=True)
     print(f"policy: {resolved.spec} ({resolved.kind}, id {resolved.policy_id})", flush=True)
@@ -233,6 +224,5 @@ def _is_episode_folder(path: str, fmt: str) -> bool:
         return True
     if fmt != "auto":
         return False
-    from tdflow.data.formats import detect_format
 
     return detect_format(path) in ("exorl", "urlb")

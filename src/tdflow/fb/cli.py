@@ -13,15 +13,27 @@ same start states (mean ± std).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
+
 from tdflow.cliargs import nonneg_int, out_file, positive_int
+from tdflow.data import load
+from tdflow.devices import resolve_device
+from tdflow.envs import domains, make, task_names
 from tdflow.errors import TdflowError
+from tdflow.fb.config import FBConfig, get_fb_preset
+from tdflow.fb.train import train_fb
+from tdflow.policies.base import RandomPolicy
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
+from tdflow.policies.evaluate import evaluate_return
 from tdflow.training.logging import Logger, add_logging_arguments, log_dir_beside
+from tdflow.types import Transitions
 
 ORTHO_SAMPLES = 20_000  # dataset states on which the orthonormality error is measured
 
@@ -54,10 +66,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
-    import dataclasses
-
-    from tdflow.fb.config import FBConfig
-
     types = {f.name: f.type for f in dataclasses.fields(FBConfig)}
     out: dict[str, Any] = {}
     if args.batch_size is not None:
@@ -89,8 +97,6 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _tasks(domain: str, subset: str | None) -> list[str]:
-    from tdflow.envs import task_names
-
     tasks = [t for t in task_names() if t.startswith(domain + "-")]
     if subset is None:
         return tasks
@@ -103,13 +109,6 @@ def _tasks(domain: str, subset: str | None) -> list[str]:
 
 def zero_shot(fb: Any, data_dir: Path, task: str, episodes: int, eval_seed: int, seed: int) -> dict[str, Any]:
     """Infer ``w_r`` for ``task`` from the relabelled dataset; evaluate ``pi_{w_r}`` and a random policy."""
-    import numpy as np
-
-    from tdflow.data import load
-    from tdflow.envs import make
-    from tdflow.policies.base import RandomPolicy
-    from tdflow.policies.evaluate import evaluate_return
-
     ds = load(data_dir, task=task, progress=False)
     n = min(fb.config.reward_samples, len(ds))
     rng = np.random.default_rng(seed)
@@ -132,16 +131,6 @@ def zero_shot(fb: Any, data_dir: Path, task: str, episodes: int, eval_seed: int,
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-    import torch
-
-    from tdflow.data import load
-    from tdflow.devices import resolve_device
-    from tdflow.envs import domains
-    from tdflow.fb.config import get_fb_preset
-    from tdflow.fb.train import train_fb
-    from tdflow.types import Transitions
-
     if args.domain not in domains():
         raise TdflowError(f"unknown domain {args.domain!r}; choose from {', '.join(domains())}")
     domain = args.domain

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow.envs import domain_of
 from tdflow.errors import TdflowError
 from tdflow.fb.config import FBConfig
 from tdflow.fb.losses import (
@@ -227,12 +228,9 @@ class FBPolicy(Policy):
     def check_compatible(self, task: str | None = None, obs_dim: int | None = None,
                          action_dim: int | None = None, source: str = "policy") -> None:
         """Raise a one-line TdflowError if ``task`` is of another domain or the dims differ."""
-        if task is not None:
-            from tdflow.envs import domain_of
-
-            if domain_of(task) != self.model.domain:
-                raise TdflowError(f"{source}: FB model is for domain {self.model.domain!r}, "
-                                  f"not task {task!r}")
+        if task is not None and domain_of(task) != self.model.domain:
+            raise TdflowError(f"{source}: FB model is for domain {self.model.domain!r}, "
+                              f"not task {task!r}")
         if obs_dim is not None and int(obs_dim) != self.obs_dim:
             raise TdflowError(f"{source}: FB obs_dim is {self.obs_dim}, env has {obs_dim}")
         if action_dim is not None and int(action_dim) != self.action_dim:

@@ -23,6 +23,7 @@ from typing import Any
 import torch
 
 from tdflow.devices import resolve_device
+from tdflow.envs import domains, make, task_names
 from tdflow.errors import TdflowError
 from tdflow.fb.config import FBConfig, get_fb_preset
 from tdflow.fb.losses import (
@@ -35,6 +36,7 @@ from tdflow.fb.losses import (
 )
 from tdflow.fb.model import FBModel, build_networks
 from tdflow.policies.td3 import _frozen_copy
+from tdflow.progress import progress_bar
 from tdflow.training.logging import Logger, make_logger
 from tdflow.training.polyak import polyak_update
 from tdflow.training.precision import resolve_amp
@@ -133,8 +135,6 @@ class FBLearner:
 
 
 def _check_data(data: Any, domain: str) -> None:
-    from tdflow.envs import domains, make, task_names
-
     if not isinstance(data, Transitions):
         raise TdflowError(f"train_fb: data must be tdflow.Transitions, got {type(data).__name__}")
     if domain not in domains():
@@ -177,8 +177,6 @@ def train_fb(
         The :class:`FBModel` (on ``device``); ``model.meta["train"]`` holds the losses averaged over the
         last ``log_every`` steps, wall and CPU seconds and steps/s.
     """
-    from tdflow.progress import progress_bar
-
     _check_data(data, domain)
     if steps is not None:
         overrides["steps"] = steps

@@ -19,17 +19,28 @@ candidates. Prints the return (mean ± std over the episodes) and the per-planni
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
+
+import tdflow
 from tdflow.cliargs import nonneg_int, out_file, positive_float, positive_int
+from tdflow.data import load
+from tdflow.devices import resolve_device
+from tdflow.envs import make
 from tdflow.errors import TdflowError
+from tdflow.experiments.stats import bootstrap_ci
 from tdflow.planning.base import Planner
+from tdflow.planning.gpi import gpi_preset, task_domain
 from tdflow.planning.registry import PLANNERS, PlannerInputs, PlannerSpec, get_planner
 from tdflow.planning.train_ghm import file_sha256, load_fb_file, resolve_data_dir
 from tdflow.policies.cli import DATA_ENV_VAR
+from tdflow.policies.evaluate import evaluate_return, format_returns
 
 # The config fields a flag of its own sets; a planner takes those its registry entry lists in ``options``.
 PLANNER_OPTIONS = ("num_samples", "num_outer", "num_inner", "common_noise")
@@ -79,8 +90,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _config(args: argparse.Namespace, spec: PlannerSpec) -> tuple[Any, Any]:
     """``(the planner's config or None, the run settings)``: the run settings (``episodes``,
     ``reward_samples``) are the planner's config, or the GPI preset's for a planner without one."""
-    from tdflow.planning.gpi import gpi_preset
-
     over: dict[str, Any] = {}
     fields = ("candidates", "episodes", "num_candidates", "replan_every", "local_scale", "reward_samples")
     for field in fields:
@@ -100,8 +109,6 @@ def _config(args: argparse.Namespace, spec: PlannerSpec) -> tuple[Any, Any]:
 
 
 def _load_ghm(path: str | None, flag: str, fb_path: str, device: str) -> Any:
-    import tdflow
-
     if path is None:
         raise TdflowError(f"{flag} FILE is required for this planner")
     ghm = tdflow.load(path, device=device)
@@ -118,11 +125,6 @@ def infer_task(fb: Any, data_dir: Path, task: str, n: int, seed: int) -> tuple[A
     Returns:
         ``(w_r (z_dim,), next_obs (n, obs_dim) tensor, n used)``.
     """
-    import numpy as np
-    import torch
-
-    from tdflow.data import load
-
     ds = load(data_dir, task=task, progress=False)
     n = min(int(n), len(ds))
     rng = np.random.default_rng(seed)
@@ -162,14 +164,6 @@ def _latency_line(lat: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-    import torch
-
-    from tdflow.devices import resolve_device
-    from tdflow.experiments.stats import bootstrap_ci
-    from tdflow.planning.gpi import task_domain
-    from tdflow.policies.evaluate import evaluate_return, format_returns
-
     domain = task_domain(args.task)  # validates the name; refuses the quadruped
     spec = get_planner(args.planner)
     pcfg, cfg = _config(args, spec)
@@ -213,10 +207,6 @@ def run(args: argparse.Namespace) -> int:
 def measure_latency(planner: Planner, task: str, steps: int, episodes: int, seed: int) -> dict[str, Any]:
     """Run ``steps`` env steps of ``episodes`` real episodes (env seeds ``seed..``) and return the planner's
     latency summary; every step is a planning step when ``replan_every = 1``."""
-    import numpy as np
-
-    from tdflow.envs import make
-
     if steps < 1:
         raise TdflowError(f"--latency-steps must be >= 1, got {steps}")
     envs = [make(task, seed=seed + i) for i in range(episodes)]
@@ -244,6 +234,4 @@ def _latency_only(args: argparse.Namespace, cfg: Any, pcfg: Any, planner: Planne
 
 def _config_dict(cfg: Any) -> dict[str, Any] | None:
     """A planner config as the JSON records it (``None`` for a planner without one)."""
-    import dataclasses
-
     return None if cfg is None else dataclasses.asdict(cfg)

@@ -38,6 +38,7 @@ from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.models.activations import mish
 from tdflow.models.ensemble import EnsembleLinear
+from tdflow.progress import progress_bar
 from tdflow.runs.artifact import load_artifact, save_artifact
 from tdflow.training.logging import Logger, make_logger
 from tdflow.types import Transitions
@@ -296,8 +297,6 @@ def train_dynamics(data: Transitions, preset: str | DynamicsConfig = "cpu", seed
     Returns:
         The model in eval mode; ``model.meta["train"]`` holds the final loss, wall and CPU seconds.
     """
-    from tdflow.progress import progress_bar
-
     if not isinstance(data, Transitions):
         raise TdflowError(f"train_dynamics: data must be a tdflow.Transitions, got {type(data).__name__}")
     if steps is not None:

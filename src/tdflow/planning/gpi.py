@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow.envs import domain_of, make, reward_fn
 from tdflow.errors import TdflowError
 from tdflow.planning.base import FBLike, GHMLike
 from tdflow.planning.candidates import check_kind, draw_candidates, project_w_r
@@ -212,8 +213,6 @@ def ghm_values(ghm: GHMLike, act: Callable[[torch.Tensor, torch.Tensor], torch.T
 
 def task_domain(task: str) -> str:
     """Domain of ``task``; quadruped is refused because its GHM state is not the observation."""
-    from tdflow.envs import domain_of
-
     domain = domain_of(task)
     if domain == "quadruped":
         raise TdflowError(f"{task}: GHM planning needs the GHM state to equal the observation; the "
@@ -224,8 +223,6 @@ def task_domain(task: str) -> str:
 
 def _check_fb(fb: FBLike, task: str) -> tuple[str, Any]:
     """The task's domain and env spec, after checking FB's domain and dims against them."""
-    from tdflow.envs import make
-
     domain = task_domain(task)
     spec = make(task).spec
     fb_domain = getattr(fb, "domain", domain)  # a stand-in without a domain is taken to be the task's
@@ -389,8 +386,6 @@ class GPIPlanner(CandidatePlanner):
 
     def __init__(self, ghm: GHMLike, fb: FBLike, task: str, w_r: Any, cfg: GPIConfig, seed: int = 0,
                  obs_pool: torch.Tensor | None = None, reward: RewardFn | None = None) -> None:
-        from tdflow.envs import reward_fn
-
         if not isinstance(cfg, GPIConfig):
             raise TdflowError(f"GPIPlanner needs a GPIConfig, got {type(cfg).__name__}")
         super().__init__(fb, task, w_r, cfg, seed, obs_pool)

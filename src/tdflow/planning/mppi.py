@@ -35,10 +35,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow.envs import make, reward_fn
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.planning.base import DynamicsLike
 from tdflow.planning.latency import latency_summary
 from tdflow.policies.base import Policy
+from tdflow.policies.evaluate import evaluate_return
 
 DEFAULT_HORIZON = {"maze": 128}  # paper §6.4: 128 for the maze, 32 for locomotion
 LOCOMOTION_HORIZON = 32
@@ -221,8 +223,6 @@ class MPPIPlanner(Policy):
     """
 
     def __init__(self, model: DynamicsLike, task: str, cfg: MPPIConfig | str = "cpu", seed: int = 0) -> None:
-        from tdflow.envs import make, reward_fn
-
         self.cfg = _config(cfg)
         env = make(task)
         spec = env.spec
@@ -312,8 +312,6 @@ def evaluate_mppi(model: DynamicsLike, task: str, episodes: int = 3, seed: int =
     runs the episodes in lockstep with a progress bar over env steps. If ``info`` is a dict it receives
     the planner's ``stats`` plus ``wall_s`` / ``cpu_s`` of the whole evaluation.
     """
-    from tdflow.policies.evaluate import evaluate_return
-
     planner = MPPIPlanner(model, task, cfg, seed=seed)
     planner.reset()
     t0, c0 = time.perf_counter(), time.process_time()

@@ -26,6 +26,10 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
 from tdflow.errors import TdflowError
+from tdflow.planning.baselines import FBGPIPlanner, FBZeroShot
+from tdflow.planning.gpi import GPIPlanner, gpi_preset
+from tdflow.planning.mppi import MPPIPlanner, preset
+from tdflow.planning.switching import SwitchingGPIPlanner, switching_preset
 
 if TYPE_CHECKING:  # the registry is imported by `tdflow plan --help`: no torch at import time
     import torch
@@ -131,51 +135,35 @@ def row_kind(planner: str, method: str | None) -> str:
 
 # ------------------------------------------------------------------------------------ the planners
 def _gpi_preset(scale: str, **overrides: Any) -> Any:
-    from tdflow.planning.gpi import gpi_preset
-
     return gpi_preset(scale, **overrides)
 
 
 def _switching_preset(scale: str, **overrides: Any) -> Any:
-    from tdflow.planning.switching import switching_preset
-
     return switching_preset(scale, **overrides)
 
 
 def _mppi_preset(scale: str, **overrides: Any) -> Any:
-    from tdflow.planning.mppi import preset
-
     return preset(scale, **overrides)
 
 
 def _fb(x: PlannerInputs) -> Planner:
-    from tdflow.planning.baselines import FBZeroShot
-
     return FBZeroShot(x.fb, x.task, x.w_r)
 
 
 def _fb_gpi(x: PlannerInputs) -> Planner:
-    from tdflow.planning.baselines import FBGPIPlanner
-
     return FBGPIPlanner(x.fb, x.task, x.w_r, x.cfg, x.seed, x.obs_pool)
 
 
 def _gpi(x: PlannerInputs) -> Planner:
-    from tdflow.planning.gpi import GPIPlanner
-
     return GPIPlanner(x.model("ghm"), x.fb, x.task, x.w_r, x.cfg, x.seed, x.obs_pool)
 
 
 def _switching(x: PlannerInputs) -> Planner:
-    from tdflow.planning.switching import SwitchingGPIPlanner
-
     return SwitchingGPIPlanner(x.model("ghm"), x.model("ghm_switch"), x.fb, x.task, x.w_r, x.cfg, x.seed,
                                x.obs_pool)
 
 
 def _mppi(x: PlannerInputs) -> Planner:
-    from tdflow.planning.mppi import MPPIPlanner
-
     return MPPIPlanner(x.model("dynamics"), x.task, x.cfg, x.seed)
 
 

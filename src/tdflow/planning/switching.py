@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow.envs import reward_fn
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.planning.base import FBLike, GHMLike
 from tdflow.planning.gpi import (
@@ -161,8 +162,6 @@ class SwitchingGPIPlanner(CandidatePlanner):
 
     def __init__(self, ghm_gamma: GHMLike, ghm_switch: GHMLike, fb: FBLike, task: str, w_r: Any, cfg: SwitchingConfig,
                  seed: int = 0, obs_pool: torch.Tensor | None = None, reward: RewardFn | None = None) -> None:
-        from tdflow.envs import reward_fn
-
         if not isinstance(cfg, SwitchingConfig):
             raise TdflowError(f"SwitchingGPIPlanner needs a SwitchingConfig, got {type(cfg).__name__}")
         super().__init__(fb, task, w_r, cfg, seed, obs_pool)

@@ -22,8 +22,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+import torch
+
+import tdflow
 from tdflow.cliargs import discount, nonneg_int, out_file, positive_int
-from tdflow.errors import TdflowError
+from tdflow.config import get_preset
+from tdflow.data import load
+from tdflow.devices import resolve_device
+from tdflow.envs import domains
+from tdflow.errors import TdflowError, check_gamma
+from tdflow.fb import load_fb
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
 from tdflow.runs.hashing import file_sha256
 from tdflow.training.logging import WANDB_ENV_VAR, Logger, add_logging_arguments, log_dir_beside
@@ -59,8 +67,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def load_fb_file(path: str | Path, domain: str, device: str = "cpu") -> Any:
     """``tdflow.fb.load_fb(path, domain)`` on ``device`` (a seam for tests)."""
-    from tdflow.fb import load_fb
-
     return load_fb(path, domain=domain, device=device)
 
 
@@ -73,14 +79,6 @@ def resolve_data_dir(data: str | None, domain: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    import tdflow
-    from tdflow.data import load
-    from tdflow.devices import resolve_device
-    from tdflow.envs import domains
-    from tdflow.errors import check_gamma
-
     if args.domain not in domains():
         raise TdflowError(f"unknown domain {args.domain!r}; choose from {', '.join(domains())}")
     if args.domain == "quadruped":
@@ -93,8 +91,6 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError("--force-resume needs --resume")
     ckpt: dict[str, Any] = {}
     if args.checkpoint:
-        from tdflow.config import get_preset
-
         every = max(1, args.checkpoint_every)
         # the trainer checkpoints only on logging steps: log on a divisor of both cadences
         ckpt = dict(checkpoint=args.checkpoint, resume=args.resume, force_resume=args.force_resume,

@@ -17,8 +17,17 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
+
 from tdflow.cliargs import int_list, nonneg_float, nonneg_int, out_file, positive_int
+from tdflow.devices import resolve_device
+from tdflow.envs import domain_of, make
 from tdflow.errors import TdflowError
+from tdflow.policies.base import RandomPolicy
+from tdflow.policies.evaluate import evaluate_return, format_returns
+from tdflow.policies.td3 import preset
+from tdflow.policies.train import load_offline, train_policy
 from tdflow.training.logging import Logger, add_logging_arguments, log_dir_beside
 
 DATA_ENV_VAR = "TDFLOW_DATA"
@@ -55,8 +64,6 @@ def default_data_dir(domain: str) -> Path:
 
 
 def _config(args: argparse.Namespace) -> Any:
-    from tdflow.policies.td3 import preset
-
     overrides: dict[str, Any] = {}
     if args.steps is not None:
         overrides["steps"] = args.steps
@@ -70,17 +77,8 @@ def _config(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-    import torch
-
-    from tdflow.envs import domain_of, make
-    from tdflow.policies.base import RandomPolicy
-    from tdflow.policies.evaluate import evaluate_return, format_returns
-    from tdflow.policies.train import load_offline, train_policy
-
     domain = domain_of(args.task)  # validates the task name first
     config = _config(args)
-    from tdflow.devices import resolve_device
 
     device = str(resolve_device(args.device, "--device"))
     torch.set_num_threads(max(1, args.threads))

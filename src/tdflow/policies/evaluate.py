@@ -8,7 +8,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow.envs import make
 from tdflow.errors import TdflowError
+from tdflow.progress import progress_bar
 
 
 def evaluate_return(
@@ -22,9 +24,6 @@ def evaluate_return(
     Returns:
         ``(episodes,)`` float64 returns (sum of the env's rewards over ``episode_len`` steps).
     """
-    from tdflow.envs import make
-    from tdflow.progress import progress_bar
-
     if int(episodes) < 1:
         raise TdflowError(f"episodes must be >= 1, got {episodes!r}")
     envs = [make(task, seed=seed + i) for i in range(int(episodes))]

@@ -30,8 +30,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from tdflow.api import call_policy
 from tdflow.errors import TdflowError, brief
+from tdflow.eval.cli import ConstantPolicy
+from tdflow.policies.io import load_policy
 from tdflow.runs.hashing import file_sha256
 
 PROBE_ROWS = 64
@@ -65,8 +69,6 @@ class TorchScriptPolicy:
         self.module = module
 
     def __call__(self, obs: Any) -> np.ndarray:
-        import torch
-
         with torch.no_grad():
             x = torch.as_tensor(np.asarray(obs, np.float32) if not isinstance(obs, torch.Tensor) else obs,
                                 dtype=torch.float32)
@@ -116,8 +118,6 @@ def _import_target(spec: str) -> Callable[[Any], Any]:
 
 
 def _load_torchscript(path: Path, spec: str) -> TorchScriptPolicy:
-    import torch
-
     if path.suffix == ".pt2":  # torch.export.save of an ExportedProgram
         try:
             return TorchScriptPolicy(torch.export.load(str(path)).module())
@@ -137,10 +137,6 @@ def _load_torchscript(path: Path, spec: str) -> TorchScriptPolicy:
 
 def _probe_id(policy: Callable[[Any], Any], spec: str, obs_dim: int, action_dim: int) -> str:
     """Check ``policy`` on a fixed probe batch; a hash of its actions there."""
-    import torch
-
-    from tdflow.api import call_policy
-
     obs = np.random.default_rng(0x7064).normal(size=(PROBE_ROWS, obs_dim)).astype(np.float32)
     try:
         actions = call_policy(policy, torch.from_numpy(obs), action_dim)
@@ -157,8 +153,6 @@ def resolve_policy(spec: str, obs_dim: int, action_dim: int) -> ResolvedPolicy:
     path = Path(spec).expanduser()
     sha = None
     if spec == "zero" or spec.startswith("const:"):
-        from tdflow.eval.cli import ConstantPolicy
-
         if spec == "zero":
             a = np.zeros(action_dim)
         else:
@@ -173,8 +167,6 @@ def resolve_policy(spec: str, obs_dim: int, action_dim: int) -> ResolvedPolicy:
     elif path.is_file() and path.suffix != ".py":
         sha = file_sha256(path)
         if path.suffix == ".safetensors":
-            from tdflow.policies.io import load_policy
-
             policy, kind = load_policy(path, obs_dim=obs_dim, action_dim=action_dim), "td3"
         else:
             policy, kind = _load_torchscript(path, spec), "torchscript"

@@ -19,6 +19,7 @@ actions are in ``[-1, 1]`` (tanh head). See ``docs/policies.md`` for the presets
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -33,6 +34,7 @@ from torch import nn
 
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.models.ensemble import EnsembleLinear
+from tdflow.progress import progress_bar
 from tdflow.training.logging import Logger, make_logger
 from tdflow.training.polyak import polyak_update
 
@@ -329,8 +331,6 @@ _M = TypeVar("_M", bound=nn.Module)
 
 
 def _frozen_copy(module: _M) -> _M:
-    import copy
-
     m = copy.deepcopy(module)
     m.requires_grad_(False)
     return m
@@ -350,8 +350,6 @@ def train_td3(
     Every ``log_every`` steps the latest critic and actor losses, Q, the BC term and steps/s go to ``logger``
     (or a :class:`~tdflow.training.logging.Logger` of ``log_dir``; neither: no curves).
     """
-    from tdflow.progress import progress_bar
-
     agent = TD3(data, config, seed=seed)
     log = make_logger(log_dir, logger, config=config.to_dict())
     t0 = time.perf_counter()

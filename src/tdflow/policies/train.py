@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from tdflow.data import load
+from tdflow.envs import domain_of, make, reward_fn
 from tdflow.errors import TdflowError
 from tdflow.policies.io import TD3Policy
 from tdflow.policies.td3 import OfflineArrays, TD3Config, train_td3
@@ -27,9 +29,6 @@ def load_offline(path: str | Path, task: str, device: str = "cpu", reward: str =
 
     Returns float32 tensors obs/action/next_obs ``(N, ·)``, reward and discount ``(N,)``.
     """
-    from tdflow.data import load
-    from tdflow.envs import reward_fn
-
     if reward not in REWARD_MODES:
         raise TdflowError(f"reward mode must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
     ds = load(path, task=task)
@@ -50,8 +49,6 @@ def train_policy(
     """Train TD3(+BC) on ``data`` and wrap the actor as a frozen CPU :class:`TD3Policy` for ``task``.
 
     ``log_dir`` / ``logger``: where the training curves go (:func:`~tdflow.policies.td3.train_td3`)."""
-    from tdflow.envs import domain_of, make
-
     spec = make(task).spec
     if data.obs.shape[1] != spec.obs_dim or data.action.shape[1] != spec.action_dim:
         raise TdflowError(

@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow.envs import domain_of
+from tdflow.envs.ogbench import WaypointPolicy
 from tdflow.policies.io import TD3Policy
 from tdflow.policies.td3 import Actor
 
@@ -44,9 +46,6 @@ def free_space_samples(info: Any, n: int, rng: np.random.Generator) -> np.ndarra
 
 def distill_waypoint(task: str, config: DistillConfig | None = None, seed: int = 0) -> TD3Policy:
     """The waypoint oracle of OGBench task ``task`` as a frozen tdflow policy (see the module docstring)."""
-    from tdflow.envs import domain_of
-    from tdflow.envs.ogbench import WaypointPolicy
-
     cfg = config or DistillConfig()
     oracle = WaypointPolicy.for_task(task, gain=cfg.gain)
     info = oracle.info
