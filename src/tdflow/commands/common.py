@@ -18,23 +18,6 @@ FORMAT = "tdflow-model-folder"
 VERSION = 1
 
 
-def parse_set(items: list[str]) -> dict[str, Any]:
-    """``["lr=3e-4", "widths=[256,256]", "path=cosine"]`` -> overrides. Values are JSON where they parse
-    (numbers, ``true``, ``null``, lists, which become tuples), else strings."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise TdflowError(f"--set takes FIELD=VALUE, got {item!r}")
-        try:
-            value: Any = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
-        out[key] = tuple(value) if isinstance(value, list) else value
-    return out
-
-
 def resolve_model(path: str | Path) -> Path:
     """The model file of ``--model``: a folder written by ``tdflow train``, ``DIR/model`` (its model without
     the suffix), or any file written by ``GHM.save``."""

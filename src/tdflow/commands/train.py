@@ -28,7 +28,7 @@ import torch
 
 import tdflow
 from tdflow import envs
-from tdflow.cliargs import discount, nonneg_int, out_dir, positive_int
+from tdflow.cliargs import discount, nonneg_int, out_dir, parse_set, positive_int
 from tdflow.commands.common import (
     CHECKPOINT,
     CURVES,
@@ -37,7 +37,6 @@ from tdflow.commands.common import (
     REPORT,
     SIDECAR,
     VERSION,
-    parse_set,
     write_json,
     write_text,
 )
@@ -47,6 +46,7 @@ from tdflow.data.formats import FORMATS, detect_format, read_data
 from tdflow.errors import TdflowError
 from tdflow.methods import METHODS
 from tdflow.policies.spec import resolve_policy
+from tdflow.training.settings import check_settings
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -161,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
     for reserved in ("steps", "seed", "gamma", "method", "preset"):
         if reserved in overrides:
             raise TdflowError(f"--set {reserved}=...: use --{reserved} instead")
+    check_settings(args.preset, args.method, overrides)  # unknown fields and bad values: one line, before any work
     if args.threads is not None:
         if args.threads < 1:
             raise TdflowError(f"--threads must be >= 1, got {args.threads}")
