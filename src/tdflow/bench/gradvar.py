@@ -21,11 +21,13 @@ import torch
 from torch import nn
 
 import tdflow
+from tdflow.cliargs import parse_set
 from tdflow.envs.toy import make_world
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.eval.gradvar import BatchSource, compare_methods, mean_gradient_difference, path_curvature
 from tdflow.models.vector_field import NetConfig
 from tdflow.training.checkpoint import load_checkpoint
+from tdflow.training.settings import check_settings
 from tdflow.training.trainer import DeviceData
 
 WORLD_NAMES = {"linear": "linear-gaussian", "ring": "ring"}
@@ -155,6 +157,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of training and the batches (default 0)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--out", default=None, help="PNG figure of sigma² vs gamma")
+    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override one setting of the trained GHM (tiny preset), checked as tdflow.train "
+                             "checks it, e.g. --set lr=1e-4 (repeatable; values are JSON where they parse)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -163,6 +168,11 @@ def run(args: argparse.Namespace) -> int:
     if args.steps < 1:
         raise TdflowError(f"--steps must be >= 1, got {args.steps}")
     gammas = [check_gamma(g) for g in args.gammas]
+    settings = parse_set(args.settings)
+    for reserved in ("steps", "seed", "gamma", "method", "preset"):
+        if reserved in settings:
+            raise TdflowError(f"--set {reserved}=...: not a setting of this bench's GHM (see --help)")
+    check_settings("tiny", args.train_method, settings)  # as tdflow.train checks it, before any work
     methods = tuple(args.methods)
     ref = next((m for m in ("td2-cfm", "td2-dd") if m in methods), methods[0])
     kw = dict(reference=ref, num_batches=args.num_batches, batch_size=args.batch_size, replicas=args.replicas,
@@ -173,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for tg in train_gammas:
         setup = trained_setup(args.world, args.steps, tg, args.seed, args.target, method=args.train_method,
-                              progress=True)
+                              progress=True, **settings)
         probe = setup.batch_source(4096, torch.Generator().manual_seed(args.seed))
         curv = (path_curvature(setup.target, probe, torch.Generator().manual_seed(args.seed + 1))
                 if args.train_method.endswith("cfm") else float("nan"))

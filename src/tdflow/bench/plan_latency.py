@@ -25,6 +25,7 @@ import torch
 
 from tdflow.api import GHM
 from tdflow.bench.speed import _sync
+from tdflow.cliargs import parse_set
 from tdflow.config import apply_overrides, get_preset
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
@@ -34,6 +35,7 @@ from tdflow.fb.model import FBModel, build_networks
 from tdflow.methods import get_method
 from tdflow.planning.baselines import fb_values
 from tdflow.planning.gpi import GPIConfig, default_chunk, ghm_values, gpi_preset
+from tdflow.training.settings import check_settings
 
 # (state = observation dim, action dim) of the planning domains; tests check them against tdflow.envs.
 # The quadruped is not a planning domain (its GHM state is not FB's observation; see planning/gpi.py).
@@ -51,6 +53,17 @@ class PlanLatencyConfig:
     warmup: int = 1
     device: str = "cpu"
     seed: int = 0
+    settings: tuple[tuple[str, Any], ...] = ()  # --set: on top of the study preset's GHM overrides
+
+
+def ghm_settings(cfg: PlanLatencyConfig) -> dict[str, Any]:
+    """The study preset's GHM overrides with ``--set`` on top, checked as ``tdflow.train`` checks them."""
+    if cfg.domain not in DOMAIN_DIMS:
+        raise TdflowError(f"unknown planning domain {cfg.domain!r}; choose from {', '.join(DOMAIN_DIMS)}")
+    sp = get_study_preset(cfg.domain, cfg.study)
+    merged = {**dict(sp.ghm_overrides), **dict(cfg.settings)}
+    check_settings(sp.ghm_preset, cfg.method, merged)
+    return merged
 
 
 def build_untrained(cfg: PlanLatencyConfig, device: torch.device) -> tuple[GHM, FBModel, GPIConfig]:
@@ -66,7 +79,8 @@ def build_untrained(cfg: PlanLatencyConfig, device: torch.device) -> tuple[GHM, 
     fb = FBModel(fwd, bwd, actor, torch.zeros(ds), torch.ones(ds), cfg.domain, fb_cfg).to(device)
     cls = get_method(cfg.method)
     # the study's own routing of its GHM overrides (as `tdflow.train` does), so net and method sizes match
-    tcfg, mcfg = apply_overrides(get_preset(sp.ghm_preset), cls.config_cls(), dict(sp.ghm_overrides))
+    overrides = ghm_settings(cfg) if cfg.settings else dict(sp.ghm_overrides)
+    tcfg, mcfg = apply_overrides(get_preset(sp.ghm_preset), cls.config_cls(), overrides)
     method = cls(mcfg, tcfg.net)
     nets = method.build(ds, ds + da + fb.z_dim).to(device)
     meta = {"method": cfg.method, "gamma": sp.gamma, "state_dim": ds, "action_dim": da, "z_dim": fb.z_dim}
@@ -153,6 +167,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     p.add_argument("--seed", type=int, default=d.seed, help=f"seed of the untrained networks and states (default {d.seed})")
     p.add_argument("--json", type=Path, default=None, help="also write the result here")
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override one network or method setting of the GHM on top of the study preset's, checked "
+                        "as tdflow.train checks it, e.g. --set widths=[512,512] (repeatable)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -160,7 +177,9 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(max(1, args.threads))
     cfg = PlanLatencyConfig(domain=args.domain, study=args.study, method=args.method, episodes=args.episodes,
                             precision=args.precision, repeats=args.repeats, warmup=args.warmup,
-                            device=args.device, seed=args.seed)
+                            device=args.device, seed=args.seed, settings=tuple(parse_set(args.settings).items()))
+    if cfg.settings:
+        ghm_settings(cfg)  # unknown fields and bad values: one line, before any work
     r = run_plan_latency(cfg)
     print(format_result(r))
     if args.json is not None:

@@ -38,10 +38,12 @@ from torchdiffeq import odeint
 
 from tdflow.api import GHM
 from tdflow.bench.reference import ReferenceField, ReferenceTrainer
+from tdflow.cliargs import parse_set
 from tdflow.config import TrainConfig, auto_ema, get_preset
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.methods import METHODS, get_method
+from tdflow.training.settings import check_settings
 from tdflow.training.trainer import DeviceData, Trainer, enable_tf32
 
 # (m, k, n): the products of the paper-size net on a batch of 1024 (target / sampling rows), 2048 (the
@@ -78,6 +80,8 @@ class SpeedConfig:
     scaling_widths: tuple[int, ...] = (128, 256, 512)
     scaling_batches: tuple[int, ...] = (256, 1024)
     scaling_gammas: tuple[float, ...] = (0.9, 0.99, 0.999)
+    settings: tuple[tuple[str, Any], ...] = ()
+    """``--set`` overrides of each timed training step's train/method config (the training table only)."""
     seed: int = 0
 
 
@@ -205,10 +209,10 @@ def precision_config(preset: str, precision: str) -> TrainConfig:
 
 
 def make_trainer(method: str, cfg: TrainConfig, data: DeviceData, gamma: float, device: torch.device,
-                 seed: int) -> Trainer:
+                 seed: int, method_cfg: Any = None) -> Trainer:
     """A :class:`Trainer` of ``method`` on ``data``, exactly as ``tdflow.train`` builds it."""
     cls = get_method(method)
-    method_obj = cls(cls.config_cls(), cfg.net)
+    method_obj = cls(cls.config_cls() if method_cfg is None else method_cfg, cfg.net)
     torch.manual_seed(seed)
     ds, da = data.obs.shape[1], data.action.shape[1]
     nets = method_obj.build(ds, ds + da).to(device)
@@ -235,8 +239,11 @@ def bench_train(cfg: SpeedConfig, device: torch.device, peaks: dict[str, float],
         for method in cfg.methods:
             flops = None
             for prec in cfg.precisions:
-                tc = precision_config(preset, prec)
-                trainer = make_trainer(method, tc, data, cfg.gamma, device, cfg.seed)
+                tc, mcfg = precision_config(preset, prec), None
+                if cfg.settings:
+                    base, mcfg = check_settings(preset, method, dict(cfg.settings))
+                    tc = dataclasses.replace(base, amp=tc.amp, compile=tc.compile)
+                trainer = make_trainer(method, tc, data, cfg.gamma, device, cfg.seed, mcfg)
                 st = step_stats(trainer.train_step, cfg.repeats, device, flops)
                 flops = st["flops"]
                 gflops_s = flops * st["steps_per_s"] / 1e9
@@ -462,6 +469,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scaling-preset", default=d.scaling_preset, help="base of the scaling table")
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     p.add_argument("--json", type=Path, default=None, help="write all numbers to this JSON file")
+    p.add_argument("--set", dest="settings", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override one training, network or method setting of the timed training steps, checked "
+                        "as tdflow.train checks it, e.g. --set widths=[256,256] (repeatable)")
 
 
 def config_from_args(args: argparse.Namespace) -> SpeedConfig:
@@ -481,7 +491,16 @@ def config_from_args(args: argparse.Namespace) -> SpeedConfig:
             raise TdflowError(f"{name} must be >= 1, got {v}")
     if args.quick and args.scaling:
         kw.update(scaling_dims=(2, 4), scaling_widths=(16, 32), scaling_batches=(16,), scaling_gammas=(0.9, 0.99))
-    return SpeedConfig(device=args.device, presets=tuple(args.presets.split(",")), methods=methods,
+    settings = parse_set(args.settings)
+    for reserved in ("amp", "compile"):
+        if reserved in settings:
+            raise TdflowError(f"--set {reserved}=...: use --precisions instead")
+    presets = tuple(args.presets.split(","))
+    for preset in presets if settings else ():  # as tdflow.train checks them, before any work
+        for method in methods:
+            check_settings(preset, method, settings)
+    kw["settings"] = tuple(settings.items())
+    return SpeedConfig(device=args.device, presets=presets, methods=methods,
                        precisions=tuple(args.precisions.split(",")), state_dim=args.state_dim,
                        action_dim=args.action_dim, reference=not args.no_reference, scaling=args.scaling,
                        scaling_preset=args.scaling_preset, **kw)

@@ -25,7 +25,7 @@ from typing import Any
 import torch
 
 import tdflow
-from tdflow.cliargs import discount, nonneg_int, out_file, positive_int
+from tdflow.cliargs import discount, nonneg_int, out_file, parse_set, positive_int
 from tdflow.config import get_preset
 from tdflow.data import load
 from tdflow.devices import resolve_device
@@ -35,6 +35,7 @@ from tdflow.fb import load_fb
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
 from tdflow.runs.hashing import file_sha256
 from tdflow.training.logging import WANDB_ENV_VAR, Logger, add_logging_arguments, log_dir_beside
+from tdflow.training.settings import check_settings
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,6 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default cpu)")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override one training, network or method setting of the GHM, checked as tdflow.train "
+                             "checks it, e.g. --set lr=1e-4 (repeatable; values are JSON where they parse)")
     add_logging_arguments(parser, "logs/<model file name> beside the model file")
 
 
@@ -89,13 +93,18 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError("--resume needs --checkpoint FILE")
     if args.force_resume and not args.resume:
         raise TdflowError("--force-resume needs --resume")
+    settings = parse_set(args.settings)
+    for reserved in ("steps", "seed", "gamma", "method", "preset", "checkpoint_every"):
+        if reserved in settings:
+            raise TdflowError(f"--set {reserved}=...: use --{reserved.replace('_', '-')} instead")
+    check_settings(args.preset, args.method, settings)  # unknown fields and bad values: one line, before any work
     ckpt: dict[str, Any] = {}
     if args.checkpoint:
         every = max(1, args.checkpoint_every)
         # the trainer checkpoints only on logging steps: log on a divisor of both cadences
+        log_every = int(settings.pop("log_every", get_preset(args.preset).log_every))
         ckpt = dict(checkpoint=args.checkpoint, resume=args.resume, force_resume=args.force_resume,
-                    checkpoint_every=every,
-                    log_every=math.gcd(get_preset(args.preset).log_every, every))
+                    checkpoint_every=every, log_every=math.gcd(log_every, every))
     torch.set_num_threads(max(1, args.threads))
     device = resolve_device(args.device, "--device")
     fb = load_fb_file(args.fb, args.domain, str(device))
@@ -117,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     t0, c0 = time.perf_counter(), time.process_time()
     ghm = tdflow.train(data, fb.act, method=args.method, gamma=gamma, steps=args.steps, seed=args.seed,
                        device=device, preset=args.preset, progress=not args.no_progress, log_dir=log_dir,
-                       z_sampler=lambda n, g: fb.sample_z(n, g, obs_pool=pool), **ckpt)
+                       z_sampler=lambda n, g: fb.sample_z(n, g, obs_pool=pool), **settings, **ckpt)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ghm.meta.update(domain=args.domain, data=str(data_dir),
                     fb={"path": str(args.fb), "sha256": file_sha256(args.fb), "z_dim": int(fb.z_dim)},
