@@ -32,6 +32,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np  # noqa: E402
 
+from tdflow.envs.spec import EnvSpec  # noqa: E402
 from tdflow.errors import TdflowError  # noqa: E402
 
 # tdflow domain -> OGBench environment (dataset) prefix
@@ -203,8 +204,6 @@ class OGBenchEnv:
     ``reset_to``, ``observation``, ``ghm_state``, ``spec``)."""
 
     def __init__(self, name: str, seed: int = 0) -> None:
-        from tdflow.envs.registry import EnvSpec
-
         parts = split(name)
         if parts is None:
             raise TdflowError(f"unknown OGBench task {name!r}")

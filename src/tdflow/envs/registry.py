@@ -11,7 +11,6 @@ from __future__ import annotations
 import difflib
 import os
 import time
-from dataclasses import dataclass
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -22,6 +21,7 @@ from dm_control.rl import control  # noqa: E402
 from tdflow.envs import dmc, maze  # noqa: E402
 from tdflow.envs import ogbench as og  # noqa: E402
 from tdflow.envs.rewards import MAZE_TASKS  # noqa: E402
+from tdflow.envs.spec import EnvSpec  # noqa: E402
 from tdflow.errors import TdflowError  # noqa: E402
 
 DOMAINS = ("maze", "walker", "cheetah", "quadruped")
@@ -61,27 +61,6 @@ def resolve(name: str) -> tuple[str, str]:
 def domain_of(name: str) -> str:
     """The domain of a task name (``"maze-loop"`` -> ``"maze"``)."""
     return resolve(name)[0]
-
-
-@dataclass(frozen=True)
-class EnvSpec:
-    """Static facts about one task.
-
-    Attributes:
-        name, domain, task: ``"walker-run"``, ``"walker"``, ``"run"``.
-        obs_dim: flat observation size. action_dim: actuators (agent actions in [-1, 1]).
-        physics_dim: ``nq + nv + na`` (``get_state``). state_dim: GHM state size (``ghm_state``).
-        episode_len: steps per episode (1000 for every task).
-    """
-
-    name: str
-    domain: str
-    task: str
-    obs_dim: int
-    action_dim: int
-    physics_dim: int
-    state_dim: int
-    episode_len: int
 
 
 def _flatten(obs: dict[str, Any], dtype: Any = np.float32) -> np.ndarray:
