@@ -17,7 +17,7 @@ SRC = Path(__file__).resolve().parents[2] / "src"
 PKG = SRC / "tdflow"
 REASONS = ("optional dependency", "start-up cost")
 CLEAN = ("runs/", "experiments/", "training/settings.py")
-UNCOMMENTED_CEILING = 3
+UNCOMMENTED_CEILING = 2
 
 
 def module_name(path: Path) -> str:

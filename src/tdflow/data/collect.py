@@ -10,21 +10,19 @@ every finished episode to ``OUT/buffer/episode_XXXXXX_LEN.npz``, like ExORL's
 from __future__ import annotations
 
 import json
-import platform
 import sys
 import time
 from dataclasses import asdict, dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-import tdflow
 from tdflow.data import envs_adapter as ea
 from tdflow.data.exorl import make_episode, write_episode
 from tdflow.data.ogbench import collect_ogbench
+from tdflow.data.results import CollectResult, versions
 from tdflow.data.rnd import EpisodeReplay, RNDAgent, RNDConfig, get_preset
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
@@ -63,30 +61,6 @@ class CollectConfig:
     episode_len: int | None = None
     overrides: dict[str, Any] = field(default_factory=dict)
     sim_steps: int = 2000
-
-
-@dataclass(frozen=True)
-class CollectResult:
-    """What a collection produced and how fast."""
-
-    buffer: Path
-    num_episodes: int
-    steps: int
-    wall_s: float
-    steps_per_s: float  # environment steps per second, overall (acting + updates + writing)
-    sim_steps_per_s: float | None  # simulator-only throughput of the domain (None: not measured)
-    metadata: dict[str, Any]
-
-
-def versions() -> dict[str, str]:
-    """Versions of the libraries that define the data (MuJoCo drift makes datasets version-bound)."""
-    out = {"tdflow": tdflow.__version__, "python": platform.python_version()}
-    for dist in ("mujoco", "dm-control", "torch", "numpy"):
-        try:
-            out[dist.replace("-", "_")] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[dist.replace("-", "_")] = "not installed"
-    return out
 
 
 def _check(cfg: CollectConfig) -> None:

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from tdflow.data.exorl import find_buffer, list_episodes, make_episode, read_episode, write_episode
+from tdflow.data.results import CollectResult, versions
 from tdflow.errors import TdflowError, brief
 from tdflow.progress import progress_bar
 
@@ -112,8 +113,6 @@ class _Explorer:
 
 def collect_ogbench(cfg: Any, progress: bool = True, recipe: Recipe | None = None) -> Any:
     """Run the generator for ``cfg`` (a :class:`tdflow.data.collect.CollectConfig` of an OGBench domain)."""
-    from tdflow.data.collect import CollectResult, versions
-
     # start-up cost: tdflow.envs loads MuJoCo and dm_control; reading data needs neither
     from tdflow.envs import ogbench as og
 
