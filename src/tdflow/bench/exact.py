@@ -59,7 +59,7 @@ def evaluate_ghm(ghm: tdflow.GHM, world: ExactWorld, s: torch.Tensor, a: torch.T
                  seed: int, kl_samples: int | None = None) -> dict:
     """KL/dim (if the model has a density) and EMD of one GHM against the exact successor measure."""
     g = torch.Generator().manual_seed(seed + 2)
-    out = {"emd": ex.emd_to_exact(world, lambda s_, a_, n_: ghm.sample(s_, a_, n_, seed=seed), s, a, gamma, n, g)}
+    out: dict[str, Any] = {"emd": ex.emd_to_exact(world, lambda s_, a_, n_: ghm.sample(s_, a_, n_, seed=seed), s, a, gamma, n, g)}
     if ghm.has_density:
         out["kl_per_dim"] = ex.kl_per_dim(world, ghm.log_prob, s, a, gamma, kl_samples or n, g)
     if isinstance(world, RingWorld):  # the mass on each mode against the exact weights
