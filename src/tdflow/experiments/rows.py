@@ -171,8 +171,8 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
     t0 = time.perf_counter()
     data = load(job.prep.data_path, task=key.task).transitions()
     overrides = job.preset.row_overrides(key.method, v)
-    # A training checkpoint every ~5 % of the run, so a row stopped part-way (Ctrl-C, a job scheduler's time limit, a
-    # crash) continues from it on the next `tdflow run`, bit for bit as if it had not stopped (tested).
+    # A training checkpoint every ~5 % of the run, so a row stopped part-way (Ctrl-C, a job scheduler's time
+    # limit, a crash) continues from it on the next `tdflow run`, bit for bit as if it had not stopped (tested).
     ckpt = training_checkpoint(out, key)
     steps = int(overrides.get("steps", get_preset(job.preset.ghm_preset).steps))
     resumed_from = checkpoint_step(ckpt)
