@@ -30,7 +30,6 @@ import importlib
 import json
 import re
 import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,6 +38,7 @@ import numpy as np
 
 from tdflow.data.dataset import load
 from tdflow.data.exorl import find_buffer, is_episode_file, is_urlb_name
+from tdflow.data.npzfile import open_npz
 from tdflow.data.ogbench import looks_like_ogbench, read_ogbench
 from tdflow.errors import TdflowError, brief
 
@@ -233,23 +233,16 @@ def _pick(names: list[str]) -> dict[str, str]:
 def read_npz(path: str | Path) -> LoadedData:
     """A flat ``.npz`` of ``obs, action, next_obs[, reward, terminal]`` (no pickled objects are read)."""
     p = Path(path)
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            names = list(z.files)
-            if "observation" in names and "physics" in names:
-                raise TdflowError(f"{p}: holds one ExORL episode (observation, physics, ...); put it in a folder "
-                                  f"named as ExORL's episode_<index>_<LEN>.npz and pass the folder")
-            try:
-                picked = _pick(names)
-            except TdflowError as e:
-                raise TdflowError(f"{p}: {e}") from None
-            arrays = {k: z[name] for k, name in picked.items()}
-    except TdflowError:
-        raise
-    except FileNotFoundError:
-        raise TdflowError(f"{p}: no such file") from None
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as e:
-        raise TdflowError(f"{p}: not a readable .npz ({brief(e)})") from None
+    with open_npz(p) as z:
+        names = list(z.files)
+        if "observation" in names and "physics" in names:
+            raise TdflowError(f"{p}: holds one ExORL episode (observation, physics, ...); put it in a folder "
+                              f"named as ExORL's episode_<index>_<LEN>.npz and pass the folder")
+        try:
+            picked = _pick(names)
+        except TdflowError as e:
+            raise TdflowError(f"{p}: {e}") from None
+        arrays = {k: z[name] for k, name in picked.items()}
     return _from_arrays(p, "npz", arrays, names)
 
 

@@ -30,8 +30,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-import zipfile
-import zlib
 from dataclasses import dataclass
 from importlib.metadata import version
 from pathlib import Path
@@ -40,8 +38,9 @@ from typing import Any
 import numpy as np
 
 from tdflow.data.exorl import find_buffer, list_episodes, make_episode, read_episode, write_episode
+from tdflow.data.npzfile import open_npz
 from tdflow.data.results import CollectResult, versions
-from tdflow.errors import TdflowError, brief
+from tdflow.errors import TdflowError
 from tdflow.progress import progress_bar
 
 ALGOS: tuple[str, ...] = ("oracle-noisy", "explore")
@@ -202,19 +201,12 @@ def read_ogbench_arrays(path: str | Path) -> dict[str, np.ndarray]:
     """The checked arrays of an OGBench dataset file as transitions: ``obs``, ``action``, ``next_obs``
     (and ``qpos``, ``qvel``, ``next_qpos``, ``next_qvel`` where the file has them), one row per transition."""
     p = Path(path)
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            names = list(z.files)
-            for k in REQUIRED:
-                if k not in names:
-                    raise TdflowError(f"{p}: missing array {k!r} of OGBench's layout (has {', '.join(sorted(names))})")
-            raw = {k: z[k] for k in (*REQUIRED, "next_observations", "qpos", "qvel") if k in names}
-    except TdflowError:
-        raise
-    except FileNotFoundError:
-        raise TdflowError(f"{p}: no such file") from None
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as e:
-        raise TdflowError(f"{p}: not a readable .npz ({brief(e)})") from None
+    with open_npz(p) as z:
+        names = list(z.files)
+        for k in REQUIRED:
+            if k not in names:
+                raise TdflowError(f"{p}: missing array {k!r} of OGBench's layout (has {', '.join(sorted(names))})")
+        raw = {k: z[k] for k in (*REQUIRED, "next_observations", "qpos", "qvel") if k in names}
     obs = _array(p, "observations", raw["observations"], None, 2)
     n = obs.shape[0]
     if n == 0:

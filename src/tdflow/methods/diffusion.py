@@ -133,12 +133,6 @@ def as_eps(fn: EpsFn, prediction: str, schedule: VPSchedule) -> EpsFn:
     return lambda x, tau: eps_from_prediction(prediction, schedule, fn(x, tau), x, tau)
 
 
-def eps_fn(net: VectorField, cond: torch.Tensor, repeat: int = 1, prediction: str = "eps",
-           schedule: VPSchedule | None = None) -> EpsFn:
-    """The network's noise prediction at a condition (its raw output converted from ``prediction``)."""
-    return as_eps(raw_fn(net, cond, repeat), prediction, schedule or VPSchedule())
-
-
 class DiffusionMethod(Method):
     config_cls = DiffusionConfig
     has_density = True
@@ -152,7 +146,7 @@ class DiffusionMethod(Method):
         return nn.ModuleDict({"field": VectorField(state_dim, cond_dim, self.net)})
 
     def eps(self, net: VectorField, cond: torch.Tensor, repeat: int = 1) -> EpsFn:
-        return eps_fn(net, cond, repeat, self.cfg.prediction, self.schedule)
+        return as_eps(raw_fn(net, cond, repeat), self.cfg.prediction, self.schedule)
 
     def sample(self, nets, cond, generator, num_steps=None, noise=None):
         net = nets["field"]
