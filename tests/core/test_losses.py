@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from tdflow.methods.diffusion import Sampler
+from tdflow.methods.diffusion import Sampler, eps_from_prediction, level_weight
 from tdflow.methods.gan import gan_losses
 from tdflow.methods.mc_cfm import mc_cfm_loss
 from tdflow.methods.td2_cfm import td2_cfm_loss
@@ -164,6 +164,44 @@ def test_td2_dd_level_bootstrap_hand_computed():
     l_one = ((A_ON * x_one - np_(X0_ONE)) ** 2).sum(1)
     l_boot = ((A_ON * x - B_TG * x) ** 2).sum(1)
     assert math.isclose(float(loss), ((1 - GAMMA) * l_one + GAMMA * l_boot).mean(), rel_tol=1e-10)
+
+
+def test_min_snr_weight_is_the_clean_data_weight_in_every_parametrisation():
+    """min-SNR-gamma: weight * |output error|^2 = min(SNR, gamma) * |x0 error|^2 for eps, v and x0 outputs,
+    with the clean-data error of an output computed through the implied eps (independent of the identity
+    the weight uses); ``none`` is no weight."""
+    sched = PAPER_DDIM.schedule
+    tau = torch.tensor([0.02, 0.1, 0.3, 0.9], dtype=D)
+    g = torch.Generator().manual_seed(0)
+    x, out, err = (torch.randn(4, 2, generator=g, dtype=D) for _ in range(3))
+    ab = sched.alpha_bar(tau)[:, None]
+    snr = (ab / (1 - ab)).squeeze(-1)
+    assert level_weight("none", "v", sched) is None
+    for pred in ("eps", "v", "x0"):
+        def x0_of(o, pred=pred):
+            return (x - (1 - ab).sqrt() * eps_from_prediction(pred, sched, o, x, tau)) / ab.sqrt()
+
+        x0_err = ((x0_of(out + err) - x0_of(out)) ** 2).sum(1)
+        w = level_weight("min-snr", pred, sched, min_snr_gamma=5.0)
+        assert torch.allclose(w(tau) * (err ** 2).sum(1), snr.clamp(max=5.0) * x0_err, rtol=1e-9)
+    assert snr.min() < 5.0 < snr.max()  # both sides of the truncation are exercised
+
+
+def test_td2_dd_weighted_loss_hand_computed():
+    """A per-level weight multiplies each term's squared error at its own level before the mixture."""
+    tau = torch.tensor([0.25, 0.6], dtype=D)
+    stop = torch.tensor([3, 0])
+    w = lambda t: 1.0 + 2.0 * t  # noqa: E731
+    plain, _ = td2_dd_loss(lin(A_ON), lin(B_TG), PAPER_DDIM, S_NEXT, tau, X0_ONE, X0_BOOT, GAMMA, stop=stop)
+    loss, _ = td2_dd_loss(lin(A_ON), lin(B_TG), PAPER_DDIM, S_NEXT, tau, X0_ONE, X0_BOOT, GAMMA, stop=stop,
+                          weight=w)
+    x_hat, grid = _ddim_np(B_TG, np_(X0_BOOT), PAPER_DDIM.schedule, 20, stop.numpy())
+    ab = _ab(np_(tau))[:, None]
+    x_one = np.sqrt(ab) * np_(S_NEXT) + np.sqrt(1 - ab) * np_(X0_ONE)
+    l_one = ((A_ON * x_one - np_(X0_ONE)) ** 2).sum(1) * (1 + 2 * np_(tau))
+    l_boot = ((A_ON * x_hat - B_TG * x_hat) ** 2).sum(1) * (1 + 2 * grid[stop.numpy()])
+    assert math.isclose(float(loss), ((1 - GAMMA) * l_one + GAMMA * l_boot).mean(), rel_tol=1e-10)
+    assert not math.isclose(float(loss), float(plain), rel_tol=1e-3)
 
 
 class LinD(nn.Module):

@@ -11,6 +11,7 @@ tests can hand-compute it; ``Method.loss`` only draws the noise and calls it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -83,15 +84,21 @@ def td_mix(loss_one_step: torch.Tensor, loss_bootstrap: torch.Tensor, gamma: flo
 def td_regression(
     f_online, x_one: torch.Tensor, t_one: torch.Tensor, target_one: torch.Tensor,
     x_boot: torch.Tensor, t_boot: torch.Tensor, target_boot: torch.Tensor, gamma: float,
+    weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The shared tail of every flow/diffusion TD loss: regress the online net onto the one-step and
     bootstrap targets in one stacked ``2B`` forward pass, then mix with :func:`td_mix`.
 
     ``f_online(x (2B, d), t (2B,))`` is bound to the ``(S, A)`` conditioning repeated twice.
+    ``weight(t (B,)) -> (B,)``: an optional per-sample loss weight that depends on the time/level alone, so
+    both terms at one level carry the same weight and the regression's minimiser there is still the
+    Bellman mixture (Lemma 2).
     """
     pred = f_online(torch.cat([x_one, x_boot]), torch.cat([t_one, t_boot]))
     p_one, p_boot = pred.chunk(2)
     l_one, l_boot = sq_norm(p_one - target_one), sq_norm(p_boot - target_boot)
+    if weight is not None:
+        l_one, l_boot = weight(t_one) * l_one, weight(t_boot) * l_boot
     return td_mix(l_one, l_boot, gamma), {"loss_one": l_one.mean().detach(), "loss_boot": l_boot.mean().detach()}
 
 

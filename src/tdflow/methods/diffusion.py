@@ -11,6 +11,7 @@ so the ablation can be re-run: ``tdflow.train(..., **PAPER_FORMULATION)``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,6 +26,7 @@ from tdflow.paths.solvers import EpsFn, ddim_sample, ode_log_prob
 
 PREDICTIONS = ("eps", "v", "x0")
 BOOTSTRAPS = ("level", "grid")
+LOSS_WEIGHTS = ("none", "min-snr")
 
 PAPER_FORMULATION: dict[str, Any] = {"prediction": "eps", "schedule": "linear", "spacing": "uniform",
                                      "solver_order": 1, "bootstrap": "grid"}
@@ -58,12 +60,21 @@ class DiffusionConfig:
     """Midpoint steps for the probability-flow likelihood ODE."""
     clip_x0: float | None = 6.0
     """Clamp DDIM's clean-data prediction to +-clip_x0 training-data standard deviations (None = off)."""
+    loss_weight: str = "none"
+    """Per-level weight of the regression. ``none``: the plain squared error of the ``prediction`` output
+    (for ``v``, the clean-data error weighted by SNR + 1). ``min-snr``: min-SNR-gamma (Hang et al., 2023),
+    the clean-data error weighted by ``min(SNR, min_snr_gamma)``, whatever the parametrisation."""
+    min_snr_gamma: float = 5.0
+    """The truncation of ``loss_weight="min-snr"``."""
 
     def __post_init__(self) -> None:
         for name, value, allowed in (("schedule", self.schedule, SCHEDULES), ("prediction", self.prediction, PREDICTIONS),
-                                     ("spacing", self.spacing, SPACINGS), ("bootstrap", self.bootstrap, BOOTSTRAPS)):
+                                     ("spacing", self.spacing, SPACINGS), ("bootstrap", self.bootstrap, BOOTSTRAPS),
+                                     ("loss_weight", self.loss_weight, LOSS_WEIGHTS)):
             if value not in allowed:
                 raise TdflowError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+        if not self.min_snr_gamma > 0:
+            raise TdflowError(f"min_snr_gamma must be > 0, got {self.min_snr_gamma!r}")
         if self.solver_order not in (1, 2):
             raise TdflowError(f"solver_order must be 1 or 2, got {self.solver_order!r}")
         if self.spacing == "log-snr" and isinstance(self.ddim_steps, int) and self.ddim_steps < 2:
@@ -118,6 +129,25 @@ def prediction_target(prediction: str, schedule: VPSchedule, x_0: torch.Tensor, 
     return ab.sqrt() * eps - (1 - ab).sqrt() * x_0
 
 
+def level_weight(kind: str, prediction: str, schedule: VPSchedule,
+                 min_snr_gamma: float = 5.0) -> Callable[[torch.Tensor], torch.Tensor] | None:
+    """The per-level loss weight ``w(tau) (B,) -> (B,)`` of ``kind`` for a ``prediction`` output (None = 1).
+
+    The squared errors of the three outputs are the clean-data error times a level factor:
+    ``|eps err|^2 = SNR |x0 err|^2``, ``|v err|^2 = (SNR + 1) |x0 err|^2`` (``SNR = ab / (1 - ab)``), so
+    min-SNR-gamma's clean-data weight ``min(SNR, gamma)`` is ``min(SNR, gamma) / factor`` on the output.
+    """
+    if kind == "none":
+        return None
+    factor = {"eps": lambda snr: snr, "v": lambda snr: snr + 1, "x0": lambda snr: torch.ones_like(snr)}[prediction]
+
+    def weight(tau: torch.Tensor) -> torch.Tensor:
+        snr = schedule.log_snr(tau).exp()
+        return snr.clamp(max=min_snr_gamma) / factor(snr)
+
+    return weight
+
+
 def raw_fn(net: VectorField, cond: torch.Tensor, repeat: int = 1) -> EpsFn:
     """Bind the network to a condition; it returns its raw output (FiLM condition part computed once)."""
     encoded = net.encode(cond)
@@ -141,6 +171,7 @@ class DiffusionMethod(Method):
         super().__init__(cfg, net)
         self.schedule = cfg.schedule_obj
         self.sampler = Sampler(self.schedule, cfg.ddim_steps, cfg.spacing, cfg.solver_order, cfg.clip_x0)
+        self.weight = level_weight(cfg.loss_weight, cfg.prediction, self.schedule, cfg.min_snr_gamma)
 
     def build(self, state_dim: int, cond_dim: int) -> nn.ModuleDict:
         return nn.ModuleDict({"field": VectorField(state_dim, cond_dim, self.net)})

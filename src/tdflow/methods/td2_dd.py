@@ -17,6 +17,8 @@ Where the bootstrap level comes from (§9 item 3, ``DiffusionConfig.bootstrap``)
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
 from tdflow.methods.base import Batch, Context, register, td_regression
@@ -28,6 +30,7 @@ def td2_dd_loss(
     f_online: EpsFn, f_target: EpsFn, sampler: Sampler, next_obs: torch.Tensor,
     tau_one: torch.Tensor, eps_one: torch.Tensor, x_T: torch.Tensor, gamma: float,
     stop: torch.Tensor | None = None, bootstrap_steps: int = 10, prediction: str = "eps",
+    weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """TD²-DD loss with explicit noise.
 
@@ -39,6 +42,7 @@ def td2_dd_loss(
         stop: ``None`` for the ``"level"`` bootstrap (the chain runs to ``tau_one`` in ``bootstrap_steps``
             steps); else ``(B,)`` integer steps in ``[0, sampler.steps)`` of the shared sampling grid at
             which each bootstrap sample stops (the ``"grid"`` bootstrap), its level ``grid[stop]``.
+        weight: the per-level loss weight (:func:`tdflow.methods.diffusion.level_weight`; None = 1).
     """
     schedule = sampler.schedule
     eps_target = as_eps(f_target, prediction, schedule)
@@ -53,7 +57,7 @@ def td2_dd_loss(
         target_boot = f_target(x_hat, tau_boot)
     x_one = schedule.noise(next_obs, eps_one, tau_one)
     target_one = prediction_target(prediction, schedule, next_obs, eps_one, tau_one)
-    return td_regression(f_online, x_one, tau_one, target_one, x_hat, tau_boot, target_boot, gamma)
+    return td_regression(f_online, x_one, tau_one, target_one, x_hat, tau_boot, target_boot, gamma, weight)
 
 
 @register
@@ -69,4 +73,4 @@ class TD2DD(DiffusionMethod):
             stop = torch.randint(0, self.cfg.ddim_steps, (s.shape[0],), generator=g, device=dev)
         return td2_dd_loss(raw_fn(nets["field"], batch.cond, 2), raw_fn(target["field"], batch.next_cond),
                            self.sampler, s, tau_one, eps_one, x_T, ctx.gamma, stop, self.cfg.bootstrap_steps,
-                           self.cfg.prediction)
+                           self.cfg.prediction, self.weight)

@@ -5,6 +5,8 @@ parametrisation (``tdflow.methods.diffusion``)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 
 from tdflow.methods.base import Batch, Context, register, td_regression
@@ -15,6 +17,7 @@ from tdflow.paths.solvers import EpsFn
 def td_dd_loss(
     f_online: EpsFn, eps_target: EpsFn, sampler: Sampler, next_obs: torch.Tensor, tau: torch.Tensor,
     eps_one: torch.Tensor, eps_boot: torch.Tensor, x_T: torch.Tensor, gamma: float, prediction: str = "eps",
+    weight: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """TD-DD loss with explicit noise.
 
@@ -23,6 +26,7 @@ def td_dd_loss(
         eps_target: the target net's noise prediction at ``(S', pi(S'))``.
         tau: ``(B,)`` levels shared by both terms. eps_one, eps_boot: ``(B, d)`` their noise.
         x_T: ``(B, d)`` start of the target's DDIM sample.
+        weight: the per-level loss weight (:func:`tdflow.methods.diffusion.level_weight`; None = 1).
     """
     schedule = sampler.schedule
     with torch.no_grad():
@@ -30,7 +34,7 @@ def td_dd_loss(
     x_one = schedule.noise(next_obs, eps_one, tau)
     x_boot = schedule.noise(x0_boot, eps_boot, tau)
     return td_regression(f_online, x_one, tau, prediction_target(prediction, schedule, next_obs, eps_one, tau),
-                         x_boot, tau, prediction_target(prediction, schedule, x0_boot, eps_boot, tau), gamma)
+                         x_boot, tau, prediction_target(prediction, schedule, x0_boot, eps_boot, tau), gamma, weight)
 
 
 @register
@@ -42,4 +46,5 @@ class TDDD(DiffusionMethod):
         tau = self.schedule.sample_levels(s.shape[0], g, dev)
         eps_one, eps_boot, x_T = (torch.randn(s.shape, generator=g, device=dev) for _ in range(3))
         return td_dd_loss(raw_fn(nets["field"], batch.cond, 2), self.eps(target["field"], batch.next_cond),
-                          self.sampler, s, tau, eps_one, eps_boot, x_T, ctx.gamma, self.cfg.prediction)
+                          self.sampler, s, tau, eps_one, eps_boot, x_T, ctx.gamma, self.cfg.prediction,
+                          self.weight)
