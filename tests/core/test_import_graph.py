@@ -2,9 +2,10 @@
 function-local imports are only for optional dependencies and start-up cost, each saying so in a comment.
 
 A function-local import is allowed when the import line, or a comment line right above it, says
-``optional dependency`` or ``start-up cost`` (a heavy library that only some commands need). Packages in
-``CLEAN`` have no other function-local import; elsewhere the count of uncommented ones may only go down
-(``UNCOMMENTED_CEILING``: lower it when a module is cleaned).
+``optional dependency`` or ``start-up cost`` (a heavy library that only some commands need). There is no other
+function-local import (``UNCOMMENTED_CEILING`` is 0): an import that would close a cycle is a sign that the
+shared piece belongs in a lower module (as ``envs/names.py``, ``envs/spec.py``, ``data/loaded.py`` and
+``data/results.py`` are).
 """
 
 from __future__ import annotations
@@ -16,8 +17,7 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[2] / "src"
 PKG = SRC / "tdflow"
 REASONS = ("optional dependency", "start-up cost")
-CLEAN = ("runs/", "experiments/", "training/settings.py")
-UNCOMMENTED_CEILING = 2
+UNCOMMENTED_CEILING = 0
 
 
 def module_name(path: Path) -> str:
@@ -168,8 +168,6 @@ def test_the_cycle_finder_finds_a_cycle() -> None:
 def test_function_local_imports_say_why() -> None:
     found = local_imports()
     unexplained = [f"{f}:{n}: {src}" for f, n, src, said in found if not said]
-    in_clean = [u for u in unexplained if u.startswith(CLEAN)]
-    assert not in_clean, "function-local imports without a reason:\n" + "\n".join(in_clean)
     assert len(unexplained) <= UNCOMMENTED_CEILING, (
         f"{len(unexplained)} function-local imports without a reason (at most {UNCOMMENTED_CEILING}); move them "
-        "to the top of the module, or say '# optional dependency' / '# start-up cost'")
+        "to the top of the module, or say '# optional dependency' / '# start-up cost':\n" + "\n".join(unexplained))

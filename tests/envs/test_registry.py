@@ -24,6 +24,14 @@ def test_names():
     assert domain_of("cheetah-run_backward") == "cheetah"
 
 
+def test_the_name_table_lists_the_reach_goals_first():
+    """``names.MAZE_TASKS`` (the name table under the rewards) starts with the reach tasks that have a goal."""
+    from tdflow.envs.names import MAZE_TASKS
+    from tdflow.envs.rewards import MAZE_GOALS
+
+    assert MAZE_TASKS[: len(MAZE_GOALS)] == tuple(MAZE_GOALS)
+
+
 @pytest.mark.parametrize("name", EXPECTED_NAMES)
 def test_dims_of_every_task(name):
     env = make(name, seed=0)

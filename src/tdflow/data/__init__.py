@@ -27,7 +27,7 @@ _LAZY = {
     "load_any": ("tdflow.data.formats", "load_any"),
     "read_data": ("tdflow.data.formats", "read_data"),
     "detect_format": ("tdflow.data.formats", "detect_format"),
-    "LoadedData": ("tdflow.data.formats", "LoadedData"),
+    "LoadedData": ("tdflow.data.loaded", "LoadedData"),
     "save_npz": ("tdflow.data.formats", "save_npz"),
     "save_parquet": ("tdflow.data.formats", "save_parquet"),
     "collect": ("tdflow.data.collect", "collect"),

@@ -30,7 +30,6 @@ import importlib
 import json
 import re
 import zipfile
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +37,7 @@ import numpy as np
 
 from tdflow.data.dataset import load
 from tdflow.data.exorl import find_buffer, is_episode_file, is_urlb_name
+from tdflow.data.loaded import LoadedData, checked_transitions
 from tdflow.data.npzfile import open_npz
 from tdflow.data.ogbench import looks_like_ogbench, read_ogbench
 from tdflow.errors import TdflowError, brief
@@ -54,38 +54,6 @@ ALIASES: dict[str, tuple[str, ...]] = {
 REQUIRED: tuple[str, ...] = ("obs", "action", "next_obs")
 PARQUET_SUFFIXES: tuple[str, ...] = (".parquet", ".pq")
 _ALL_NAMES: tuple[str, ...] = tuple(a for names in ALIASES.values() for a in names)
-
-
-@dataclass(frozen=True, eq=False)  # arrays: no element-wise __eq__
-class LoadedData:
-    """What :func:`read_data` found: the transitions and what else the file holds.
-
-    Attributes:
-        transitions: ``tdflow.Transitions(obs, action, next_obs)`` (GHM states for ExORL / URLB folders).
-        format: one of :data:`FORMATS`. source: the path read.
-        reward: ``(N,)`` float32 if the data has rewards (relabelled for ``task`` in an ExORL / URLB folder).
-        terminal: ``(N,)`` bool if the data marks terminal transitions (ExORL / URLB: ``discount == 0``).
-        domain: the tdflow domain of an ExORL / URLB folder, else None.
-    """
-
-    transitions: Any
-    format: str
-    source: Path
-    reward: np.ndarray | None = None
-    terminal: np.ndarray | None = None
-    domain: str | None = None
-
-    def __len__(self) -> int:
-        return len(self.transitions)
-
-    def summary(self) -> str:
-        """One line: format, size, dims and what optional arrays there are."""
-        t = self.transitions
-        extra = [name for name, a in (("reward", self.reward), ("terminal", self.terminal)) if a is not None]
-        terms = f", {int(self.terminal.sum())} terminal" if self.terminal is not None else ""
-        dom = f", domain {self.domain}" if self.domain else ""
-        return (f"{self.source} ({self.format}{dom}): {len(t)} transitions, state_dim {t.state_dim}, "
-                f"action_dim {t.action_dim}{terms}; also {', '.join(extra) or 'no reward or terminal'}")
 
 
 def require(module: str, extra: str, what: str) -> Any:
@@ -176,16 +144,6 @@ def load_any(path: str | Path, *, format: str = "auto", task: str | None = None,
 
 
 # ---------------------------------------------------------------------------------------------- checks
-def _transitions(where: Path | str, obs: Any, action: Any, next_obs: Any) -> Any:
-    # start-up cost: torch; reading the arrays needs none
-    from tdflow.types import Transitions
-
-    try:
-        return Transitions(obs, action, next_obs)
-    except TdflowError as e:
-        raise TdflowError(f"{where}: {e}") from None
-
-
 def _vector(where: Path | str, name: str, a: Any, n: int) -> np.ndarray:
     """``reward`` / ``terminal`` as ``(n,)``: one line if it has another shape or non-finite values."""
     arr = np.asarray(a)
@@ -212,7 +170,7 @@ def _from_arrays(where: Path | str, fmt: str, arrays: dict[str, Any], available:
         if key not in arrays:
             names = " or ".join(repr(a) for a in ALIASES[key])
             raise TdflowError(f"{where}: missing array {names} (has {', '.join(sorted(available)) or 'nothing'})")
-    t = _transitions(where, arrays["obs"], arrays["action"], arrays["next_obs"])
+    t = checked_transitions(where, arrays["obs"], arrays["action"], arrays["next_obs"])
     extra = {k: _vector(where, k, arrays[k], len(t)) for k in ("reward", "terminal") if k in arrays}
     return LoadedData(t, fmt, Path(where), extra.get("reward"), extra.get("terminal"))
 

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from tdflow.data.exorl import find_buffer, list_episodes, make_episode, read_episode, write_episode
+from tdflow.data.loaded import LoadedData, checked_transitions
 from tdflow.data.npzfile import open_npz
 from tdflow.data.results import CollectResult, versions
 from tdflow.errors import TdflowError
@@ -234,13 +235,11 @@ def read_ogbench_arrays(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
-def read_ogbench(path: str | Path) -> Any:
-    """An OGBench dataset file as :class:`~tdflow.data.formats.LoadedData` (format ``"ogbench"``)."""
-    from tdflow.data.formats import LoadedData, _transitions
-
+def read_ogbench(path: str | Path) -> LoadedData:
+    """An OGBench dataset file as :class:`~tdflow.data.loaded.LoadedData` (format ``"ogbench"``)."""
     p = Path(path)
     arrays = read_ogbench_arrays(p)
-    return LoadedData(_transitions(p, arrays["obs"], arrays["action"], arrays["next_obs"]), "ogbench", p)
+    return LoadedData(checked_transitions(p, arrays["obs"], arrays["action"], arrays["next_obs"]), "ogbench", p)
 
 
 def save_ogbench(path: str | Path, episodes_folder: str | Path) -> Path:

@@ -27,7 +27,8 @@ from dm_control import mujoco  # noqa: E402
 from dm_control.rl import control  # noqa: E402
 from dm_control.suite import base, common  # noqa: E402
 
-from tdflow.envs.rewards import MAZE_GOALS, MAZE_TASKS, maze_reward  # noqa: E402
+from tdflow.envs.names import MAZE_TASKS  # noqa: E402
+from tdflow.envs.rewards import MAZE_GOALS, maze_reward  # noqa: E402
 from tdflow.errors import TdflowError  # noqa: E402
 
 TIME_LIMIT = 20.0  # seconds; no control_timestep, so 1000 physics steps of 0.02 s

@@ -8,7 +8,6 @@ episode from any stored physics state (:meth:`Env.reset_to`), which the dm_contr
 
 from __future__ import annotations
 
-import difflib
 import os
 import time
 from typing import Any
@@ -20,47 +19,17 @@ from dm_control.rl import control  # noqa: E402
 
 from tdflow.envs import dmc, maze  # noqa: E402
 from tdflow.envs import ogbench as og  # noqa: E402
-from tdflow.envs.rewards import MAZE_TASKS  # noqa: E402
+from tdflow.envs.names import all_task_names, resolve  # noqa: E402
 from tdflow.envs.spec import EnvSpec  # noqa: E402
 from tdflow.errors import TdflowError  # noqa: E402
 
 DOMAINS = ("maze", "walker", "cheetah", "quadruped")
-_NAMES: tuple[str, ...] = tuple(f"maze-{t}" for t in MAZE_TASKS) + tuple(dmc.DMC_BUILDERS)
 _STATE_DIMS = {"maze": 4, **dmc.STATE_DIMS}
-
-
-def task_names() -> list[str]:
-    """All 23 task names, ``"<domain>-<task>"``, grouped by domain."""
-    return list(_NAMES)
-
-
-def all_task_names() -> list[str]:
-    """The 23 built-in tasks, then the 10 OGBench point-maze tasks (the ``ogbench`` extra; docs/ogbench.md)."""
-    return [*_NAMES, *og.task_names()]
 
 
 def domains() -> list[str]:
     """The four domains: maze, walker, cheetah, quadruped."""
     return list(DOMAINS)
-
-
-def resolve(name: str) -> tuple[str, str]:
-    """``"walker-run"`` -> ``("walker", "run")``, ``"ogbench-pointmaze-medium-task1"`` ->
-    ``("ogbench-pointmaze-medium", "task1")``; unknown names raise with the closest matches."""
-    external = og.split(name)
-    if external is not None:
-        return external
-    if name not in _NAMES:
-        close = difflib.get_close_matches(str(name), [*_NAMES, *og.task_names()], n=3, cutoff=0.5)
-        hint = f"; did you mean {', '.join(close)}?" if close else f"; run `tdflow tasks` to list all {len(_NAMES)}"
-        raise TdflowError(f"unknown task {name!r}{hint}")
-    domain, task = name.split("-", 1)
-    return domain, task
-
-
-def domain_of(name: str) -> str:
-    """The domain of a task name (``"maze-loop"`` -> ``"maze"``)."""
-    return resolve(name)[0]
 
 
 def _flatten(obs: dict[str, Any], dtype: Any = np.float32) -> np.ndarray:

@@ -29,6 +29,7 @@ import numpy as np
 
 from tdflow.envs import ogbench as og
 from tdflow.envs.dmc import Kinematics
+from tdflow.envs.names import resolve
 from tdflow.envs.tolerance import tolerance
 from tdflow.errors import TdflowError
 
@@ -137,9 +138,6 @@ def _fast_slow(x: Any, y: Any, vx: Any, vy: Any) -> Any:
         _lin(vx, 0.04, 0.05, 0.01),  # bottom: slow rightwards
     ]
     return _single_band(bands, terms)
-
-
-MAZE_TASKS = tuple(MAZE_GOALS) + ("reach_bottom_left_long", "loop", "square", "fast_slow")
 
 
 def maze_reward(task: str, states: Any, actions: Any = None, variant: str | None = None) -> Any:
@@ -263,8 +261,6 @@ def reward_fn(name: str, variant: str | None = None) -> RewardFn:
     Returns:
         ``f(states (..., state_dim), actions (..., action_dim) | None) -> rewards (...)``.
     """
-    from tdflow.envs.registry import resolve
-
     domain, task = resolve(name)
 
     if domain in og.DOMAINS:
