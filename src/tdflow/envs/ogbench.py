@@ -23,9 +23,11 @@ success test. This module only drives it with tdflow's :class:`~tdflow.envs.regi
 from __future__ import annotations
 
 import os
+import tempfile
 from collections import deque
 from dataclasses import dataclass
 from functools import cache
+from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -73,7 +75,49 @@ def make_ogbench_env(domain: str, **kwargs: Any) -> Any:
         raise TdflowError(f"unknown OGBench domain {domain!r}; choose from {', '.join(DOMAINS)}")
     ogbench = require_ogbench()
     env = ogbench.make_env_and_datasets(f"{MAZES[domain]}-navigate-v0", env_only=True, **kwargs)
+    release_maze_xml(env)
     return env
+
+
+def release_maze_xml(env: Any) -> None:
+    """Remove the maze XML that the package wrote for ``env``, and close the descriptor it left open on it.
+
+    Why: the package's maze environment writes its generated MJCF with ``tempfile.mkstemp`` and builds the
+    model from that path (``MujocoEnv.fullpath``); it never removes the file and drops mkstemp's descriptor,
+    so every environment built leaves one file in the temp folder and one open descriptor (ground truth and
+    success rates build one environment per episode). The model is compiled by then, and the package never
+    reads the file again, so it goes. Only a ``.xml`` directly in the temp folder is touched, never one of
+    the package's own assets.
+    """
+    path = getattr(env.unwrapped, "fullpath", None)
+    if not path:
+        return
+    p = Path(path)
+    if p.suffix != ".xml" or p.parent.resolve() != Path(tempfile.gettempdir()).resolve() or not p.is_file():
+        return
+    for fd in _descriptors_on(p):
+        os.close(fd)
+    p.unlink(missing_ok=True)
+
+
+def _descriptors_on(path: Path) -> list[int]:
+    """This process's open file descriptors on ``path`` (matched by device and inode; empty where the system
+    lists no descriptors: neither ``/proc/self/fd`` nor ``/dev/fd``)."""
+    st = os.stat(path)
+    target = (st.st_dev, st.st_ino)
+    listing = next((d for d in ("/proc/self/fd", "/dev/fd") if os.path.isdir(d)), None)
+    if listing is None:
+        return []
+    out = []
+    for name in os.listdir(listing):
+        try:
+            fd = int(name)
+            s = os.fstat(fd)
+        except (ValueError, OSError):  # the listing's own descriptor, already closed
+            continue
+        if (s.st_dev, s.st_ino) == target:
+            out.append(fd)
+    return out
 
 
 @dataclass(frozen=True)
