@@ -136,3 +136,27 @@ def test_evaluate_bad_inputs() -> None:
         evaluate(GaussianGHM(0.9, 0.5), gt, lambda s: s[:, 0], num_samples=0)
     with pytest.raises(TdflowError, match="reward_fn returned shape"):
         evaluate(GaussianGHM(0.9, 0.5), gt, lambda s: s, num_samples=10, metrics=("mse_v",))
+
+
+def test_spread_ratio_scales_with_the_model_spread():
+    """sqrt(tr Cov) ratio: a model that is the truth scaled by c about its mean reads c; dims select."""
+    import numpy as np
+    import pytest
+
+    from tdflow.errors import TdflowError
+    from tdflow.eval.metrics import spread_ratio
+
+    rng = np.random.default_rng(0)
+    truth = rng.normal(size=(3, 4000, 2)) * np.array([0.1, 0.3]) + np.array([1.0, -2.0])
+    mean = truth.mean(axis=1, keepdims=True)
+    for c in (0.25, 1.0, 3.0):
+        assert np.allclose(spread_ratio(mean + c * (truth - mean), truth), c, rtol=1e-9)
+    # only the first dimension is shrunk: selecting it reads 0.5, the pair reads between 0.5 and 1
+    model = truth.copy()
+    model[..., 0] = mean[..., 0] + 0.5 * (truth[..., 0] - mean[..., 0])
+    assert np.allclose(spread_ratio(model, truth, dims=[0]), 0.5)
+    assert ((spread_ratio(model, truth) > 0.5) & (spread_ratio(model, truth) < 1)).all()
+    with pytest.raises(TdflowError, match="zero spread"):
+        spread_ratio(truth, np.zeros_like(truth))
+    with pytest.raises(TdflowError, match="need"):
+        spread_ratio(truth[0], truth[0])

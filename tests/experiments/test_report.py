@@ -152,6 +152,30 @@ def test_quality_bench_table_ratios_and_goals(tmp_path: Path) -> None:
     assert "goal lowest EMD (W1): TD²-CFM 0.0200 (met)" in goals
 
 
+def test_quality_bench_diffusion_goals_and_spread(tmp_path: Path) -> None:
+    import numpy as np
+
+    from tdflow.bench.quality import diffusion_goal_lines, spread_lines
+
+    rows = [_row("quality", "maze-loop", "td2-cfm", s, mse_v=2.0, emd_euclidean=0.02) for s in range(3)]
+    rows += [_row("quality", "maze-loop", "td2-dd", s, mse_v=10.0, emd_euclidean=0.031) for s in range(3)]
+    rows += [_row("quality", "maze-loop", "td-dd", s, mse_v=40.0, emd_euclidean=0.04) for s in range(3)]
+    goals = diffusion_goal_lines(cells(rows, reps=200))
+    assert any("TD²-DD / TD²-CFM = 1.55 (≤ 1.5: NOT met)" in g for g in goals)
+    assert any("TD-DD / TD²-CFM = 2 (≤ 2.5: met)" in g for g in goals)
+    assert any("TD²-DD / TD-DD = 0.25 (≤ 0.2: NOT met)" in g for g in goals)
+    assert diffusion_goal_lines(cells(rows[:3], reps=200)) == []  # no diffusion rows: no goal line
+    # spread: a model at half the truth's (x, y) spread reads 0.5; rows without a samples file are skipped
+    rng = np.random.default_rng(0)
+    truth = rng.normal(size=(2, 500, 4))
+    mean = truth.mean(axis=1, keepdims=True)
+    np.savez(tmp_path / "s.npz", model=mean + 0.5 * (truth - mean), truth=truth, start=truth[:, 0])
+    rows[3]["samples_file"] = str(tmp_path / "s.npz")
+    (line,) = spread_lines(rows)
+    assert "TD²-DD 0.5 (n = 2)" in line and "TD-DD" not in line
+    assert spread_lines(rows[:3]) == []
+
+
 def test_value_bias_table_renders_rows_with_and_without_the_effective_discount(tmp_path: Path) -> None:
     run = tmp_path / "run"
     eff = dict(effective_gamma=0.98, effective_horizon=50.0, effective_horizon_ratio=0.5,

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow.eval.metrics import spread_ratio
 from tdflow.experiments.cli import (
     _csv,
     add_executor_arguments,
@@ -106,6 +107,42 @@ def goal_lines(recs: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+# The diffusion goals: (method, metric, reference method, largest allowed ratio of the means).
+DIFFUSION_GOALS = (("td2-dd", "emd_euclidean", REF, 1.5), ("td-dd", "emd_euclidean", REF, 2.5),
+                   ("td2-dd", "mse_v", "td-dd", 0.2))
+
+
+def diffusion_goal_lines(recs: list[dict[str, Any]]) -> list[str]:
+    """The diffusion methods' goals against TD²-CFM and each other, where both rows are there."""
+    sel = {(r["method"], r["metric"]): r["mean"] for r in recs if r["task"] == "maze-loop" and r["n"] > 0}
+    out = []
+    for m, metric, ref, limit in DIFFUSION_GOALS:
+        a, b = sel.get((m, metric)), sel.get((ref, metric))
+        if a is None or b is None or not (np.isfinite(a) and np.isfinite(b)) or b == 0:
+            continue
+        r = a / b
+        out.append(f"goal {LABELS[metric]} {METHOD_NAMES[m]} / {METHOD_NAMES[ref]} = {r:.3g} "
+                   f"(≤ {limit:g}: {'met' if r <= limit else 'NOT met'})")
+    return out
+
+
+def spread_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """Per method, the (x, y) spread of the stored model samples against the truth's
+    (:func:`tdflow.eval.metrics.spread_ratio`, mean over the stored starts and seeds): < 1 concentrated."""
+    per: dict[str, list[float]] = {}
+    for r in rows:
+        f = r.get("samples_file")
+        if r.get("task") != "maze-loop" or not f or not Path(f).is_file():
+            continue
+        with np.load(f) as d:  # model (S, N, d), truth (S, M, d)
+            per.setdefault(r["method"], []).extend(spread_ratio(d["model"], d["truth"], dims=(0, 1)).tolist())
+    if not per:
+        return []
+    return ["(x, y) spread of the samples / the truth's (mean over the stored starts and seeds; < 1: concentrated): "
+            + ", ".join(f"{METHOD_NAMES.get(m, m)} {np.mean(v):.3g} (n = {len(v)})"
+                        for m, v in sorted(per.items(), key=lambda kv: _method_key(kv[0])))]
+
+
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     preset = settings_from(args, get_preset("quality", args.preset))
@@ -125,5 +162,5 @@ def run(args: argparse.Namespace) -> int:
           f"interval]\n")
     print("\n".join(quality_table(recs)))
     print()
-    print("\n".join(goal_lines(recs)))
+    print("\n".join(goal_lines(recs) + diffusion_goal_lines(recs) + spread_lines(rows)))
     return 0

@@ -12,12 +12,12 @@ from tdflow.eval.effective_discount import effective_discount
 from tdflow.eval.emd import batched_emd, emd
 from tdflow.eval.geometric import resample_trajectories, sample_offsets, truncated_geometric_pmf
 from tdflow.eval.ground_truth import GroundTruth, GroundTruthKey, ground_truth
-from tdflow.eval.metrics import evaluate, sample_model
+from tdflow.eval.metrics import evaluate, sample_model, spread_ratio
 from tdflow.eval.nll import normalized_nll
 from tdflow.eval.value import mse, value_from_samples
 
 __all__ = [
     "GroundTruth", "GroundTruthKey", "batched_emd", "effective_discount", "emd", "evaluate", "ground_truth",
-    "mse", "normalized_nll", "resample_trajectories", "sample_model", "sample_offsets", "truncated_geometric_pmf",
-    "value_from_samples",
+    "mse", "normalized_nll", "resample_trajectories", "sample_model", "sample_offsets", "spread_ratio",
+    "truncated_geometric_pmf", "value_from_samples",
 ]

@@ -77,6 +77,25 @@ def emd_metrics(model_samples: np.ndarray, gt: GroundTruth, costs: Sequence[str]
     return out
 
 
+def spread_ratio(model_samples: np.ndarray, truth_samples: np.ndarray,
+                 dims: Sequence[int] | None = None) -> np.ndarray:
+    """How spread out the model's samples are against the truth's, per start: ``sqrt(tr Cov_model / tr Cov_truth)``.
+
+    ``model_samples`` ``(S, N, d)`` and ``truth_samples`` ``(S, M, d)``; ``dims`` restricts both to those state
+    dimensions (e.g. the maze's ``(x, y)``). Returns ``(S,)``: 1 = as spread as the truth, < 1 concentrated,
+    > 1 diffuse. It is a scale diagnostic only (a model can match it with the wrong shape; EMD checks that).
+    """
+    model, truth = np.asarray(model_samples, dtype=np.float64), np.asarray(truth_samples, dtype=np.float64)
+    if model.ndim != 3 or truth.ndim != 3 or model.shape[0] != truth.shape[0] or model.shape[2] != truth.shape[2]:
+        raise TdflowError(f"spread_ratio: need (S, N, d) and (S, M, d) samples, got {model.shape} and {truth.shape}")
+    if dims is not None:
+        model, truth = model[..., list(dims)], truth[..., list(dims)]
+    var_model, var_truth = model.var(axis=1).sum(-1), truth.var(axis=1).sum(-1)
+    if not (var_truth > 0).all():
+        raise TdflowError("spread_ratio: the truth samples of some start have zero spread")
+    return np.sqrt(var_model / var_truth)
+
+
 def value_metrics(model_samples: np.ndarray, gt: GroundTruth, reward_fn: RewardFn) -> dict[str, Any]:
     """MSE(V) of the model's estimate, and of the same estimator on the ground-truth samples."""
     v_ghm = value_from_samples(model_samples, reward_fn, gt.gamma)
