@@ -123,13 +123,15 @@ def _float(text: str, ok: Any, what: str) -> float:
 def executor_from(args: argparse.Namespace, jobs: int | None) -> Any:
     """The executor of ``--executor`` and its flags (``None``: the runner's default local pool)."""
     name = getattr(args, "executor", "local")
-    if name == "ray" and args.device in ("cuda", "auto") and not args.gpus_per_row:
-        raise TdflowError(f"--device {args.device} with --executor ray needs --gpus-per-row > 0 (Ray hides the GPUs "
+    device = getattr(args, "device", "cpu")  # a command without --device (gpi-study, bench exact) has none to check
+    if name == "ray" and device in ("cuda", "auto") and not args.gpus_per_row:
+        raise TdflowError(f"--device {device} with --executor ray needs --gpus-per-row > 0 (Ray hides the GPUs "
                           "from a task that asks for none)")
-    if name == "local" and args.address is None and not args.gpus_per_row and args.retries == DEFAULT_RETRIES:
+    address, gpus = getattr(args, "address", None), getattr(args, "gpus_per_row", 0.0)
+    retries = getattr(args, "retries", DEFAULT_RETRIES)
+    if name == "local" and address is None and not gpus and retries == DEFAULT_RETRIES:
         return None
-    return make_executor(name, jobs or default_jobs(), args.address, args.cpus_per_row, args.gpus_per_row,
-                         args.retries)
+    return make_executor(name, jobs or default_jobs(), address, getattr(args, "cpus_per_row", 1.0), gpus, retries)
 
 
 def add_reuse_argument(parser: argparse.ArgumentParser) -> None:

@@ -19,7 +19,7 @@ import dataclasses
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,7 @@ from tdflow.methods import METHODS, get_method
 from tdflow.policies import load_policy
 from tdflow.progress import _duration, is_terminal, progress_bar
 from tdflow.runs.cache import ensure_data, ensure_ground_truth, ensure_policy
-from tdflow.runs.executors import Executor, LocalExecutor, Result
+from tdflow.runs.executors import Executor, LocalExecutor, Result, RowFn
 from tdflow.runs.jsonio import atomic_write_json, read_json
 from tdflow.runs.store import ROW_FORMAT, RowKey, check_out_dir, check_row_shape, read_row, row_path
 from tdflow.training.settings import check_settings
@@ -221,9 +221,7 @@ def run_experiment(preset: ExperimentPreset, out: Path, cache: Path, jobs: int |
         return summary
     prepared, task_info = prepare(pending, preset, cache, data_paths, episodes)
     atomic_write_json(out / "tasks.json", {**read_json(out / "tasks.json"), **task_info})
-    n_jobs = max(1, min(jobs or default_jobs(), len(pending)))
-    if executor is None:
-        executor = LocalExecutor(n_jobs)
+    executor = executor_for(executor, jobs, len(pending))
     inline = isinstance(executor, LocalExecutor) and executor.jobs == 1
     # One torch thread per job by default, even with spare cores: on the shared 2-core machine two
     # OpenMP threads per process under contention made 30 tiny training steps take 420 s instead of ~6 s.
@@ -236,11 +234,25 @@ def run_experiment(preset: ExperimentPreset, out: Path, cache: Path, jobs: int |
     results = _dispatch(job_list, executor)
     for r in results:
         (summary["done"] if r["status"] == "done" else summary["failed"]).append(r)
-    if summary["failed"]:
-        first = summary["failed"][0]
-        raise TdflowError(f"{len(summary['failed'])} of {len(pending)} rows failed (finished rows are kept); "
-                          f"first: {first['row_id']}: {first['error']}")
+    raise_failed(summary["failed"], len(pending))
     return summary
+
+
+def executor_for(executor: Executor | None, jobs: int | None, pending: int) -> Executor:
+    """``executor``, or by default a :class:`LocalExecutor` of ``jobs`` processes (default: the available
+    cores), never more than the ``pending`` rows."""
+    if executor is not None:
+        return executor
+    return LocalExecutor(max(1, min(jobs or default_jobs(), pending)))
+
+
+def raise_failed(failed: list[Result], total: int) -> None:
+    """One line for the rows that failed (their results, of ``total`` dispatched), once every other row has
+    finished and been written; nothing when none failed."""
+    if failed:
+        first = failed[0]
+        raise TdflowError(f"{len(failed)} of {total} rows failed (finished rows are kept); "
+                          f"first: {first['row_id']}: {first['error']}")
 
 
 def _device_for(device: str, i: int) -> str:
@@ -253,11 +265,18 @@ def _device_for(device: str, i: int) -> str:
 
 
 def _dispatch(jobs: list[RowJob], executor: Executor) -> list[Result]:
-    """Run the row jobs on ``executor``, one progress line per finished row (and a periodic status line when
-    stderr is not a terminal)."""
-    progress = RowProgress(len(jobs))
+    return dispatch(jobs, executor)
+
+
+def dispatch(jobs: Sequence[Any], executor: Executor, fn: RowFn = run_row,
+             line: Callable[[Result], str] | None = None, desc: str = "[run] rows") -> list[Result]:
+    """Run the row jobs on ``executor`` with the row function ``fn``, one progress line per finished row (and a
+    periodic status line when stderr is not a terminal). Any row kind goes through here: ``fn`` keeps the
+    executor's contract (module-level, never raises, writes its own row) and ``line`` says a result in one
+    line (default :func:`row_line`, an experiment row's)."""
+    progress = RowProgress(len(jobs), line, desc)
     try:
-        return executor.run(run_row, jobs, progress.finished)
+        return executor.run(fn, jobs, progress.finished)
     finally:
         progress.close()
 
@@ -271,9 +290,10 @@ class RowProgress:
     run is, so a log shows the run is alive while long rows train.
     """
 
-    def __init__(self, total: int) -> None:
+    def __init__(self, total: int, line: Callable[[Result], str] | None = None, desc: str = "[run] rows") -> None:
         self.total, self.n, self.t0 = total, 0, time.monotonic()
-        self.status = None if is_terminal(sys.stderr) else progress_bar(total=total, desc="[run] rows", unit="row")
+        self.line = line or row_line
+        self.status = None if is_terminal(sys.stderr) else progress_bar(total=total, desc=desc, unit="row")
 
     def eta(self, now: float | None = None) -> tuple[float, float | None]:
         """Seconds elapsed, and the estimated seconds left (None before the first row ends)."""
@@ -287,7 +307,7 @@ class RowProgress:
         elapsed, left = self.eta()
         when = f"{_duration(elapsed)} elapsed" + ("" if self.n == self.total or left is None
                                                   else f", ~{_duration(left)} left")
-        print(f"[{self.n}/{self.total}] {row_line(r)} [{when}]", flush=True)
+        print(f"[{self.n}/{self.total}] {self.line(r)} [{when}]", flush=True)
         if self.status is not None:
             self.status.update(1)
 

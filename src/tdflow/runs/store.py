@@ -67,13 +67,14 @@ def sidecar(path: Path) -> dict[str, Any]:
     return json.loads(side.read_text()) if side.is_file() else {}
 
 
-def check_row_shape(row: Any, path: Path) -> dict[str, Any]:
-    """``row`` (parsed from ``path``) if it has the shape of a row, an object with :data:`ROW_FIELDS` of their
-    types; else a one-line error naming the file and the field."""
+def check_row_shape(row: Any, path: Path, fields: dict[str, type] | None = None) -> dict[str, Any]:
+    """``row`` (parsed from ``path``) if it has the shape of a row, an object with ``fields`` (default
+    :data:`ROW_FIELDS`, an experiment's; another row kind names its own) of their types; else a one-line error
+    naming the file and the field."""
     hint = "delete it to recompute the row"
     if not isinstance(row, dict):
         raise TdflowError(f"{path}: not a row (a JSON {type(row).__name__}, expected an object); {hint}")
-    for k, t in ROW_FIELDS.items():
+    for k, t in (ROW_FIELDS if fields is None else fields).items():
         v = row.get(k)
         if not isinstance(v, t) or (t is int and isinstance(v, bool)):
             got = "missing" if k not in row else f"a {type(v).__name__}"
@@ -81,8 +82,9 @@ def check_row_shape(row: Any, path: Path) -> dict[str, Any]:
     return row
 
 
-def read_row(path: Path, key: RowKey) -> dict[str, Any] | None:
-    """A finished row for ``key`` at ``path``, or None if there is none. A row of another key raises."""
+def read_row(path: Path, key: RowKey, fields: dict[str, type] | None = None) -> dict[str, Any] | None:
+    """A finished row for ``key`` at ``path``, or None if there is none. A row of another key, or without
+    ``fields`` (:func:`check_row_shape`), raises."""
     if not path.is_file():
         return None
     try:
@@ -90,11 +92,11 @@ def read_row(path: Path, key: RowKey) -> dict[str, Any] | None:
     except ValueError as e:
         raise TdflowError(f"{path}: corrupt row file ({e}); delete it to recompute the row") from None
     if not isinstance(row, dict):
-        check_row_shape(row, path)  # raises: not an object
+        check_row_shape(row, path, fields)  # raises: not an object
     if row.get("format") != ROW_FORMAT or row.get("key") != dataclasses.asdict(key):
         raise TdflowError(f"{path}: holds row {row.get('key')}, expected {dataclasses.asdict(key)}; "
                           "use another --out for another preset")
-    return check_row_shape(row, path)
+    return check_row_shape(row, path, fields)
 
 
 def write_row(out: Path, key: RowKey, row: dict[str, Any]) -> Path:
