@@ -28,7 +28,7 @@ def test_the_python_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     for old, new in SHRINK:
         assert old in code, f"the README example no longer contains {old!r}; update SHRINK"
         code = code.replace(old, new)
-    monkeypatch.chdir(tmp_path)  # it saves ghm.pt in the working folder
+    monkeypatch.chdir(tmp_path)  # it saves ghm.safetensors in the working folder
     monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "disable"))
     scope: dict[str, object] = {}
     exec(compile(code, str(README), "exec"), scope)  # noqa: S102 - the project's own README
@@ -36,4 +36,4 @@ def test_the_python_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     assert isinstance(x, torch.Tensor) and x.shape == (256, 8, 2)
     assert isinstance(lp, torch.Tensor) and lp.shape == (256, 8) and torch.isfinite(lp).all()
     assert isinstance(q, torch.Tensor) and q.shape == (8,) and torch.isfinite(q).all()
-    assert (tmp_path / "ghm.pt").is_file() and ghm.gamma == 0.95
+    assert (tmp_path / "ghm.safetensors").is_file() and ghm.gamma == 0.95

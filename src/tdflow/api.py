@@ -8,6 +8,7 @@ and samples are mapped back, so every method works on O(1)-scaled inputs whateve
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -23,9 +24,10 @@ from tdflow.errors import TdflowError, brief, check_gamma
 from tdflow.methods import get_method
 from tdflow.methods.base import Method, make_cond
 from tdflow.models.vector_field import NetConfig
+from tdflow.runs.artifact import artifact_format, load_artifact, save_artifact
 from tdflow.seeding import seed_everything
 from tdflow.training import provenance
-from tdflow.training.checkpoint import load_checkpoint, save_checkpoint
+from tdflow.training.checkpoint import check_file_target, load_checkpoint, remove_stale_tmp
 from tdflow.training.precision import check_amp, resolve_amp, trained_amp
 from tdflow.training.trainer import DeviceData, Trainer
 from tdflow.types import Transitions
@@ -232,9 +234,91 @@ class GHM:
         return r_t.view(num_samples, -1).mean(0) / (1.0 - self.gamma)
 
     def save(self, path: str | Path) -> None:
-        """Write the GHM (online networks, metadata, normalisation) atomically to ``path``."""
-        save_checkpoint(path, {"meta": self.meta, "nets": self.nets.state_dict(), "target": {},
-                               "norm": {"mean": self.mean.cpu(), "std": self.std.cpu()}})
+        """Write the GHM atomically to ``path`` in the artefact format (:mod:`tdflow.runs.artifact`, format
+        ``tdflow-ghm``; ``.safetensors`` by convention, whatever the suffix).
+
+        Tensors: ``nets.<name>`` (the sampling networks' state dict), ``norm.mean`` and ``norm.std``
+        ``(state_dim,)`` (the state normaliser). Header ``meta``: :attr:`meta` as JSON, its tensors stored as
+        ``meta/<key path>`` entries and its tuples tagged, so :func:`load` gives back the same ``meta``.
+        (Training checkpoints, which also hold the optimisers' and the RNG's state, stay ``.pt``:
+        :mod:`tdflow.training.checkpoint`.)
+        """
+        path = check_file_target(path, "GHM file")
+        remove_stale_tmp(path)
+        tensors: dict[str, torch.Tensor] = {f"nets.{k}": v for k, v in self.nets.state_dict().items()}
+        tensors["norm.mean"], tensors["norm.std"] = self.mean, self.std
+        meta = _encode_meta(self.meta, "meta", tensors)
+        # clones: safetensors refuses tensors that share memory (a tied weight, meta's norm being self.mean)
+        save_artifact(path, GHM_FORMAT, GHM_VERSION, {k: v.detach().cpu().clone() for k, v in tensors.items()},
+                      meta)
+
+
+# The GHM file: an artefact of this format and version (runs/artifact.py); GHM.save writes it, load reads it
+# and the older torch files (save_checkpoint's) that GHM.save wrote before.
+GHM_FORMAT, GHM_VERSION = "tdflow-ghm", "1"
+_TENSOR, _TUPLE = "__tensor__", "__tuple__"  # the tags of a tensor and a tuple in a GHM file's JSON meta
+
+
+def _encode_meta(obj: Any, where: str, tensors: dict[str, torch.Tensor]) -> Any:
+    """``obj`` (a GHM's meta, or a value in it at key path ``where``) as JSON data: each tensor goes into
+    ``tensors`` under ``where`` and is replaced by ``{"__tensor__": where}``, each tuple becomes
+    ``{"__tuple__": [...]}`` (JSON has no tuples, and configs compare equal only as they were saved)."""
+    if isinstance(obj, torch.Tensor):
+        tensors[where] = obj
+        return {_TENSOR: where}
+    if isinstance(obj, tuple):
+        return {_TUPLE: [_encode_meta(v, f"{where}/{i}", tensors) for i, v in enumerate(obj)]}
+    if isinstance(obj, list):
+        return [_encode_meta(v, f"{where}/{i}", tensors) for i, v in enumerate(obj)]
+    if isinstance(obj, dict):
+        bad = next((k for k in obj if not isinstance(k, str)), None)
+        if bad is not None:
+            raise TdflowError(f"GHM.save: {where} has the key {bad!r}; a GHM's meta takes string keys only")
+        return {k: _encode_meta(v, f"{where}/{k}", tensors) for k, v in obj.items()}
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise TdflowError(f"GHM.save: {where} is a {type(obj).__name__}; a GHM's meta holds JSON data and tensors only")
+
+
+def _decode_meta(obj: Any, tensors: dict[str, torch.Tensor], path: Path) -> Any:
+    """The inverse of :func:`_encode_meta`; a tag naming no stored tensor is one line naming ``path``."""
+    if isinstance(obj, list):
+        return [_decode_meta(v, tensors, path) for v in obj]
+    if not isinstance(obj, dict):
+        return obj
+    if set(obj) == {_TENSOR}:
+        if obj[_TENSOR] not in tensors:
+            raise TdflowError(f"GHM file {path}: its meta names the tensor {obj[_TENSOR]!r}, which it does not hold")
+        return tensors[obj[_TENSOR]]
+    if set(obj) == {_TUPLE} and isinstance(obj[_TUPLE], list):
+        return tuple(_decode_meta(v, tensors, path) for v in obj[_TUPLE])
+    return {k: _decode_meta(v, tensors, path) for k, v in obj.items()}
+
+
+def read_ghm_file(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """The contents of a GHM file as one payload ``{"meta", "nets", "norm": {"mean", "std"}}``, whichever way
+    it was written: the artefact format (:meth:`GHM.save`), or an older ``.pt`` GHM or a training checkpoint
+    (:func:`~tdflow.training.checkpoint.load_checkpoint`, whose payload is returned as it is). Nothing is
+    checked beyond the file's format (:func:`check_payload` does that); tensors are on ``map_location``.
+
+    Raises:
+        TdflowError: one line naming the file: not there, unreadable, or an artefact of another kind (a policy,
+            an FB model, ...), naming the kind found.
+    """
+    p = Path(path) if isinstance(path, (str, os.PathLike)) and str(path) != "" else None
+    fmt = artifact_format(p) if p is not None and p.is_file() else None
+    if p is None or fmt is None:
+        return load_checkpoint(path, map_location=map_location)  # a torch file, or its one-line error
+    if fmt != GHM_FORMAT:
+        found = f"a {fmt!r} file" if fmt else "a safetensors file that names no tdflow format"
+        raise TdflowError(f"{p}: {found}, not a GHM ({GHM_FORMAT!r}); tdflow.load reads the files GHM.save writes")
+    stored, header = load_artifact(p, GHM_FORMAT, GHM_VERSION, "GHM file")
+    stored = {k: v.to(map_location) for k, v in stored.items()}
+    nets = {k.removeprefix("nets."): v for k, v in stored.items() if k.startswith("nets.")}
+    meta = _decode_meta(header, stored, p)
+    if "norm.mean" not in stored or "norm.std" not in stored:
+        raise TdflowError(f"GHM file {p}: no state normaliser (tensors norm.mean and norm.std)")
+    return {"meta": meta, "nets": nets, "norm": {"mean": stored["norm.mean"], "std": stored["norm.std"]}}
 
 
 def _build(meta: dict[str, Any]) -> tuple[Method, nn.ModuleDict]:
@@ -310,13 +394,15 @@ def check_payload(path: str | Path, payload: dict[str, Any], weights: tuple[str,
 
 
 def load(path: str | Path, device: str | torch.device = "cpu") -> GHM:
-    """Load a GHM saved by :meth:`GHM.save` or a training checkpoint (``weights_only``, no code runs).
+    """Load a GHM saved by :meth:`GHM.save`, an older ``.pt`` GHM file, or a training checkpoint (no code runs:
+    safetensors, or ``torch.load(weights_only=True)``).
 
     The file is checked first (:func:`check_payload`): finite weights and normaliser, std > 0, gamma in
-    (0, 1), dims that match; a bad one is refused with one line naming it.
+    (0, 1), dims that match; a bad one, or a file of another kind (a policy, an FB model), is refused with one
+    line naming it.
     """
     dev = resolve_device(device)
-    payload = load_checkpoint(path, map_location=dev)
+    payload = read_ghm_file(path, map_location=dev)
     # A training checkpoint with a sampling average (TrainConfig.sample_ema) samples with it, as the GHM
     # that training returns does.
     weights = "averaged" if "averaged" in payload else "nets"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import warnings
 from pathlib import Path
 
@@ -75,9 +76,9 @@ def trained(maze_npz: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_train_writes_model_curves_and_report(trained: Path, maze_npz: Path) -> None:
-    assert {p.name for p in trained.iterdir()} >= {"model.pt", "model.json", "curves.csv", "report.md", "logs"}
+    assert {p.name for p in trained.iterdir()} >= {"model.safetensors", "model.json", "curves.csv", "report.md", "logs"}
     assert not (trained / "checkpoint.ckpt").exists()
-    ghm = tdflow.load(trained / "model.pt")
+    ghm = tdflow.load(trained / "model.safetensors")
     assert ghm.gamma == 0.9 and ghm.state_dim == 4 and ghm.meta["step"] == 6
     assert ghm.meta["train_config"]["batch_size"] == 32
     info = json.loads((trained / "model.json").read_text())
@@ -107,18 +108,39 @@ def test_eval_scores_against_the_monte_carlo_ground_truth(trained: Path, tmp_pat
     assert pol.policy_id == info["policy"]["id"]
     gt = ground_truth("maze-loop", pol.policy, 0.9, seed=1, policy_id=pol.policy_id, num_starts=3, horizon=30,
                       num_samples=32, cache_dir=cache, progress=False)
-    ghm = tdflow.load(trained / "model.pt")
+    ghm = tdflow.load(trained / "model.safetensors")
     want = evaluate(ghm, gt, num_samples=32, metrics=("emd", "mse_v"),
                     generator=torch.Generator().manual_seed(1), progress=False)
     for k in ("emd_euclidean", "emd_sqeuclidean", "mse_v", "v_mc_mean"):
         assert res["metrics"][k] == pytest.approx(want[k], rel=1e-6), k
 
 
+def test_a_folder_an_older_tdflow_trained_is_still_read(trained: Path, maze_npz: Path, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """An older ``tdflow train`` folder holds ``model.pt`` (a torch GHM file): ``--model`` finds it, its sidecar
+    is read, and ``train`` treats the folder as trained."""
+    from tdflow.commands.common import read_sidecar, resolve_model
+    from tdflow.training.checkpoint import save_checkpoint
+
+    old = tmp_path / "old"
+    old.mkdir()
+    ghm = tdflow.load(trained / "model.safetensors")
+    save_checkpoint(old / "model.pt", {"meta": ghm.meta, "nets": ghm.nets.state_dict(), "target": {},
+                                       "norm": {"mean": ghm.mean, "std": ghm.std}})
+    shutil.copyfile(trained / "model.json", old / "model.json")
+    assert resolve_model(old) == old / "model.pt" and read_sidecar(old / "model.pt")["task"] == "maze-loop"
+    assert resolve_model(old / "model") == old / "model.pt"
+    obs, act = torch.zeros(2, 4), torch.zeros(2, 2)
+    assert torch.equal(tdflow.load(resolve_model(old)).sample(obs, act, 3, seed=0), ghm.sample(obs, act, 3, seed=0))
+    _err(capsys, ["train", "--data", str(maze_npz), "--policy", f"{maze_npz.parent / 'pol.py'}:right",
+                  "--preset", "tiny", "--steps", "2", "--out", str(old)], "already holds a trained model.pt")
+
+
 def test_train_and_eval_refuse_bad_input_in_one_line(trained: Path, maze_npz: Path, tmp_path: Path,
                                                       capsys: pytest.CaptureFixture[str]) -> None:
     pol = f"{maze_npz.parent / 'pol.py'}"
     base = ["train", "--data", str(maze_npz), "--preset", "tiny", "--steps", "2"]
-    _err(capsys, [*base, "--policy", f"{pol}:right", "--out", str(trained)], "already holds a trained model.pt")
+    _err(capsys, [*base, "--policy", f"{pol}:right", "--out", str(trained)], "already holds a trained model.safetensors")
     _err(capsys, [*base, "--policy", f"{pol}:right", "--out", str(tmp_path / "a"), "--set", "steps=3"],
          "use --steps instead")
     _err(capsys, [*base, "--policy", f"{pol}:right", "--out", str(tmp_path / "a"), "--set", "nope=3"],
@@ -134,9 +156,9 @@ def test_train_and_eval_refuse_bad_input_in_one_line(trained: Path, maze_npz: Pa
          "unknown task 'maze-lop'")
     _err(capsys, ["train", "--data", str(tmp_path / "none.npz"), "--policy", "zero", "--out", str(tmp_path / "a")],
          "none.npz: no such file or folder")
-    assert not (tmp_path / "a" / "model.pt").exists()
+    assert not (tmp_path / "a" / "model.safetensors").exists()
     bare = tmp_path / "bare.pt"
-    tdflow.load(trained / "model.pt").save(bare)
+    tdflow.load(trained / "model.safetensors").save(bare)
     _err(capsys, ["eval", "--model", str(bare)], "no task recorded with it; pass --task")
     _err(capsys, ["eval", "--model", str(tmp_path / "nothing")], "no model there")
     _err(capsys, ["eval", "--model", str(trained), "--task", "cheetah-run"], "task cheetah-run's have 17 and 6")
@@ -210,7 +232,7 @@ def test_train_resume_checks_provenance_and_force_resume_overrides_it(maze_npz: 
     monkeypatch.setattr(Trainer, "train_step", real_step)
     ckpt = out / "checkpoint.ckpt"
     digest = hashlib.sha256(ckpt.read_bytes()).hexdigest()
-    assert not (out / "model.pt").exists()
+    assert not (out / "model.safetensors").exists()
     capsys.readouterr()
     _err(capsys, [*base, "--policy", f"{pol}:make()", "--force-resume"], "--force-resume needs --resume")
     assert main([*base, "--policy", "const:0.5,0", "--resume"]) == 2
@@ -218,11 +240,11 @@ def test_train_resume_checks_provenance_and_force_resume_overrides_it(maze_npz: 
     err = [line for line in captured.splitlines() if line.startswith("tdflow: error:")]
     assert len(err) == 1 and "Traceback" not in captured, captured
     assert str(ckpt) in err[0] and "policy differs" in err[0] and "--force-resume" in err[0], err
-    assert hashlib.sha256(ckpt.read_bytes()).hexdigest() == digest and not (out / "model.pt").exists()
+    assert hashlib.sha256(ckpt.read_bytes()).hexdigest() == digest and not (out / "model.safetensors").exists()
     assert main([*base, "--policy", "const:0.5,0", "--resume", "--force-resume"]) == 0
     forced = [line for line in capsys.readouterr().err.splitlines() if "force_resume" in line]
     assert len(forced) == 1 and "policy differs" in forced[0], forced
-    meta = tdflow.load(out / "model.pt").meta
+    meta = tdflow.load(out / "model.safetensors").meta
     assert meta["step"] == 6 and not ckpt.exists()
     (hist,) = meta["provenance_history"]
     assert hist["step"] == 4 and hist["provenance"]["policy"]["digest"] != meta["provenance"]["policy"]["digest"]
@@ -231,9 +253,9 @@ def test_train_resume_checks_provenance_and_force_resume_overrides_it(maze_npz: 
 
 def test_train_resume_of_a_finished_run_is_refused(trained: Path, maze_npz: Path,
                                                    capsys: pytest.CaptureFixture[str]) -> None:
-    """A finished folder (model.pt, no checkpoint) has nothing to resume: `--resume` must not retrain it from
+    """A finished folder (model.safetensors, no checkpoint) has nothing to resume: `--resume` must not retrain it from
     scratch and replace the model."""
-    before = (trained / "model.pt").read_bytes()
+    before = (trained / "model.safetensors").read_bytes()
     _err(capsys, ["train", "--data", str(maze_npz), "--policy", f"{maze_npz.parent / 'pol.py'}:right", "--preset",
                   "tiny", "--steps", "6", "--out", str(trained), "--resume"], "nothing to resume")
-    assert (trained / "model.pt").read_bytes() == before
+    assert (trained / "model.safetensors").read_bytes() == before

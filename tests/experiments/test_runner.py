@@ -53,7 +53,7 @@ def test_rows_are_written_with_metrics_timings_and_versions(done: tuple[Path, Pa
     assert np.isfinite(td["metrics"]["emd_euclidean"]) and np.isfinite(td["metrics"]["nll"])
     assert rows["maze-loop__gan__g0.99__s0"]["metrics"]["nll"] is None  # no density
     # The standardised NLL uses the normaliser saved with the real model (docs/evaluation.md §5).
-    std = tdflow.load(out / "models" / "maze-loop__td-cfm__g0.99__s0.pt").std
+    std = tdflow.load(out / "models" / "maze-loop__td-cfm__g0.99__s0.safetensors").std
     assert td["metrics"]["state_log_scale"] == pytest.approx(float(torch.log(std.double()).mean()))
     assert td["metrics"]["nll_standardized"] == pytest.approx(td["metrics"]["nll"] - td["metrics"]["state_log_scale"])
     assert "nll_standardized" not in rows["maze-loop__gan__g0.99__s0"]["metrics"]
@@ -104,7 +104,7 @@ def test_checkpoint_of_another_dimension_or_row_is_refused(done: tuple[Path, Pat
     sidecar.write_text(saved)
     # A checkpoint of another row placed where this row's model goes: one-line error, rows kept.
     gan = dataclasses.replace(key, method="gan")
-    for suffix in (".pt", ".json"):
+    for suffix in (".safetensors", ".json"):
         shutil.copy(model_path(out, key).with_suffix(suffix), model_path(out, gan).with_suffix(suffix))
     (out / "rows" / f"{gan.row_id}.json").unlink()
     with pytest.raises(TdflowError, match="belongs to row maze-loop/td-cfm, not maze-loop/gan"):
@@ -223,15 +223,15 @@ def test_interrupted_row_resumes_from_its_checkpoint_bit_for_bit(done: tuple[Pat
     with pytest.raises(TdflowError, match="1 of 1 rows failed.*interrupted"):
         run_experiment(preset, out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
     ckpt = out / "checkpoints" / f"{row}.ckpt"
-    assert ckpt.is_file() and not (out / "models" / f"{row}.pt").exists()
+    assert ckpt.is_file() and not (out / "models" / f"{row}.safetensors").exists()
     monkeypatch.setattr(Trainer, "train_step", real_step)
     capsys.readouterr()
     second = run_experiment(preset, out, cache, jobs=1, tasks=["maze-loop"], episodes=1)
     assert f"[resume] {row}: from its training checkpoint at step 20/30" in capsys.readouterr().out
     assert second["done"][0]["row"]["timings"]["resumed_from_step"] == 20
     assert not ckpt.exists()  # replaced by the saved model
-    a = tdflow.load(tmp_path / "straight" / "models" / f"{row}.pt")
-    b = tdflow.load(out / "models" / f"{row}.pt")
+    a = tdflow.load(tmp_path / "straight" / "models" / f"{row}.safetensors")
+    b = tdflow.load(out / "models" / f"{row}.safetensors")
     for pa, pb in zip(a.nets.parameters(), b.nets.parameters(), strict=True):
         assert torch.equal(pa, pb)
     steps = [int(line.split(",", 1)[0]) for line in (out / "logs" / row / "metrics.csv").read_text().splitlines()[1:]]
@@ -256,7 +256,7 @@ def test_reuse_models_copies_an_identically_trained_model(done: tuple[Path, Path
     run_experiment(preset, out, cache, jobs=1, episodes=1, reuse_models=[str(table1_out)])
     row0, row1 = (json.loads((out / "rows" / f"maze-loop__td-cfm__g0.99__s{s}.json").read_text()) for s in (0, 1))
     twin = json.loads((table1_out / "rows" / "maze-loop__td-cfm__g0.99__s0.json").read_text())
-    source = str(table1_out / "models" / "maze-loop__td-cfm__g0.99__s0.pt")
+    source = str(table1_out / "models" / "maze-loop__td-cfm__g0.99__s0.safetensors")
     assert f"[reuse] maze-loop__td-cfm__g0.99__s0: the model of {source}" in capsys.readouterr().out
     assert row0["timings"]["model_reused"] is True and row0["timings"]["reused_from"] == source
     assert not (out / "logs" / "maze-loop__td-cfm__g0.99__s0").exists()  # no training happened

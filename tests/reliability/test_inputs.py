@@ -456,15 +456,22 @@ def test_valid_door_inputs_still_work(ctx: Ctx):
 
 def test_a_save_that_fails_midway_leaves_the_old_checkpoint_intact(ctx: Ctx, monkeypatch):
     """Atomic writes: a save that dies after writing part of the file (disk full) leaves the previous
-    checkpoint byte-identical and no temporary file behind."""
+    file byte-identical and no temporary file behind, for a training checkpoint (``save_checkpoint``) and
+    for a GHM file (``GHM.save``, through the artefact writer)."""
+    import tdflow.runs.artifact as artifact
     import tdflow.training.checkpoint as ck
 
-    def half_then_fail(obj: Any, f: Any) -> None:
+    def half_then_fail(obj: Any, f: Any, *args: Any, **kwargs: Any) -> None:
         Path(f).write_bytes(b"partial")
         raise OSError("No space left on device")
 
     before = snapshot(ctx.root)
     monkeypatch.setattr(ck.torch, "save", half_then_fail)
+    with pytest.raises(OSError):
+        ck.save_checkpoint(ctx.ckpt, {"meta": {}})
+    assert snapshot(ctx.root) == before
+    monkeypatch.undo()
+    monkeypatch.setattr(artifact, "save_file", half_then_fail)
     with pytest.raises(OSError):
         ctx.ghm.save(ctx.ckpt)
     assert snapshot(ctx.root) == before

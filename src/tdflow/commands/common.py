@@ -9,7 +9,8 @@ from typing import Any
 
 from tdflow.errors import TdflowError
 
-MODEL_FILE = "model.pt"
+MODEL_FILE = "model.safetensors"
+LEGACY_MODEL_FILE = "model.pt"  # the model of a folder an older tdflow trained (a .pt GHM file), still read
 SIDECAR = "model.json"
 CURVES = "curves.csv"
 REPORT = "report.md"
@@ -20,19 +21,25 @@ VERSION = 1
 
 def resolve_model(path: str | Path) -> Path:
     """The model file of ``--model``: a folder written by ``tdflow train``, ``DIR/model`` (its model without
-    the suffix), or any file written by ``GHM.save``."""
+    the suffix), or any file written by ``GHM.save`` (an older tdflow's ``.pt`` ones included)."""
     p = Path(path).expanduser()
-    for candidate in (p / MODEL_FILE, p, p.with_name(p.name + ".pt")):
+    for candidate in (p / MODEL_FILE, p / LEGACY_MODEL_FILE, p, p.with_name(p.name + ".safetensors"),
+                      p.with_name(p.name + ".pt")):
         if candidate.is_file():
             return candidate
     raise TdflowError(f"--model {path}: no model there (expected a folder of `tdflow train` holding {MODEL_FILE}, "
                       f"or a saved GHM file)")
 
 
+def trained_model(folder: Path) -> Path | None:
+    """The model file of a folder ``tdflow train`` wrote (an older tdflow's ``model.pt`` too), or None."""
+    return next((p for p in (folder / MODEL_FILE, folder / LEGACY_MODEL_FILE) if p.exists()), None)
+
+
 def read_sidecar(model: Path) -> dict[str, Any]:
     """``model.json`` next to a model written by ``tdflow train`` (``{}`` when there is none)."""
     side = model.parent / SIDECAR
-    if not side.is_file() or model.name != MODEL_FILE:
+    if not side.is_file() or model.name not in (MODEL_FILE, LEGACY_MODEL_FILE):
         return {}
     try:
         info = json.loads(side.read_text())

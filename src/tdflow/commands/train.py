@@ -2,7 +2,8 @@
 
 Writes into ``DIR``:
 
-* ``model.pt``: the GHM (``tdflow.load("DIR/model.pt")``; ``tdflow eval --model DIR``),
+* ``model.safetensors``: the GHM (``tdflow.load("DIR/model.safetensors")``; ``tdflow eval --model DIR``); a folder
+  an older tdflow trained holds ``model.pt`` instead, which ``tdflow eval`` and ``--resume`` still read,
 * ``model.json``: what it was trained on and how (data, policy and its id, method, gamma, preset, overrides,
   seed, steps, times, versions), read back by ``tdflow eval``,
 * ``curves.csv``: the training curves (one row every ``log_every`` steps: losses, steps/s), and ``logs/`` with
@@ -33,10 +34,12 @@ from tdflow.commands.common import (
     CHECKPOINT,
     CURVES,
     FORMAT,
+    LEGACY_MODEL_FILE,
     MODEL_FILE,
     REPORT,
     SIDECAR,
     VERSION,
+    trained_model,
     write_json,
     write_text,
 )
@@ -149,13 +152,13 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError("--force-resume needs --resume")
     if out.exists() and not out.is_dir():
         raise TdflowError(f"--out {out}: is a file, expected a folder")
-    if (out / MODEL_FILE).exists() and not args.overwrite:
+    if (done := trained_model(out)) is not None and not args.overwrite:
         if not args.resume:
-            raise TdflowError(f"--out {out}: already holds a trained {MODEL_FILE}; pass --overwrite to replace it, "
+            raise TdflowError(f"--out {out}: already holds a trained {done.name}; pass --overwrite to replace it, "
                               f"or another --out")
         if not (out / CHECKPOINT).exists():
             # --resume would otherwise train from scratch and replace the finished model
-            raise TdflowError(f"--out {out}: nothing to resume, its run finished ({MODEL_FILE} is there and no "
+            raise TdflowError(f"--out {out}: nothing to resume, its run finished ({done.name} is there and no "
                               f"{CHECKPOINT}); pass --overwrite to retrain it, or another --out")
     overrides = parse_set(args.overrides)
     for reserved in ("steps", "seed", "gamma", "method", "preset"):
@@ -194,6 +197,7 @@ def run(args: argparse.Namespace) -> int:
                        progress=sys.stderr.isatty(), **overrides)
     train_s = time.perf_counter() - t0
     ghm.save(out / MODEL_FILE)
+    (out / LEGACY_MODEL_FILE).unlink(missing_ok=True)  # an older tdflow's model this run replaced (--overwrite)
     if (out / "logs" / "metrics.csv").is_file():
         shutil.copyfile(out / "logs" / "metrics.csv", out / CURVES)
     data_path = Path(args.data).expanduser().resolve()

@@ -12,14 +12,13 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from tdflow.api import saved_norm
+from tdflow.api import read_ghm_file, saved_norm
 from tdflow.errors import TdflowError
 from tdflow.eval.nll import standardized_nll, state_log_scale
 from tdflow.experiments.paper_numbers import lookup
 from tdflow.experiments.presets import SINGLE_POLICY_TASKS
 from tdflow.experiments.stats import CI, MIN_N, bootstrap_ci, stratified_bootstrap_ci
-from tdflow.runs.store import check_row_shape
-from tdflow.training.checkpoint import load_checkpoint
+from tdflow.runs.store import check_row_shape, saved_model_file
 
 METRICS: tuple[str, ...] = ("emd_euclidean", "emd_sqeuclidean", "nll", "nll_standardized", "mse_v")
 # What comparisons between models (ratios, paired deltas) show: the two NLLs of one dataset differ by the
@@ -47,20 +46,20 @@ def load_rows(run_dir: str | Path) -> list[dict[str, Any]]:
         except ValueError as e:
             raise TdflowError(f"{p}: corrupt row file ({e}); delete it and rerun the experiment") from None
         check_row_shape(row, p)
-        backfill_standardized_nll(row, Path(run_dir) / "models" / f"{p.stem}.pt")
+        backfill_standardized_nll(row, saved_model_file(Path(run_dir) / "models", p.stem))
         rows.append(row)
     if not rows:
         raise TdflowError(f"{folder}: holds no rows yet")
     return rows
 
 
-def backfill_standardized_nll(row: dict[str, Any], model_path: Path) -> None:
+def backfill_standardized_nll(row: dict[str, Any], model_path: Path | None) -> None:
     """Add ``nll_standardized`` to a row evaluated before it existed, from the normaliser saved in the
     row's model file (in place; a row without an NLL, or without its model file, is left as it is)."""
     m = row.get("metrics", {})
-    if m.get("nll") is None or m.get("nll_standardized") is not None or not model_path.is_file():
+    if m.get("nll") is None or m.get("nll_standardized") is not None or model_path is None or not model_path.is_file():
         return
-    scale = state_log_scale(saved_norm(load_checkpoint(model_path, map_location="cpu"))["std"])
+    scale = state_log_scale(saved_norm(read_ghm_file(model_path, map_location="cpu"))["std"])
     m["state_log_scale"] = scale
     m["nll_standardized"] = standardized_nll(m["nll"], scale)
 

@@ -36,6 +36,7 @@ from tdflow.runs.store import (
     find_reusable_model,
     model_path,
     read_row,
+    saved_model,
     sidecar,
     training_checkpoint,
     training_fingerprint,
@@ -149,7 +150,7 @@ def train_or_load(job: RowJob, spec: Any, policy: Any) -> tuple[Any, float, bool
     """The row's GHM: reloaded from ``models/`` when present (checked: its row, sizes, and that it was trained
     with the settings this row asks for), else trained (resuming its checkpoint) and saved first."""
     out, key, v = Path(job.out), job.key, job.variant
-    path = model_path(out, key)
+    path = saved_model(out, key) or model_path(out, key)  # a model of an older run folder is a .pt file
     # Only a row with nothing of its own and somewhere to look resolves its configs and scans other folders.
     fingerprint = job_fingerprint(job) if job.reuse_models and not path.is_file() else None
     source = find_reusable_model(job.reuse_models, fingerprint) if fingerprint else None

@@ -8,7 +8,7 @@ Stages (``run_experiment``):
    ground truth (``<cache>/ground_truth``; keyed by the policy file's SHA-256).
 2. **Rows** (on an executor, :mod:`tdflow.runs.executors`: ``--jobs`` local processes by default, or Ray
    tasks with ``--executor ray``; one torch thread each by default): train the GHM (saved to
-   ``<out>/models/<row>.pt`` with a JSON sidecar before evaluation, so a crash in evaluation loses no
+   ``<out>/models/<row>.safetensors`` with a JSON sidecar before evaluation, so a crash in evaluation loses no
    training), evaluate it, and write ``<out>/rows/<row>.json`` atomically (tmp + rename). A row whose
    JSON exists is skipped; a row whose model exists is only re-evaluated (the row store, :mod:`tdflow.runs.store`).
 """

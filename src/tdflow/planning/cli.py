@@ -2,10 +2,11 @@
 
 Examples::
 
-    tdflow plan maze-loop --ghm models/ghm-maze_g0.99.pt --fb policies/fb-maze_s0.safetensors --preset cpu
+    tdflow plan maze-loop --ghm models/ghm-maze_g0.99.safetensors --fb policies/fb-maze_s0.safetensors \\
+        --preset cpu
     tdflow plan maze-loop --fb policies/fb-maze_s0.safetensors --planner fb-gpi --candidates local
-    tdflow plan maze-loop --ghm models/ghm-maze_g0.99.pt --ghm-switch models/ghm-maze_g0.95.pt \\
-        --fb policies/fb-maze_s0.safetensors --planner switching
+    tdflow plan maze-loop --ghm models/ghm-maze_g0.99.safetensors \\
+        --ghm-switch models/ghm-maze_g0.95.safetensors --fb policies/fb-maze_s0.safetensors --planner switching
 
 Planners: the registry's (:mod:`tdflow.planning.registry`) that take FB and GHM files: ``gpi`` (GHM-GPI,
 eq. 15), ``gpi-crn`` (the same with common random numbers), ``fb`` (FB's zero-shot ``π_{w_r}``), ``fb-gpi``

@@ -3,8 +3,9 @@
 Example::
 
     tdflow train-ghm maze --fb policies/fb-maze_s0.safetensors --data datasets/maze/rnd --preset cpu \\
-        --out models/ghm-maze_g0.99.pt
-    tdflow train-ghm maze --fb policies/fb-maze_s0.safetensors --gamma 0.95 --out models/ghm-maze_g0.95.pt
+        --out models/ghm-maze_g0.99.safetensors
+    tdflow train-ghm maze --fb policies/fb-maze_s0.safetensors --gamma 0.95 \\
+        --out models/ghm-maze_g0.95.safetensors
 
 The GHM models ``m^{π_z}(· | s, a)`` for every ``z`` of the FB actor ``π_z = fb.act(·, z)``: the network
 is conditioned on ``(s, a, z)``, each batch draws its ``z`` from FB's training distribution
@@ -51,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="GHM training preset: cpu, tiny, paper or paper-multi (Table 5 multi-policy)")
     parser.add_argument("--steps", type=positive_int, default=None, help="gradient steps (overrides the preset)")
     parser.add_argument("--out", type=out_file, default=None,
-                        help="GHM file (default: models/ghm-<domain>_<method>_g<gamma>_s<seed>.pt)")
+                        help="GHM file (default: models/ghm-<domain>_<method>_g<gamma>_s<seed>.safetensors)")
     parser.add_argument("--checkpoint", type=out_file, default=None,
                         help="training checkpoint file (written every --checkpoint-every steps)")
     parser.add_argument("--checkpoint-every", type=positive_int, default=500, help="checkpoint cadence (default 500)")
@@ -114,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError(f"{data_dir}: state/action dims ({data.state_dim}, {data.action_dim}) differ "
                           f"from the FB model's ({fb.obs_dim}, {fb.action_dim})")
     pool = data.next_obs.to(device)
-    default = Path("models") / f"ghm-{args.domain}_{args.method}_g{gamma}_s{args.seed}.pt"
+    default = Path("models") / f"ghm-{args.domain}_{args.method}_g{gamma}_s{args.seed}.safetensors"
     out = Path(args.out) if args.out else default
     log_dir = Path(args.log_dir) if args.log_dir else log_dir_beside(out)
     if args.wandb:

@@ -1,9 +1,10 @@
 """The row store of a run folder: one JSON file per row, written atomically, read back on resume.
 
 A run folder ``<out>`` holds ``preset.json`` (the preset its rows belong to: a folder never mixes two),
-``rows/<row>.json`` (finished rows: a row whose file exists is not run again), ``models/<row>.pt`` with a JSON
-sidecar (a trained GHM, saved before its evaluation so a crash there loses no training; its sidecar carries the
-training fingerprint), ``checkpoints/<row>.ckpt`` (a part-trained GHM: the next run resumes it) and ``logs/``.
+``rows/<row>.json`` (finished rows: a row whose file exists is not run again), ``models/<row>.safetensors`` with
+a JSON sidecar (a trained GHM, saved before its evaluation so a crash there loses no training; its sidecar carries
+the training fingerprint; ``models/<row>.pt`` in folders of an older tdflow, still read),
+``checkpoints/<row>.ckpt`` (a part-trained GHM: the next run resumes it) and ``logs/``.
 
 Provenance is checked on resume: a row file must hold the expected key, a saved model must belong to its row and
 have been trained with the settings the row asks for now (same training fingerprint), else a one-line error
@@ -53,8 +54,29 @@ def row_path(out: Path, key: RowKey) -> Path:
     return Path(out) / "rows" / f"{key.row_id}.json"
 
 
+# A run folder's GHM files: new ones in the artefact format; older folders hold .pt files, which are still used.
+MODEL_SUFFIX, LEGACY_MODEL_SUFFIX = ".safetensors", ".pt"
+
+
 def model_path(out: Path, key: RowKey) -> Path:
-    return Path(out) / "models" / f"{key.row_id}.pt"
+    """Where a row's trained GHM is saved."""
+    return Path(out) / "models" / f"{key.row_id}{MODEL_SUFFIX}"
+
+
+def saved_model_file(models: Path, row_id: str) -> Path | None:
+    """The GHM file of row ``row_id`` in the ``models`` folder of a run folder (an older tdflow's ``.pt`` one
+    too), or None."""
+    for suffix in (MODEL_SUFFIX, LEGACY_MODEL_SUFFIX):
+        if (p := Path(models) / f"{row_id}{suffix}").is_file():
+            return p
+    return None
+
+
+def saved_model(out: Path, key: RowKey) -> Path | None:
+    """The row's saved GHM file (:func:`model_path`, or an older run folder's ``.pt``), or None."""
+    return saved_model_file(Path(out) / "models", key.row_id)
+
+
 
 
 def training_checkpoint(out: Path, key: RowKey) -> Path:
@@ -176,15 +198,15 @@ def find_reusable_model(dirs: tuple[str, ...], fingerprint: str) -> Path | None:
                 meta = json.loads(side.read_text())
             except ValueError:
                 continue
-            if meta.get("fingerprint") == fingerprint and side.with_suffix(".pt").is_file():
-                return side.with_suffix(".pt")
+            if meta.get("fingerprint") == fingerprint and (model := saved_model_file(side.parent, side.stem)):
+                return model
         for row_file in sorted((d / "rows").glob("*.json")):
             try:
                 row = json.loads(row_file.read_text())
             except ValueError:
                 continue
-            model = d / "models" / f"{row_file.stem}.pt"
-            if model.is_file() and row_fingerprint(row) == fingerprint:
+            model = saved_model_file(d / "models", row_file.stem)
+            if model is not None and row_fingerprint(row) == fingerprint:
                 return model
     return None
 
