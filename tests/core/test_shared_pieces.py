@@ -30,7 +30,7 @@ def test_cuda_without_cuda_is_one_line_everywhere(no_cuda, device, tmp_path):
     """``cuda`` on a machine without it stops every entry point with one line (never a silent CPU run)."""
     from tdflow.bench.plan_latency import PlanLatencyConfig, run_plan_latency
     from tdflow.data.collect import CollectConfig, collect
-    from tdflow.experiments.runner import _device_for
+    from tdflow.experiments.runner import gpu_slots
     from tdflow.fb.config import get_fb_preset
     from tdflow.fb.train import FBLearner
     from tdflow.planning.dynamics import train_dynamics
@@ -38,7 +38,7 @@ def test_cuda_without_cuda_is_one_line_everywhere(no_cuda, device, tmp_path):
 
     data = Transitions(torch.zeros(8, 4), torch.zeros(8, 2), torch.zeros(8, 4))
     calls = [lambda: resolve_device(device, "--device"),
-             lambda: _device_for(str(device), 0),
+             lambda: gpu_slots(str(device)),
              lambda: train_dynamics(data, "tiny", device=device, progress=False),
              lambda: FBLearner(data, get_fb_preset("maze", "tiny"), device=device),
              lambda: collect(CollectConfig("maze", "rnd", 10, tmp_path / "c", device=str(device)), progress=False),

@@ -92,7 +92,10 @@ class RowJob:
 
 def run_row(job: RowJob, where: dict[str, Any] | None = None) -> dict[str, Any]:
     """Worker entry point (an executor's row function): never raises; returns
-    ``{"row_id", "status": "done"|"error", ...}``. ``where``: the executor, node and attempt, kept in the row."""
+    ``{"row_id", "status": "done"|"error", ...}``. ``where``: the executor, node and attempt, kept in the row;
+    its ``device``, when the executor gives one (the GPU slot this row took), is where the row runs."""
+    if where and where.get("device"):
+        job = dataclasses.replace(job, device=str(where["device"]))
     torch.set_num_threads(max(1, job.threads))
     torch.set_flush_denormal(True)
     try:

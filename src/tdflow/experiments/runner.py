@@ -143,20 +143,25 @@ def default_jobs() -> int:
 
 
 def prepare(rows: list[tuple[RowKey, Variant]], preset: ExperimentPreset, cache: Path,
-            data_paths: dict[str, Path] | None = None,
-            episodes: int = 10) -> tuple[dict[tuple[str, float], Prepared], dict[str, dict[str, Any]]]:
-    """Data per domain, a policy per task and a ground truth per (task, gamma), all cached; serial."""
+            data_paths: dict[str, Path] | None = None, episodes: int = 10,
+            device: str | None = None) -> tuple[dict[tuple[str, float], Prepared], dict[str, dict[str, Any]]]:
+    """Data per domain, a policy per task and a ground truth per (task, gamma), all cached; serial.
+
+    ``device``: where the data collection's explorer and the TD3 policies train (``None``: each one's default,
+    :func:`tdflow.runs.cache.ensure_data` and :func:`~tdflow.runs.cache.ensure_policy`). The ground truth is
+    simulated, on the CPU."""
+    on = {} if device is None else {"device": device}
     data: dict[str, Path] = {}
     task_info: dict[str, dict[str, Any]] = {}
     prepared: dict[tuple[str, float], Prepared] = {}
     for key, v in rows:
         domain = envs.domain_of(key.task)
         if domain not in data:
-            data[domain], data_s = ensure_data(domain, preset.data, cache, (data_paths or {}).get(domain))
+            data[domain], data_s = ensure_data(domain, preset.data, cache, (data_paths or {}).get(domain), **on)
             print(f"[data] {domain}: {data[domain]} ({data_s:.0f} s)", flush=True)
         if key.task not in task_info:
             t0 = time.perf_counter()
-            pol_path, pid, info = ensure_policy(key.task, preset.policy, data[domain], cache, episodes)
+            pol_path, pid, info = ensure_policy(key.task, preset.policy, data[domain], cache, episodes, **on)
             task_info[key.task] = {"policy_path": pol_path, "policy_id": pid, "policy": info,
                                    "policy_s": time.perf_counter() - t0}
             print(f"[policy] {key.task}: return {info['return_mean']:.1f} ± {info['return_std']:.1f} "
@@ -219,18 +224,24 @@ def run_experiment(preset: ExperimentPreset, out: Path, cache: Path, jobs: int |
     summary: dict[str, Any] = {"total": len(rows), "skipped": len(rows) - len(pending), "done": [], "failed": []}
     if not pending:
         return summary
-    prepared, task_info = prepare(pending, preset, cache, data_paths, episodes)
+    # Locally every stage runs on --device: the data collection's explorer and the TD3 policy here, the GHMs in
+    # the rows. With Ray the head prepares with each stage's own default (it may have no GPU; the rows check
+    # --device on their nodes).
+    prepared, task_info = prepare(pending, preset, cache, data_paths, episodes,
+                                  str(resolve_device(device, "--device")) if local else None)
     atomic_write_json(out / "tasks.json", {**read_json(out / "tasks.json"), **task_info})
     executor = executor_for(executor, jobs, len(pending))
+    if isinstance(executor, LocalExecutor) and (slots := gpu_slots(device)):
+        executor = executor.on_devices(slots)  # each row takes a free GPU when it starts (where["device"])
     inline = isinstance(executor, LocalExecutor) and executor.jobs == 1
     # One torch thread per job by default, even with spare cores: on the shared 2-core machine two
     # OpenMP threads per process under contention made 30 tiny training steps take 420 s instead of ~6 s.
     threads = max(1, threads or 1)
-    job_list = [RowJob(k, v, preset, prepared[(k.task, v.gamma)], str(out), threads,
-                       _device_for(device, i) if local else device, progress=inline and sys.stderr.isatty(),
-                       extra=(("policy_returns", task_info[k.task]["policy"]),),
+    row_device = str(resolve_device(device, "--device")) if local else device
+    job_list = [RowJob(k, v, preset, prepared[(k.task, v.gamma)], str(out), threads, row_device,
+                       progress=inline and sys.stderr.isatty(), extra=(("policy_returns", task_info[k.task]["policy"]),),
                        reuse_models=tuple(str(d) for d in reuse_models))
-                for i, (k, v) in enumerate(pending)]
+                for k, v in pending]
     results = _dispatch(job_list, executor)
     for r in results:
         (summary["done"] if r["status"] == "done" else summary["failed"]).append(r)
@@ -255,13 +266,15 @@ def raise_failed(failed: list[Result], total: int) -> None:
                           f"first: {first['row_id']}: {first['error']}")
 
 
-def _device_for(device: str, i: int) -> str:
-    """Row ``i``'s device: round-robin over the visible GPUs for ``cuda`` / ``auto`` (``auto`` without CUDA is
-    the CPU; ``cuda`` without CUDA is a one-line TdflowError, as every ``--device``)."""
+def gpu_slots(device: str, count: Callable[[], int] | None = None) -> tuple[str, ...]:
+    """The GPUs a local run's rows share: every visible one (``count()`` of them) for ``cuda`` / ``auto`` on a
+    machine with CUDA, none otherwise (``cpu``, ``auto`` without CUDA, one named ``cuda:N``); ``cuda`` without
+    CUDA is a one-line TdflowError, as every ``--device``. The executor gives each row a free one
+    (:class:`tdflow.runs.executors.DeviceSlots`)."""
     dev = resolve_device(device, "--device")
     if dev.type != "cuda" or device not in ("cuda", "auto"):
-        return str(dev)
-    return f"cuda:{i % torch.cuda.device_count()}"
+        return ()
+    return tuple(f"cuda:{i}" for i in range((count or torch.cuda.device_count)()))
 
 
 def _dispatch(jobs: list[RowJob], executor: Executor) -> list[Result]:

@@ -22,6 +22,7 @@ import numpy as np
 
 from tdflow import envs
 from tdflow.data.collect import CollectConfig, collect
+from tdflow.devices import resolve_device
 from tdflow.eval import GroundTruthKey, ground_truth
 from tdflow.policies import RandomPolicy, evaluate_return, load_offline, load_policy, preset, train_policy
 from tdflow.runs.hashing import file_sha256
@@ -41,8 +42,10 @@ def data_dir(cache: Path, domain: str, spec: DataSpec) -> Path:
     return cache / "data" / f"{domain}-{spec.algo}-{spec.steps}-s{spec.seed}-{spec.preset}"
 
 
-def ensure_data(domain: str, spec: DataSpec, cache: Path, path: Path | None = None) -> tuple[Path, float]:
-    """The dataset folder for ``domain`` (collected once; ``metadata.json`` marks a finished one)."""
+def ensure_data(domain: str, spec: DataSpec, cache: Path, path: Path | None = None,
+                device: str = "auto") -> tuple[Path, float]:
+    """The dataset folder for ``domain`` (collected once; ``metadata.json`` marks a finished one). ``device``: where
+    a collection's explorer (RND) trains (``auto``, the collector's default: CUDA when there is one)."""
     folder = Path(path) if path is not None else data_dir(cache, domain, spec)
     if (folder / "metadata.json").is_file():
         return folder, 0.0
@@ -50,7 +53,7 @@ def ensure_data(domain: str, spec: DataSpec, cache: Path, path: Path | None = No
         return folder, 0.0  # a user-given dataset (e.g. ExORL's) need not carry our metadata
     t0 = time.perf_counter()
     print(f"[data] collecting {spec.steps} {domain} steps ({spec.algo}, {spec.preset}) into {folder}", flush=True)
-    collect(CollectConfig(domain, spec.algo, spec.steps, folder, seed=spec.seed, preset=spec.preset))
+    collect(CollectConfig(domain, spec.algo, spec.steps, folder, seed=spec.seed, preset=spec.preset, device=device))
     return folder, time.perf_counter() - t0
 
 
@@ -75,9 +78,11 @@ def policy_path(cache: Path, task: str, spec: PolicySpec, data: Path) -> Path:
                                  ".safetensors")
 
 
-def ensure_policy(task: str, spec: PolicySpec, data: Path, cache: Path,
-                  episodes: int = 10) -> tuple[Path, str, dict[str, Any]]:
-    """Train (or reuse) the task's TD3 policy; returns its path, cache id and a summary with returns."""
+def ensure_policy(task: str, spec: PolicySpec, data: Path, cache: Path, episodes: int = 10,
+                  device: str = "cpu") -> tuple[Path, str, dict[str, Any]]:
+    """Train (or reuse) the task's TD3 policy; returns its path, cache id and a summary with returns. ``device``:
+    where TD3 trains (its data is put there; the saved policy is a CPU one either way); ``cuda`` without CUDA is
+    one line."""
     path = policy_path(cache, task, spec, data)
     info_path = path.with_suffix(".json")
     if path.is_file() and info_path.is_file():
@@ -86,7 +91,8 @@ def ensure_policy(task: str, spec: PolicySpec, data: Path, cache: Path,
     t0 = time.perf_counter()
     cfg = preset(spec.preset, **({} if spec.steps is None else {"steps": spec.steps}))
     print(f"[policy] training TD3 for {task} ({spec.preset}, {cfg.steps} steps)", flush=True)
-    pol, _ = train_policy(load_offline(data, task), task, cfg, seed=spec.seed, progress=sys.stderr.isatty())
+    dev = str(resolve_device(device, "--device"))
+    pol, _ = train_policy(load_offline(data, task, device=dev), task, cfg, seed=spec.seed, progress=sys.stderr.isatty())
     path.parent.mkdir(parents=True, exist_ok=True)
     pol.save(path)
     train_s = time.perf_counter() - t0

@@ -8,7 +8,10 @@ written. ``where`` tells the row where it runs (``{"executor", "node_id", "attem
 
 * :class:`LocalExecutor` (``--executor local``, the default): rows inline for one job, else one spawned
   process per row, ``jobs`` at a time. A process that dies (killed, out of memory, a crash in native code) fails
-  only its own row, which is started again (``retries`` times) and resumes from its training checkpoint.
+  only its own row, which is started again (``retries`` times) and resumes from its training checkpoint. Given
+  ``devices`` (the GPUs, :class:`DeviceSlots`), a row takes the least-busy one when it starts and gives it back
+  when it ends, and ``where["device"]`` tells the row which: whatever the rows' order and durations, two rows
+  share a GPU only when every GPU is busy.
 * :class:`RayExecutor` (``--executor ray``): each row is a Ray task with ``num_cpus`` / ``num_gpus`` (fractions
   allowed); Ray retries a task whose worker or node died, and the retry resumes from the row's checkpoint. The
   run folder and the cache must be on a path every node sees.
@@ -70,6 +73,30 @@ def _died(job: Any, how: str) -> Result:
 
 
 # ---------------------------------------------------------------------------------------------- local
+class DeviceSlots:
+    """The devices rows run on, and how many rows run on each now: a starting row takes the least-busy device
+    (the first in order among equals), an ending row gives it back.
+
+    Why not row ``i`` on device ``i mod n``: rows end at different times, so by index a new row can land on a
+    GPU still busy with a long row while another GPU is idle.
+    """
+
+    def __init__(self, devices: Sequence[str]) -> None:
+        if not devices:
+            raise TdflowError("device slots: need at least one device")
+        self.busy: dict[str, int] = dict.fromkeys(devices, 0)  # insertion order: the devices' order
+
+    def take(self) -> str:
+        device = min(self.busy, key=self.busy.__getitem__)  # min keeps the first of equals
+        self.busy[device] += 1
+        return device
+
+    def give(self, device: str) -> None:
+        if self.busy.get(device, 0) < 1:
+            raise ValueError(f"device slots: {device!r} was not taken")
+        self.busy[device] -= 1
+
+
 def _child(fn: RowFn, job: Any, where: dict[str, Any], conn: Connection) -> None:
     conn.send(call_row(fn, job, where))
     conn.close()
@@ -85,49 +112,75 @@ def _exit_reason(code: int | None) -> str:
 
 
 class LocalExecutor:
-    """This machine's cores: inline for ``jobs == 1``, else one spawned process per row, ``jobs`` at a time."""
+    """This machine's cores: inline for ``jobs == 1``, else one spawned process per row, ``jobs`` at a time.
+
+    ``devices``: the GPUs the rows share (e.g. ``("cuda:0", "cuda:1")``); each row runs on the least-busy one at
+    its start (:class:`DeviceSlots`), named in its ``where["device"]``. Empty: no ``where["device"]``, the rows
+    use their own device.
+    """
 
     name = "local"
 
-    def __init__(self, jobs: int = 1, retries: int = DEFAULT_RETRIES) -> None:
+    def __init__(self, jobs: int = 1, retries: int = DEFAULT_RETRIES, devices: Sequence[str] = ()) -> None:
         if jobs < 1 or retries < 0:
             raise TdflowError(f"local executor: need jobs >= 1 and retries >= 0, got {jobs}, {retries}")
-        self.jobs, self.retries = int(jobs), int(retries)
+        self.jobs, self.retries, self.devices = int(jobs), int(retries), tuple(devices)
         self.node_id = socket.gethostname()
 
+    def on_devices(self, devices: Sequence[str]) -> LocalExecutor:
+        """The same executor (jobs, retries) with its rows spread over ``devices``."""
+        return LocalExecutor(self.jobs, self.retries, devices)
+
+    def _where(self, attempt: int, device: str | None) -> dict[str, Any]:
+        where: dict[str, Any] = {"executor": self.name, "node_id": self.node_id, "attempt": attempt}
+        if device is not None:
+            where["device"] = device
+        return where
+
     def run(self, fn: RowFn, jobs: Sequence[Any], on_result: Callable[[Result], None]) -> list[Result]:
+        slots = DeviceSlots(self.devices) if self.devices else None
         if self.jobs == 1:
             results = []
             for j in jobs:
-                results.append(call_row(fn, j, {"executor": self.name, "node_id": self.node_id, "attempt": 0}))
+                device = slots.take() if slots else None
+                try:
+                    results.append(call_row(fn, j, self._where(0, device)))
+                finally:
+                    if slots and device is not None:
+                        slots.give(device)
                 on_result(results[-1])
             return results
-        return self._pool(fn, list(jobs), on_result)
+        return self._pool(fn, list(jobs), on_result, slots)
 
-    def _pool(self, fn: RowFn, jobs: list[Any], on_result: Callable[[Result], None]) -> list[Result]:
+    def _pool(self, fn: RowFn, jobs: list[Any], on_result: Callable[[Result], None],
+              slots: DeviceSlots | None) -> list[Result]:
         # spawn, not fork: forking a process that already runs torch/OpenMP threads can deadlock
         ctx = mp.get_context("spawn")
         queue = deque((i, 0) for i in range(len(jobs)))
-        running: dict[int, tuple[int, int, Any, Connection]] = {}  # sentinel -> (job, attempt, process, conn)
+        # sentinel -> (job, attempt, process, conn, its device slot or None)
+        running: dict[int, tuple[int, int, Any, Connection, str | None]] = {}
         results: list[Result | None] = [None] * len(jobs)
         try:
             while queue or running:
                 while queue and len(running) < self.jobs:
                     i, attempt = queue.popleft()
+                    device = slots.take() if slots else None
                     recv, send = ctx.Pipe(duplex=False)
-                    where = {"executor": self.name, "node_id": self.node_id, "attempt": attempt}
-                    proc = ctx.Process(target=_child, args=(fn, jobs[i], where, send), daemon=True)
+                    proc = ctx.Process(target=_child, args=(fn, jobs[i], self._where(attempt, device), send),
+                                       daemon=True)
                     proc.start()
                     send.close()  # the child holds the only writing end: EOF when it dies
-                    running[proc.sentinel] = (i, attempt, proc, recv)
-                ready = wait([*running, *(c for *_, c in running.values())])
-                for sentinel in [s for s, (*_, c) in running.items() if s in ready or c in ready]:
-                    i, attempt, proc, conn = running.pop(sentinel)
+                    running[proc.sentinel] = (i, attempt, proc, recv, device)
+                ready = wait([*running, *(v[3] for v in running.values())])
+                for sentinel in [s for s, v in running.items() if s in ready or v[3] in ready]:
+                    i, attempt, proc, conn, device = running.pop(sentinel)
                     result = None
                     with contextlib.suppress(EOFError, OSError):  # EOF: it died before sending
                         result = conn.recv()
                     conn.close()
                     proc.join()
+                    if slots and device is not None:  # the process is gone: its GPU is free for the next row
+                        slots.give(device)
                     if result is None:  # the process died before it could send its result
                         how = _exit_reason(proc.exitcode)
                         if attempt < self.retries:
@@ -141,7 +194,7 @@ class LocalExecutor:
                     results[i] = result
                     on_result(result)
         finally:
-            for _, _, proc, conn in running.values():  # Ctrl-C or an error here: leave no worker behind
+            for _, _, proc, conn, _ in running.values():  # Ctrl-C or an error here: leave no worker behind
                 proc.kill()
                 proc.join()
                 conn.close()
