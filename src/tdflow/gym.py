@@ -3,14 +3,17 @@
 ::
 
     import tdflow.gym
-    env = tdflow.gym.make("maze-loop", seed=0)        # any of the 23 tasks (`tdflow tasks`)
+    env = tdflow.gym.make("maze-loop", seed=0)        # any of the 33 tasks (`tdflow tasks`)
     obs, info = env.reset(seed=0)                      # info: "physics" (exact simulator state), "state" (GHM)
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    env = tdflow.gym.make("ogbench-pointmaze-medium-task1")   # OGBench's point mazes (the ogbench extra)
     env = tdflow.gym.make("toy-ring")                  # the exact toy worlds: toy-linear-gaussian, toy-ring
     tdflow.gym.register_all()                          # gymnasium.make("tdflow/maze-loop-v0") and the like
 
 Tasks step exactly as :class:`tdflow.envs.Env` (actions in [-1, 1], clipped; episodes of 1,000 steps that end
-in a time-out, so ``terminated`` is always False and ``truncated`` is True on the last step).
+in a time-out, so ``terminated`` is always False and ``truncated`` is True on the last step). The OGBench tasks
+are :class:`tdflow.envs.ogbench.OGBenchEnv` (the ``ogbench`` package's simulator, no termination at the goal;
+the reward is OGBench's success; docs/ogbench.md).
 ``reset(options={"physics": state})`` starts from a stored physics state, as ``Env.reset_to`` does.
 The toy worlds are reward-free (reward 0) and run ``episode_len`` steps (default 100) from their start
 distribution. Observations are float32; the GHM state of each step is ``info["state"]``.
@@ -40,8 +43,9 @@ NAMESPACE = "tdflow"
 
 
 def names() -> list[str]:
-    """Every world :func:`make` builds: the 23 tasks, then the toy worlds."""
-    return [*envs.task_names(), *TOY_WORLDS]
+    """Every world :func:`make` builds: the 23 built-in tasks, the 10 OGBench tasks (they need the ``ogbench``
+    extra to build), then the toy worlds."""
+    return [*envs.all_task_names(), *TOY_WORLDS]
 
 
 class TaskEnv(gymnasium.Env):
@@ -68,7 +72,7 @@ class TaskEnv(gymnasium.Env):
               ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         if seed is not None:  # the task's start-state RNG is seeded when the task is built
-
+            self._close_task()
             self.env = envs.make(self._task, seed=int(seed), reward_variant=self._variant)
         if options and options.get("physics") is not None:
             obs = self.env.reset_to(np.asarray(options["physics"], np.float64))
@@ -79,6 +83,16 @@ class TaskEnv(gymnasium.Env):
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         obs, reward, last = self.env.step(action)
         return obs, float(reward), False, bool(last), self._info()
+
+    def _close_task(self) -> None:
+        # an OGBench task holds the package's own gymnasium environment (the DMC/maze Env holds nothing to close)
+        close = getattr(self.env, "close", None)
+        if close is not None:
+            close()
+
+    def close(self) -> None:
+        self._close_task()
+        super().close()
 
 
 class ToyEnv(gymnasium.Env):

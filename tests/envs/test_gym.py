@@ -1,4 +1,4 @@
-"""The Gymnasium wrapper steps exactly as tdflow.envs does, for the maze and the toy worlds."""
+"""The Gymnasium wrapper steps exactly as tdflow.envs does, for the maze, OGBench's point mazes and the toy worlds."""
 
 from __future__ import annotations
 
@@ -63,13 +63,40 @@ def test_episode_end_is_a_truncation_and_step_after_it_raises() -> None:
 
 def test_every_world_registers_with_gymnasium() -> None:
     ids = tdflow.gym.register_all()
-    assert len(ids) == len(envs.task_names()) + 2 and "tdflow/maze-loop-v0" in ids
+    assert len(ids) == len(envs.all_task_names()) + 2 and "tdflow/maze-loop-v0" in ids
+    assert "tdflow/ogbench-pointmaze-large-task3-v0" in ids
     assert tdflow.gym.register_all() == ids  # idempotent
     env = gymnasium.make("tdflow/walker-run-v0")
     obs, _ = env.reset(seed=0)
     assert obs.shape == (24,) and env.action_space.shape == (6,)
     with pytest.raises(TdflowError, match="unknown task"):
         tdflow.gym.make("maze-lop")
+
+
+@pytest.mark.parametrize("name", ["ogbench-pointmaze-medium-task1", "ogbench-pointmaze-large-task4"])
+def test_ogbench_tasks_match_the_tdflow_env(name: str) -> None:
+    pytest.importorskip("ogbench")
+    env = tdflow.gym.make(name)
+    _check(env)
+    assert env.observation_space.shape == (2,) and env.action_space.shape == (2,)
+    ref = envs.make(name, seed=5)
+    obs, info = env.reset(seed=5)
+    np.testing.assert_array_equal(obs, ref.reset())
+    assert obs.dtype == np.float32 and info["physics"].shape == (4,)
+    for a in np.random.default_rng(1).uniform(-1, 1, (20, 2)).astype(np.float32):
+        obs, reward, terminated, truncated, info = env.step(a)
+        r_obs, r_reward, _ = ref.step(a)
+        np.testing.assert_array_equal(obs, r_obs)
+        np.testing.assert_array_equal(info["state"], ref.ghm_state())
+        assert reward == r_reward and terminated is False and truncated is False
+    physics, last = info["physics"].copy(), obs.copy()
+    np.testing.assert_array_equal(env.reset(options={"physics": physics})[0], last)
+    env.close()
+    ref.close()
+    assert f"tdflow/{name}-v0" in tdflow.gym.register_all()
+    registered = gymnasium.make(f"tdflow/{name}-v0")
+    assert registered.reset(seed=5)[0].shape == (2,)
+    registered.close()
 
 
 @pytest.mark.parametrize("name", tdflow.gym.TOY_WORLDS)
