@@ -165,6 +165,10 @@ def domain_coverage(rows: list[dict[str, Any]]) -> list[str]:
     for dom in sorted({r["domain"] for r in rows}):
         have = sorted({r["task"] for r in rows if r["domain"] == dom})
         paper = [t for t in SINGLE_POLICY_TASKS if t.startswith(dom + "-")]
+        if not paper:  # a world the paper does not evaluate (OGBench's point mazes)
+            lines.append(f"* {dom}: {len(have)} task{'s' * (len(have) != 1)} ({', '.join(have)}), not in the paper's "
+                         "tables")
+            continue
         lines.append(f"* {dom}: {len(have)} of the paper's {len(paper)} tasks ({', '.join(have)})")
     return lines
 
@@ -185,12 +189,26 @@ def protocol_lines(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def policy_lines(run_dir: Path) -> list[str]:
+    """The evaluation policies of ``run_dir/tasks.json``: a TD3 policy's return against a random policy's, and an
+    OGBench task's distilled waypoint oracle by its success rate against the undistilled oracle's."""
     info = json.loads((run_dir / "tasks.json").read_text()) if (run_dir / "tasks.json").is_file() else {}
     if not info:
         return []
-    lines = ["| task | TD3 return | random return | episodes |", "|---|---|---|---|"]
-    for task, ti in sorted(info.items()):
-        p = ti["policy"]
-        lines.append(f"| {task} | {p['return_mean']:.1f} ± {p['return_std']:.1f} | {p['random_return_mean']:.1f} ± "
-                     f"{p['random_return_std']:.1f} | {p['episodes']} |")
+    # `tdflow run` nests a task's summary under "policy"; `tdflow bench ogbench` writes the summary itself
+    summaries = {task: ti["policy"] if isinstance(ti.get("policy"), dict) else ti for task, ti in sorted(info.items())}
+    oracle = {t: p for t, p in summaries.items() if p.get("policy") == "waypoint-bc"}
+    td3 = {t: p for t, p in summaries.items() if t not in oracle}
+    lines = []
+    if td3:
+        lines += ["| task | TD3 return | random return | episodes |", "|---|---|---|---|"]
+        for task, p in td3.items():
+            lines.append(f"| {task} | {p['return_mean']:.1f} ± {p['return_std']:.1f} | {p['random_return_mean']:.1f} ± "
+                         f"{p['random_return_std']:.1f} | {p['episodes']} |")
+    if oracle:
+        lines += [""] if lines else []
+        lines += ["| task | distilled waypoint oracle: success | mean first-hit step | the oracle itself | episodes |",
+                  "|---|---|---|---|---|"]
+        for task, p in oracle.items():
+            lines.append(f"| {task} | {p['success']:.2f} | {p['first_hit_mean']:.0f} | {p['oracle_success']:.2f} | "
+                         f"{p['episodes']} |")
     return lines

@@ -33,6 +33,8 @@ DESCRIPTIONS: dict[str, str] = {
     "quality": "the quality bench's rows: maze loop, gamma 0.99, every method",
     "precision": "fp32 against bf16 autocast, TD²-CFM on maze loop",
     "demo": "what `tdflow demo` runs: maze loop, TD²-CFM and TD-CFM",
+    "ogbench": "OGBench pointmaze-medium (the ogbench extra): TD²-CFM and TD-CFM, the distilled waypoint oracle",
+    "ogbench-large": "OGBench pointmaze-large (the ogbench extra): TD²-CFM and TD-CFM, the distilled waypoint oracle",
 }
 
 
@@ -66,7 +68,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=positive_int, default=None, help="parallel rows (default: available cores)")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads per job (default 1)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (rows spread over the GPUs)")
-    parser.add_argument("--episodes", type=positive_int, default=10, help="episodes for the TD3 policy's return")
+    parser.add_argument("--episodes", type=positive_int, default=10,
+                        help="episodes for the evaluation policy's return (TD3) or success rate (OGBench)")
     parser.add_argument("--list", action="store_true", help="print the planned rows and exit")
     add_set_argument(parser)
     add_executor_arguments(parser)

@@ -1,7 +1,8 @@
 """Experiment presets: every run behind every reported number is one of these frozen dataclasses.
 
 An :class:`ExperimentPreset` fixes, for one experiment (``table1``, ``horizon``, ``ode-steps``,
-``curved``, ``quality``, ``precision``, ``demo``) at one scale (``paper``, ``cpu``, ``cpu-long``, ``tiny``), how the
+``curved``, ``quality``, ``precision``, ``demo``, and ``ogbench`` / ``ogbench-large`` for OGBench's point
+mazes) at one scale (``paper``, ``cpu``, ``cpu-long``, ``tiny``), how the
 offline data is made (:class:`DataSpec`), which TD3 policy is evaluated (:class:`PolicySpec`), how each
 GHM is trained (a GHM preset of ``tdflow.config.PRESETS`` plus overrides), the per-row variants
 (:class:`Variant`: gamma and method overrides, e.g. the ODE steps or the probability path) and the
@@ -226,7 +227,61 @@ def _build() -> dict[tuple[str, str], ExperimentPreset]:
     return out
 
 
-PRESETS: dict[tuple[str, str], ExperimentPreset] = _build()
+# OGBench's point mazes (docs/ogbench.md), the presets of `tdflow bench ogbench` and of `tdflow run ogbench` /
+# `tdflow run ogbench-large`: data from the local generator (OGBench's navigate recipe), the waypoint oracle
+# distilled to a policy file as the evaluation policy (`runs.cache.ensure_waypoint_policy`).
+OGBENCH_MAZES: dict[str, str] = {"ogbench": "ogbench-pointmaze-medium", "ogbench-large": "ogbench-pointmaze-large"}
+_OG_NET = (("batch_size", 128), ("widths", (128, 128, 128)), ("cond_widths", (128, 128)))
+_OG_WAYPOINT = PolicySpec("waypoint-bc")
+
+
+def ogbench_tasks(experiment: str) -> tuple[str, ...]:
+    """The 5 tasks of the maze of ``experiment`` (``ogbench``: pointmaze-medium, ``ogbench-large``: -large)."""
+    return tuple(f"{OGBENCH_MAZES[experiment]}-task{k}" for k in range(1, 6))
+
+
+def _ogbench_build() -> dict[tuple[str, str], ExperimentPreset]:
+    out: dict[tuple[str, str], ExperimentPreset] = {}
+    # cpu rows: the task whose goal is nearest its start (the oracle's first hit: medium task3 ~84 steps, large
+    # task3 ~217), since at a CPU budget the bootstrap does not carry the model's mass further (docs/ogbench.md).
+    # Data: medium's 100k navigate steps cover its 26 free cells ~3.8k steps each; large has 46, so 200k keeps
+    # about that coverage (~4.3k per cell).
+    cpu_data = {"ogbench": 100_000, "ogbench-large": 200_000}
+    for exp, domain in OGBENCH_MAZES.items():
+        tasks, maze = ogbench_tasks(exp), domain.removeprefix("ogbench-")
+        # cpu: sized from measured costs on a 2-core AVX2 EPYC shared with other jobs (docs/ogbench.md): 1000 GHM
+        # steps (the demo's net: batch 128, 128 wide; its horizon curriculum 10 -> 100 over the first half,
+        # since short runs gain from it), TD²-CFM's bootstrap in 2 midpoint steps (as every cpu preset), 32 starts
+        # x 256 samples. At 1500 steps a TD²-CFM row on medium task1 (goal ~145 steps away) had an effective
+        # horizon of 42 steps and put no mass at the goal.
+        out[(exp, "cpu")] = ExperimentPreset(
+            exp, "cpu", tasks=(tasks[2],), methods=("td2-cfm", "td-cfm"), seeds=3, variants=_default_variant(),
+            ghm_preset="cpu", ghm_overrides=(("steps", 1000), *_OG_NET, ("horizon_warmup", 0.5), ("gamma_start", 0.9)),
+            method_overrides=(("td2-cfm", TD2_CFM_CPU),),
+            data=DataSpec(algo="oracle-noisy", steps=cpu_data[exp], preset="cpu"), policy=_OG_WAYPOINT,
+            eval=EvalSpec(num_starts=32, num_samples=256, horizon=1000, keep_samples=0),
+            note=f"ogbench cpu: {maze} task3, 1000 GHM steps (batch 128, 128 wide, horizon curriculum "
+                 "10 -> 100 over the first half; TD²-CFM's bootstrap in 2 midpoint steps), "
+                 f"{cpu_data[exp] // 1000}k oracle-noisy steps, waypoint oracle distilled to a policy file, "
+                 "32 starts x 256 samples")
+        # paper: the paper's GHM settings (Table 5: 3M steps, batch 1024, width 512) and protocol (64 x 2048) on
+        # all 5 tasks, with OGBench's dataset size (1M navigate transitions). Not run here.
+        out[(exp, "paper")] = ExperimentPreset(
+            exp, "paper", tasks=tasks, methods=("td2-cfm", "td-cfm"), seeds=3, variants=_default_variant(),
+            ghm_preset="paper", data=DataSpec(algo="oracle-noisy", steps=1_000_000, preset="paper"),
+            policy=_OG_WAYPOINT, eval=EvalSpec(keep_samples=0),
+            note=f"ogbench paper: {maze} tasks 1-5, the paper's GHM settings (Table 5), 1M oracle-noisy "
+                 "steps (OGBench's navigate size), 64 starts x 2048 samples, horizon 1000, 3 seeds")
+        out[(exp, "tiny")] = ExperimentPreset(
+            exp, "tiny", tasks=(tasks[0],), methods=("td2-cfm", "td-cfm"), seeds=1, variants=_default_variant(),
+            ghm_preset="tiny", ghm_overrides=(("steps", 20),),
+            data=DataSpec(algo="oracle-noisy", steps=1000, preset="tiny"), policy=PolicySpec("waypoint-bc", steps=50),
+            eval=EvalSpec(num_starts=2, num_samples=32, horizon=30, keep_samples=0),
+            note="ogbench tiny: for tests only; the numbers mean nothing")
+    return out
+
+
+PRESETS: dict[tuple[str, str], ExperimentPreset] = {**_build(), **_ogbench_build()}
 EXPERIMENTS: tuple[str, ...] = tuple(dict.fromkeys(e for e, _ in PRESETS))
 
 

@@ -51,7 +51,10 @@ def build_markdown(run_dir: Path, rows: list[dict[str, Any]], recs: list[dict[st
              "the paper's parentheses are its spread over 3 seeds; ours are 95 % BCa bootstrap intervals.", ""]
     pol = policy_lines(run_dir)
     if pol:
-        lines += ["## Evaluation policies (TD3, undiscounted return over simulator episodes)", "", *pol, ""]
+        # the OGBench tasks' policies are distilled oracles, measured by their success rate
+        what = ("TD3, undiscounted return over simulator episodes" if not any("waypoint oracle" in x for x in pol)
+                else "TD3: undiscounted return; OGBench: success rate; both over simulator episodes")
+        lines += [f"## Evaluation policies ({what})", "", *pol, ""]
     lines += experiment_sections(rows, recs, figures)
     return "\n".join(lines) + "\n"
 

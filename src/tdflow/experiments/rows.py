@@ -23,7 +23,7 @@ from tdflow.api import expected_configs
 from tdflow.config import get_preset
 from tdflow.data import load
 from tdflow.devices import resolve_device
-from tdflow.envs import make
+from tdflow.envs import domain_of, make
 from tdflow.errors import TdflowError
 from tdflow.eval import GroundTruth, evaluate
 from tdflow.experiments.presets import ExperimentPreset, Variant
@@ -232,7 +232,7 @@ def compute_row(job: RowJob, where: dict[str, Any] | None = None) -> dict[str, A
     side = sidecar(model_path(Path(job.out), job.key))
     row = {
         "format": ROW_FORMAT, "key": dataclasses.asdict(job.key), **dataclasses.asdict(job.key),
-        "domain": job.key.task.split("-", 1)[0], "gamma": job.variant.gamma,
+        "domain": domain_of(job.key.task), "gamma": job.variant.gamma,
         "variant_overrides": dict(job.variant.overrides), "preset": job.preset.name, "preset_note": job.preset.note,
         "ghm_preset": job.preset.ghm_preset, "ghm_overrides": job.preset.row_overrides(job.key.method, Variant("")),
         "ghm_meta": {k: ghm.meta.get(k) for k in ("step", "ema", "train_config", "method_config", "amp_resolved")

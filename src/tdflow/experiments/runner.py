@@ -35,7 +35,13 @@ from tdflow.experiments.rows import ObsPolicy, Prepared, RowJob, run_row
 from tdflow.methods import METHODS, get_method
 from tdflow.policies import load_policy
 from tdflow.progress import _duration, is_terminal, progress_bar
-from tdflow.runs.cache import ensure_data, ensure_ground_truth, ensure_policy
+from tdflow.runs.cache import (
+    check_policy_fits,
+    ensure_data,
+    ensure_ground_truth,
+    ensure_policy,
+    policy_summary,
+)
 from tdflow.runs.executors import Executor, LocalExecutor, Result, RowFn
 from tdflow.runs.jsonio import atomic_write_json, read_json
 from tdflow.runs.store import ROW_FORMAT, RowKey, check_out_dir, check_row_shape, read_row, row_path
@@ -67,10 +73,11 @@ def plan_rows(preset: ExperimentPreset, tasks: list[str] | None = None, methods:
     """The rows of ``preset``, optionally restricted to tasks/domains/methods and to ``seeds``
     (:func:`seed_range`: a count ``N`` for ``0..N-1``, or the seeds themselves)."""
     all_tasks = list(tasks) if tasks else list(preset.tasks)
-    known = set(envs.task_names())
+    known = set(envs.all_task_names())  # the built-in tasks and OGBench's point mazes
     for t in all_tasks:
         if t not in known:
             raise TdflowError(f"unknown task {t!r}; see `tdflow tasks`")
+        check_policy_fits(t, preset.policy)
     if domains:
         all_tasks = [t for t in all_tasks if envs.domain_of(t) in domains]
         if not all_tasks:
@@ -164,8 +171,7 @@ def prepare(rows: list[tuple[RowKey, Variant]], preset: ExperimentPreset, cache:
             pol_path, pid, info = ensure_policy(key.task, preset.policy, data[domain], cache, episodes, **on)
             task_info[key.task] = {"policy_path": pol_path, "policy_id": pid, "policy": info,
                                    "policy_s": time.perf_counter() - t0}
-            print(f"[policy] {key.task}: return {info['return_mean']:.1f} ± {info['return_std']:.1f} "
-                  f"(random {info['random_return_mean']:.1f}) ({task_info[key.task]['policy_s']:.0f} s)", flush=True)
+            print(f"[policy] {key.task}: {policy_summary(info)} ({task_info[key.task]['policy_s']:.0f} s)", flush=True)
         if (key.task, v.gamma) not in prepared:
             ti = task_info[key.task]
             t0 = time.perf_counter()

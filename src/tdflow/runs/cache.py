@@ -5,6 +5,12 @@ Layout under the cache folder (``--cache``, default ``$TDFLOW_CACHE`` or ``runs/
 ``policies/<task>__<preset>-<steps>-<config hash>__s<seed>__<data tag>.safetensors`` with a JSON summary of its
 returns, and ``ground_truth/<key>`` (keyed by the policy file's SHA-256). Every entry is written once, by the
 process that prepares a run, and read by any number of row workers.
+
+The OGBench point mazes (docs/ogbench.md) go through the same functions: their data is the local generator's
+(``DataSpec.algo`` ``oracle-noisy`` or ``explore``), and their evaluation policy, ``PolicySpec.preset``
+``waypoint-bc``, is the maze's waypoint oracle distilled into a policy file
+(``policies/<task>__waypoint-bc-<config hash>__s<seed>.safetensors``; it does not depend on the data), with
+its success rate in the simulator as the summary.
 """
 
 from __future__ import annotations
@@ -23,8 +29,11 @@ import numpy as np
 from tdflow import envs
 from tdflow.data.collect import CollectConfig, collect
 from tdflow.devices import resolve_device
+from tdflow.envs import ogbench as og
+from tdflow.errors import TdflowError
 from tdflow.eval import GroundTruthKey, ground_truth
 from tdflow.policies import RandomPolicy, evaluate_return, load_offline, load_policy, preset, train_policy
+from tdflow.policies.waypoint import DistillConfig, distill_waypoint
 from tdflow.runs.hashing import file_sha256
 from tdflow.runs.jsonio import atomic_write_json
 
@@ -78,11 +87,26 @@ def policy_path(cache: Path, task: str, spec: PolicySpec, data: Path) -> Path:
                                  ".safetensors")
 
 
+# The evaluation policy of the OGBench point mazes: the waypoint oracle distilled into a policy file.
+WAYPOINT = "waypoint-bc"
+
+
+def check_policy_fits(task: str, spec: PolicySpec) -> None:
+    """One line when ``spec`` cannot make ``task``'s policy: the waypoint oracle exists for the OGBench
+    mazes only. (An OGBench task may still get a TD3 policy, trained on its relabelled data.)"""
+    if spec.preset == WAYPOINT and og.split(task) is None:
+        raise TdflowError(f"task {task}: the {WAYPOINT!r} policy is the OGBench mazes' waypoint oracle; "
+                          "this task has none (use a TD3 preset)")
+
+
 def ensure_policy(task: str, spec: PolicySpec, data: Path, cache: Path, episodes: int = 10,
                   device: str = "cpu") -> tuple[Path, str, dict[str, Any]]:
-    """Train (or reuse) the task's TD3 policy; returns its path, cache id and a summary with returns. ``device``:
-    where TD3 trains (its data is put there; the saved policy is a CPU one either way); ``cuda`` without CUDA is
-    one line."""
+    """Train (or reuse) the task's TD3 policy (for the OGBench mazes: the distilled waypoint oracle,
+    :func:`ensure_waypoint_policy`); returns its path, cache id and a summary with returns. ``device``: where TD3
+    trains (its data is put there; the saved policy is a CPU one either way); ``cuda`` without CUDA is one line."""
+    check_policy_fits(task, spec)
+    if spec.preset == WAYPOINT:
+        return ensure_waypoint_policy(task, spec, cache, episodes)
     path = policy_path(cache, task, spec, data)
     info_path = path.with_suffix(".json")
     if path.is_file() and info_path.is_file():
@@ -104,6 +128,51 @@ def ensure_policy(task: str, spec: PolicySpec, data: Path, cache: Path, episodes
             "episodes": episodes}
     atomic_write_json(info_path, info)
     return path, f"file:{path.name}:{file_sha256(path)}", info
+
+
+def waypoint_path(cache: Path, task: str, spec: PolicySpec) -> tuple[Path, DistillConfig]:
+    """Cache file of an OGBench task's distilled waypoint oracle, keyed by a hash of the distillation settings
+    (``spec.steps`` overrides the default steps), and those settings."""
+    cfg = DistillConfig() if spec.steps is None else DistillConfig(steps=spec.steps)
+    tag = hashlib.sha256(json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode()).hexdigest()[:8]
+    return cache / "policies" / f"{task}__{WAYPOINT}-{tag}__s{spec.seed}.safetensors", cfg
+
+
+def ensure_waypoint_policy(task: str, spec: PolicySpec, cache: Path,
+                           episodes: int = 10) -> tuple[Path, str, dict[str, Any]]:
+    """The distilled waypoint oracle of OGBench task ``task`` (cached) and its success rate in the simulator
+    over ``episodes`` episodes, beside the undistilled oracle's (``return_mean``: the mean steps at the goal,
+    the episode's return under the task's success reward)."""
+    path, cfg = waypoint_path(cache, task, spec)
+    info_path = path.with_suffix(".json")
+    if path.is_file() and info_path.is_file():
+        load_policy(path, task=task)  # wrong task/dims -> one-line TdflowError
+        return path, f"file:{path.name}:{file_sha256(path)}", json.loads(info_path.read_text())
+    t0 = time.perf_counter()
+    print(f"[policy] distilling the waypoint oracle of {task} ({cfg.steps} steps)", flush=True)
+    pol = distill_waypoint(task, cfg, seed=spec.seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pol.save(path)
+    train_s = time.perf_counter() - t0
+    ours = og.success_rate(task, pol, episodes=episodes, seed=1000)
+    oracle = og.success_rate(task, og.WaypointPolicy.for_task(task), episodes=episodes, seed=1000)
+    info = {"task": task, "policy": WAYPOINT, "config": dataclasses.asdict(cfg), "seed": spec.seed,
+            "train_s": train_s, "heldout_mse": pol.meta["train"]["heldout_mse"], "episodes": episodes,
+            "success": ours["success"], "first_hit_mean": ours["first_hit_mean"],
+            "return_mean": ours["steps_at_goal_mean"], "oracle_success": oracle["success"],
+            "oracle_first_hit_mean": oracle["first_hit_mean"]}
+    atomic_write_json(info_path, info)
+    return path, f"file:{path.name}:{file_sha256(path)}", info
+
+
+def policy_summary(info: dict[str, Any]) -> str:
+    """A policy's summary (:func:`ensure_policy`) in words: a TD3 policy's return against a random policy's,
+    or the waypoint oracle's success rate against the undistilled oracle's."""
+    if info.get("policy") == WAYPOINT:
+        return (f"success {info['success']:.2f} over {info['episodes']} episodes (first hit at step "
+                f"{info['first_hit_mean']:.0f}; the oracle itself: {info['oracle_success']:.2f})")
+    return (f"return {info['return_mean']:.1f} ± {info['return_std']:.1f} "
+            f"(random {info['random_return_mean']:.1f})")
 
 
 def gt_stem(cache: Path, task: str, policy_id: str, gamma: float, ev: EvalSpec) -> Path:
