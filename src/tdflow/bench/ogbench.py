@@ -1,90 +1,64 @@
-"""``tdflow bench ogbench --preset cpu``: OGBench pointmaze-medium end to end (docs/ogbench.md).
+"""``tdflow bench ogbench --preset cpu [--maze medium|large]``: an OGBench point maze end to end (docs/ogbench.md).
 
-1. Data: ``tdflow collect ogbench-pointmaze-medium --algo oracle-noisy`` (OGBench's navigate recipe,
-   generated locally in the package's simulator), cached under ``<cache>/data``.
+1. Data: ``tdflow collect ogbench-pointmaze-<maze> --algo oracle-noisy`` (OGBench's navigate recipe,
+   generated locally in the package's simulator), cached under ``<cache>/data`` (:func:`tdflow.runs.cache.ensure_data`).
 2. Evaluation policies: the waypoint oracle of each of the maze's 5 tasks, distilled into a tdflow policy
-   file (:mod:`tdflow.policies.waypoint`); its success rate on each task, in the simulator.
-3. Monte-Carlo ground truth of the row tasks' policies (:func:`tdflow.eval.ground_truth`, cached).
+   file (:func:`tdflow.runs.cache.ensure_waypoint_policy`); its success rate on each task, in the simulator.
+3. Monte-Carlo ground truth of the row tasks' policies (:func:`tdflow.runs.cache.ensure_ground_truth`, cached).
 4. GHM rows (TD²-CFM and TD-CFM by default, 3 seeds) through the experiment rows (``tdflow.experiments.rows``:
    training, checkpoints, evaluation of EMD, NLL and MSE(V), one JSON per row; finished rows are skipped).
 5. The table (mean and 95 % BCa interval over seeds; values only below 3 seeds) and, with ``--report DIR``,
-   ``DIR/ogbench-pointmaze-medium-<preset>.md`` and ``.csv``.
+   ``DIR/ogbench-pointmaze-<maze>-<preset>.md`` and ``.csv``.
 
-The rows' preparation lives here, not in ``tdflow run``: the runner trains a TD3 policy per task, while this
-benchmark's evaluation policies are the maze's oracles.
+The presets are the ``ogbench`` (medium) and ``ogbench-large`` experiments of ``tdflow run``
+(:mod:`tdflow.experiments.presets`), and the preparation is the runner's cache; the benchmark adds the success
+table of all 5 tasks' policies and the acceptance line of TD²-CFM against TD-CFM.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
-import json
-import os
 import subprocess
 import sys
 import time
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from tdflow.data.collect import CollectConfig, collect
-from tdflow.envs.ogbench import WaypointPolicy, success_rate
-from tdflow.eval import ground_truth
-from tdflow.eval.ground_truth import GroundTruthKey
-from tdflow.experiments.presets import TD2_CFM_CPU as _TD2_CPU
-from tdflow.experiments.presets import DataSpec, EvalSpec, ExperimentPreset, PolicySpec, Variant
+from tdflow.devices import resolve_device
+from tdflow.envs.ogbench import require_ogbench
+from tdflow.errors import TdflowError
+from tdflow.experiments.presets import OGBENCH_MAZES, ExperimentPreset, get_preset, ogbench_tasks
 from tdflow.experiments.report import load_rows
 from tdflow.experiments.rows import Prepared, RowJob, RowKey, run_row
 from tdflow.experiments.stats import bootstrap_ci
+from tdflow.methods import METHODS as METHODS_ALL
 from tdflow.policies import load_policy
-from tdflow.policies.waypoint import DistillConfig, distill_waypoint
+from tdflow.runs.cache import default_cache, ensure_data, ensure_ground_truth, ensure_policy, policy_summary
+from tdflow.runs.jsonio import atomic_write_json, read_json
 
-DOMAIN = "ogbench-pointmaze-medium"
-TASKS = tuple(f"{DOMAIN}-task{k}" for k in range(1, 6))
 METHODS = ("td2-cfm", "td-cfm")
-_NET = (("batch_size", 128), ("widths", (128, 128, 128)), ("cond_widths", (128, 128)))
+SCALES = ("cpu", "paper", "tiny")
+# --maze -> the experiment of tdflow run whose presets this benchmark runs
+MAZE_EXPERIMENTS: dict[str, str] = {OGBENCH_MAZES[e].removeprefix("ogbench-pointmaze-"): e for e in OGBENCH_MAZES}
 
-# cpu: sized from measured costs on a 2-core AVX2 EPYC shared with other jobs (docs/ogbench.md): 1000 GHM steps
-# (the demo's net: batch 128, 128 wide; its horizon curriculum 10 -> 100 over the first half, since short runs
-# gain from it), TD²-CFM's bootstrap in 2 midpoint steps (as every cpu preset), 100k navigate steps, 32 starts
-# x 256 samples. The rows run on task3, the task whose goal is nearest its start (~85 steps): at 1500 steps a
-# TD²-CFM row on task1 (goal ~145 steps away) had an effective horizon of 42 steps and put no mass at the goal.
-PRESETS: dict[str, ExperimentPreset] = {
-    "cpu": ExperimentPreset(
-        "ogbench", "cpu", tasks=(TASKS[2],), methods=METHODS, seeds=3, variants=(Variant("g0.99", 0.99),),
-        ghm_preset="cpu", ghm_overrides=(("steps", 1000), *_NET, ("horizon_warmup", 0.5), ("gamma_start", 0.9)),
-        method_overrides=(("td2-cfm", _TD2_CPU),),
-        data=DataSpec(algo="oracle-noisy", steps=100_000, preset="cpu"), policy=PolicySpec("waypoint-bc"),
-        eval=EvalSpec(num_starts=32, num_samples=256, horizon=1000, keep_samples=0),
-        note="ogbench cpu: pointmaze-medium task3, 1000 GHM steps (batch 128, 128 wide, horizon curriculum "
-             "10 -> 100 over the first half; TD²-CFM's bootstrap in 2 midpoint steps), 100k oracle-noisy steps, "
-             "waypoint oracle distilled to a policy file, 32 starts x 256 samples"),
-    # paper: the paper's GHM settings (Table 5: 3M steps, batch 1024, width 512) and protocol (64 x 2048) on all
-    # 5 tasks, with OGBench's dataset size (1M navigate transitions). Not run here.
-    "paper": ExperimentPreset(
-        "ogbench", "paper", tasks=TASKS, methods=METHODS, seeds=3, variants=(Variant("g0.99", 0.99),),
-        ghm_preset="paper", data=DataSpec(algo="oracle-noisy", steps=1_000_000, preset="paper"),
-        policy=PolicySpec("waypoint-bc"), eval=EvalSpec(keep_samples=0),
-        note="ogbench paper: pointmaze-medium tasks 1-5, the paper's GHM settings (Table 5), 1M oracle-noisy "
-             "steps (OGBench's navigate size), 64 starts x 2048 samples, horizon 1000, 3 seeds"),
-    "tiny": ExperimentPreset(
-        "ogbench", "tiny", tasks=(TASKS[0],), methods=METHODS, seeds=1, variants=(Variant("g0.99", 0.99),),
-        ghm_preset="tiny", ghm_overrides=(("steps", 20),), data=DataSpec(algo="oracle-noisy", steps=1000, preset="tiny"),
-        policy=PolicySpec("waypoint-bc", steps=50),
-        eval=EvalSpec(num_starts=2, num_samples=32, horizon=30, keep_samples=0),
-        note="ogbench tiny: for tests only; the numbers mean nothing"),
-}
+
+def bench_preset(maze: str, scale: str) -> ExperimentPreset:
+    """The preset of ``--maze`` at ``--preset`` (the experiment ``ogbench`` or ``ogbench-large``)."""
+    return get_preset(MAZE_EXPERIMENTS[maze], scale)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=tuple(PRESETS), default="cpu", help="cpu (default), paper or tiny (tests)")
+    parser.add_argument("--preset", choices=SCALES, default="cpu", help="cpu (default), paper or tiny (tests)")
+    parser.add_argument("--maze", choices=tuple(MAZE_EXPERIMENTS), default="medium",
+                        help="which OGBench point maze: medium (default) or large")
     parser.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default: the preset's, 3)")
     parser.add_argument("--methods", default=",".join(METHODS), help="comma list of GHM methods (default td2-cfm,td-cfm)")
-    parser.add_argument("--out", default=None, help="run folder (default runs/ogbench-<preset>)")
+    parser.add_argument("--out", default=None,
+                        help="run folder (default runs/ogbench-<preset>, for the large maze runs/ogbench-large-<preset>)")
     parser.add_argument("--cache", default=None, help="cache folder (default $TDFLOW_CACHE or runs/cache)")
     parser.add_argument("--device", default="cpu", help="torch device of the GHMs (default cpu)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
@@ -93,76 +67,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--report-only", action="store_true", help="only print (and write) the report of the rows there")
 
 
-def data_folder(cache: Path, spec: DataSpec) -> Path:
-    return cache / "data" / f"{DOMAIN}-{spec.algo}-{spec.steps}-s{spec.seed}"
-
-
-def ensure_data(cache: Path, spec: DataSpec) -> tuple[Path, float]:
-    """The navigate dataset (collected once; ``metadata.json`` marks a finished one)."""
-    folder = data_folder(cache, spec)
-    if (folder / "metadata.json").is_file():
-        return folder, 0.0
-    t0 = time.perf_counter()
-    print(f"[data] collecting {spec.steps} {DOMAIN} steps ({spec.algo}) into {folder}", flush=True)
-    collect(CollectConfig(DOMAIN, spec.algo, spec.steps, folder, seed=spec.seed), progress=sys.stderr.isatty())
-    return folder, time.perf_counter() - t0
-
-
-def _sha(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def ensure_policy(task: str, spec: PolicySpec, cache: Path, episodes: int) -> tuple[Path, str, dict[str, Any]]:
-    """The distilled waypoint oracle of ``task`` (cached by its settings) and its measured success rate."""
-    cfg = DistillConfig() if spec.steps is None else DistillConfig(steps=spec.steps)
-    tag = hashlib.sha256(json.dumps(asdict(cfg), sort_keys=True).encode()).hexdigest()[:8]
-    path = cache / "policies" / f"{task}__waypoint-bc-{tag}__s{spec.seed}.safetensors"
-    info_path = path.with_suffix(".json")
-    if path.is_file() and info_path.is_file():
-        load_policy(path, task=task)
-        return path, f"file:{path.name}:{_sha(path)}", json.loads(info_path.read_text())
-    t0 = time.perf_counter()
-    print(f"[policy] distilling the waypoint oracle of {task} ({cfg.steps} steps)", flush=True)
-    pol = distill_waypoint(task, cfg, seed=spec.seed)
-    pol.save(path)
-    train_s = time.perf_counter() - t0
-    ours = success_rate(task, pol, episodes=episodes, seed=1000)
-    oracle = success_rate(task, WaypointPolicy.for_task(task), episodes=episodes, seed=1000)
-    info = {"task": task, "policy": "waypoint-bc", "config": asdict(cfg), "seed": spec.seed, "train_s": train_s,
-            "heldout_mse": pol.meta["train"]["heldout_mse"], "episodes": episodes,
-            "success": ours["success"], "first_hit_mean": ours["first_hit_mean"],
-            "return_mean": ours["steps_at_goal_mean"], "oracle_success": oracle["success"],
-            "oracle_first_hit_mean": oracle["first_hit_mean"]}
-    info_path.write_text(json.dumps(info, indent=1))
-    return path, f"file:{path.name}:{_sha(path)}", info
+def domain_of_preset(preset: ExperimentPreset) -> str:
+    return OGBENCH_MAZES[preset.experiment]
 
 
 def run_rows(preset: ExperimentPreset, out: Path, cache: Path, methods: list[str], seeds: int, device: str,
              threads: int, episodes: int) -> dict[str, dict[str, Any]]:
-    """Prepare and run every unfinished row; returns the policy summaries of the 5 tasks."""
+    """Prepare and run every unfinished row; returns the policy summaries of the maze's 5 tasks."""
+    domain = domain_of_preset(preset)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "preset.json").write_text(json.dumps({"name": preset.name, "preset": preset.to_dict()}, indent=1,
-                                                default=str))
-    data, data_s = ensure_data(cache, preset.data)
+    atomic_write_json(out / "preset.json", {"name": preset.name, "preset": preset.to_dict()})
+    data, data_s = ensure_data(domain, preset.data, cache)
     print(f"[data] {data} ({data_s:.0f} s)", flush=True)
-    policies = {t: ensure_policy(t, preset.policy, cache, episodes) for t in TASKS}
+    policies = {t: ensure_policy(t, preset.policy, data, cache, episodes) for t in ogbench_tasks(preset.experiment)}
     summary = {t: {**info, "path": str(p), "policy_id": pid} for t, (p, pid, info) in policies.items()}
-    (out / "tasks.json").write_text(json.dumps(summary, indent=1))
+    # one run folder may hold both mazes' rows (--out): each maze's tasks replace only their own entries
+    atomic_write_json(out / "tasks.json", {**read_json(out / "tasks.json"), **summary})
     for t, info in summary.items():
-        print(f"[policy] {t}: success {info['success']:.2f} over {info['episodes']} episodes "
-              f"(first hit at step {info['first_hit_mean']:.0f}; the oracle itself: {info['oracle_success']:.2f})",
-              flush=True)
-    ev = preset.eval
+        print(f"[policy] {t}: {policy_summary(info)}", flush=True)
     for task in preset.tasks:
         for v in preset.variants:
             path, pid, info = policies[task]
             t0 = time.perf_counter()
-            ground_truth(task, load_policy(path, task=task), v.gamma, seed=ev.gt_seed, policy_id=pid,
-                         num_starts=ev.num_starts, horizon=ev.horizon, num_samples=ev.num_samples,
-                         cache_dir=cache / "ground_truth", keep_trajectory=True, progress=sys.stderr.isatty())
-            key = GroundTruthKey(task=task, policy_id=pid, gamma=float(v.gamma), seed=ev.gt_seed,
-                                 num_starts=ev.num_starts, num_samples=ev.num_samples, horizon=ev.horizon)
-            stem = cache / "ground_truth" / key.filename()
+            stem = ensure_ground_truth(task, load_policy(path, task=task), pid, v.gamma, preset.eval, cache)
             print(f"[ground truth] {task} gamma={v.gamma}: {stem.name} ({time.perf_counter() - t0:.0f} s)", flush=True)
             prep = Prepared(str(data), str(path), pid, str(stem))
             for seed in range(seeds):  # seed-major: a run stopped part-way has every method at its first seeds
@@ -193,16 +120,20 @@ def _git() -> str:
 
 
 def report_lines(out: Path, preset: ExperimentPreset) -> tuple[list[str], list[dict[str, Any]]]:
-    """The markdown report and the per-row csv records of the rows in ``out``."""
-    rows = sorted(load_rows(out), key=lambda r: (r["method"], r["seed"]))
-    tasks = json.loads((out / "tasks.json").read_text()) if (out / "tasks.json").is_file() else {}
+    """The markdown report and the per-row csv records of the rows of ``preset``'s maze in ``out``."""
+    domain = domain_of_preset(preset)
+    mine = set(ogbench_tasks(preset.experiment))
+    rows = sorted((r for r in load_rows(out) if r["task"] in mine), key=lambda r: (r["method"], r["seed"]))
+    tasks = {t: i for t, i in read_json(out / "tasks.json").items() if t in mine}
     recs = [{"task": r["task"], "method": r["method"], "seed": r["seed"],
              **{k: r["metrics"].get(k) for k in ("emd_euclidean", "emd_sqeuclidean", "nll", "mse_v", "v_ghm_mean",
                                                  "v_mc_mean")},
              "train_s": round(r["timings"]["train_s"], 1), "eval_s": round(r["timings"]["eval_s"], 1),
              "git": r.get("versions", {}).get("git")} for r in rows]
-    lines = [f"# OGBench pointmaze-medium, preset {preset.scale}", "",
-             f"Generated by `tdflow bench ogbench --preset {preset.scale}` on {time.strftime('%Y-%m-%d')} at commit "
+    maze = domain.removeprefix("ogbench-pointmaze-")
+    command = f"tdflow bench ogbench --preset {preset.scale}" + ("" if maze == "medium" else f" --maze {maze}")
+    lines = [f"# OGBench pointmaze-{maze}, preset {preset.scale}", "",
+             f"Generated by `{command}` on {time.strftime('%Y-%m-%d')} at commit "
              f"{_git()} (rows record their own commit in the csv). {preset.note}.", "",
              "## Evaluation policies (distilled waypoint oracles): success rate in the simulator", "",
              "| task | success | episodes | mean first-hit step | the oracle itself |", "|---|---|---|---|---|"]
@@ -249,19 +180,27 @@ def report_lines(out: Path, preset: ExperimentPreset) -> tuple[list[str], list[d
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     torch.set_flush_denormal(True)
-    preset = PRESETS[args.preset]
-    out = Path(args.out) if args.out else Path("runs") / f"ogbench-{args.preset}"
+    preset = bench_preset(args.maze, args.preset)
+    domain = domain_of_preset(preset)
+    default_out = "ogbench" if args.maze == "medium" else f"ogbench-{args.maze}"  # medium: the folder it always had
+    out = Path(args.out) if args.out else Path("runs") / f"{default_out}-{args.preset}"
     if not args.report_only:
-        env_cache = os.environ.get("TDFLOW_CACHE")
-        cache = Path(args.cache) if args.cache else Path(env_cache).expanduser() if env_cache else Path("runs/cache")
+        cache = Path(args.cache) if args.cache else default_cache()
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        for m in methods:  # before any collection: a typo is one line, not a FAILED row after the preparation
+            if m not in METHODS_ALL:
+                raise TdflowError(f"--methods: unknown method {m!r}; choose from {', '.join(METHODS_ALL)}")
+        if not methods:
+            raise TdflowError("--methods: give at least one method")
+        resolve_device(args.device, "--device")
+        require_ogbench()  # without the package: its one line, before any work
         run_rows(preset, out, cache, methods, args.seeds or preset.seeds, args.device, args.threads, args.episodes)
     lines, recs = report_lines(out, preset)
     print("\n" + "\n".join(lines))
     if args.report:
         d = Path(args.report)
         d.mkdir(parents=True, exist_ok=True)
-        stem = d / f"{DOMAIN}-{args.preset}"
+        stem = d / f"{domain}-{args.preset}"
         stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
         with open(stem.with_suffix(".csv"), "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(recs[0]) if recs else ["task"])
