@@ -17,7 +17,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "plan-latency": ("tdflow.bench.plan_latency", "one GHM-GPI / FB-GPI planning step at a planner preset, no simulator"),
     "accuracy": ("tdflow.bench.accuracy", "a GHM's EMD, MSE(V) and effective discount against training CPU-seconds"),
     "quality": ("tdflow.bench.quality", "maze loop, gamma 0.99, all 7 methods: EMD, NLL, MSE(V) with CIs and ratios"),
-    "ogbench": ("tdflow.bench.ogbench", "OGBench pointmaze-medium end to end: data, oracle success, TD²-CFM vs TD-CFM"),
+    "ogbench": ("tdflow.bench.ogbench", "OGBench pointmaze-medium or -large (--maze): data, oracle success, TD²-CFM vs TD-CFM"),
 }
 
 
