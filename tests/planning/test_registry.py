@@ -142,15 +142,20 @@ def test_a_registered_planner_runs_in_the_study(dummy, tmp_path, monkeypatch):
             planner(np.zeros((episodes, 4), np.float32))
         return np.full(episodes, 7.0)
 
+    def no_fb_file(p, data, seed, models, progress, fingerprint=None):  # load_fb is the stand-in below
+        return fb, models / f"fb_s{seed}.safetensors"
+
+    monkeypatch.setattr(study, "ensure_data", lambda *a, **k: (tmp_path, 0.0))
     monkeypatch.setattr(study, "load", lambda *a, **k: Data())
-    monkeypatch.setattr(study, "ensure_fb", lambda *a, **k: (fb, tmp_path / "fb.safetensors"))
+    monkeypatch.setattr(study, "ensure_fb", no_fb_file)
+    monkeypatch.setattr(study, "load_fb", lambda *a, **k: fb)
     monkeypatch.setattr(study, "ensure_ghm", no_training)
     monkeypatch.setattr(study, "ensure_dynamics", no_training)
     monkeypatch.setattr(study, "infer_task", lambda *a: (fb.project(torch.ones(8)), None, 5))
     monkeypatch.setattr(study, "evaluate_return", evaluate)
-    rows = study.run_seed(p, tmp_path, tmp_path, 0)
-    assert [r["planner"] for r in rows] == ["dummy", "fb"]
+    assert study.run_study(p, tmp_path, tmp_path / "cache", progress=False) == 2
     row = json.loads((tmp_path / "rows" / f"{TASK}__dummy__none__s0.json").read_text())
+    assert row["planner"] == "dummy" and (tmp_path / "rows" / f"{TASK}__fb__none__s0.json").is_file()
     assert row["returns"] == [7.0] * p.episodes and row["latency"]["planning_steps"] == 3
     assert row["choices"] == {"dummy": 1.0} and row["config"] is None
     report = study.write_report(tmp_path).read_text()

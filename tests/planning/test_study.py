@@ -73,3 +73,36 @@ def test_gpi_study_cli_runs_a_subset_of_planners(tmp_path, capsys):
     assert main([*base, "--planners", "fb"]) == 0
     assert [f.name for f in (tmp_path / "run" / "rows").glob("*.json")] == ["maze-reach_top_left__fb__none__s0.json"]
     assert json.loads((tmp_path / "run" / "preset.json").read_text())["planners"] == ["fb"]
+
+
+def test_study_resume_skips_finished_rows_and_refuses_changed_fingerprints(tmp_path):
+    """Rows are the row store's: a rerun computes only the missing rows and retrains nothing; a row or model
+    made with other settings than the preset's now is one line."""
+    p = dataclasses.replace(study.get_study_preset("maze", "tiny"), planners=("fb", "mppi"))
+    out, cache = tmp_path / "run", tmp_path / "cache"
+    assert study.run_study(p, out, cache, progress=False) == 2
+    rows = {f.name: f.read_text() for f in (out / "rows").glob("*.json")}
+    models = {f.name: f.stat().st_mtime_ns for f in (out / "models").iterdir()}
+    assert set(models) == {"fb_s0.safetensors", "fb_s0.json", "dynamics_s0.safetensors", "dynamics_s0.json"}
+    mppi = "maze-reach_top_left__mppi__none__s0.json"
+    row = json.loads(rows[mppi])
+    assert row["format"] == 1 and row["key"]["method"] == "mppi" and row["executor"]["executor"] == "local"
+    assert set(row["models"]) == {"fb", "dynamics"} and len(row["fingerprint"]) == 16
+    assert json.loads((out / "models" / "fb_s0.json").read_text())["fingerprint"] == row["models"]["fb"]
+
+    (out / "rows" / mppi).unlink()
+    assert study.run_study(p, out, cache, progress=False) == 1  # only the deleted row
+    again = {f.name: f.read_text() for f in (out / "rows").glob("*.json")}
+    assert again[rows_fb := "maze-reach_top_left__fb__none__s0.json"] == rows[rows_fb]  # not rewritten
+    assert {f.name: f.stat().st_mtime_ns for f in (out / "models").iterdir()} == models  # nothing retrained
+    fresh, old = json.loads(again[mppi]), json.loads(rows[mppi])
+    assert (fresh["returns"], fresh["fingerprint"]) == (old["returns"], old["fingerprint"])
+    assert study.run_study(p, out, cache, progress=False) == 0
+
+    with pytest.raises(TdflowError, match=r"fb__none__s0.json: computed with other settings .* \(2 such rows\)"):
+        study.run_study(dataclasses.replace(p, episodes=2), out, cache, progress=False)
+    side = out / "models" / "fb_s0.json"
+    side.write_text(json.dumps({**json.loads(side.read_text()), "fingerprint": "0" * 16}))
+    (out / "rows" / rows_fb).unlink()
+    with pytest.raises(TdflowError, match=r"fb_s0.safetensors: trained with other settings \(training fingerprint 0+"):
+        study.run_study(p, out, cache, progress=False)

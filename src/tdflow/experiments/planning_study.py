@@ -10,9 +10,15 @@ Per seed, everything is trained once on the domain's reward-free data and reused
 Then, for every task, the planners of the registry (:mod:`tdflow.planning.registry`) run the same simulator
 episodes (env seeds ``1000, 1001, ...``): ``fb`` (follow ``pi_{w_r}``), ``fb-gpi`` (candidates scored by
 ``F^T w_r``), ``gpi-<method>`` (eq. 15), ``gpi-crn-<method>`` (the same with common random numbers),
-``switching-<method>`` (GPI over geometric switching policies, beyond the paper) and ``mppi``. One JSON row
-per (task, planner, candidate distribution, seed) under ``<out>/rows``; finished rows are skipped on restart,
-trained models under ``<out>/models`` are reused. ``tdflow gpi-study --report-only`` writes the tables.
+``switching-<method>`` (GPI over geometric switching policies, beyond the paper) and ``mppi``.
+
+The work runs on the shared run layer (:mod:`tdflow.runs`), in three stages of rows on an executor
+(``--executor local|ray``, ``--jobs``): each seed's FB and dynamics model, then its GHMs (they model FB's
+family), then the planner rows. A model job writes ``<out>/models/<name>`` with a JSON sidecar holding its
+fingerprint; a planner row is ``<out>/rows/<task>__<planner>__<candidates>__s<seed>.json`` in the row store
+(:mod:`tdflow.runs.store`: atomic, keyed, with its fingerprint and the fingerprints of the models it read).
+A rerun skips finished rows and reuses saved models; a model or row made with other settings than the preset's
+now is refused in one line. ``tdflow gpi-study --report-only`` writes the tables.
 """
 
 from __future__ import annotations
@@ -20,11 +26,10 @@ from __future__ import annotations
 import argparse
 import csv as csvmod
 import dataclasses
+import hashlib
 import json
-import multiprocessing as mp
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -34,21 +39,39 @@ import numpy as np
 import torch
 
 import tdflow
-from tdflow.api import config_difference, expected_configs
+from tdflow.api import HOW_FIELDS, config_difference, expected_configs
 from tdflow.cliargs import out_dir, positive_int
 from tdflow.data import load
+from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
+from tdflow.experiments.cli import add_executor_arguments, executor_from
 from tdflow.experiments.presets import DataSpec
+from tdflow.experiments.runner import dispatch, executor_for, raise_failed
 from tdflow.experiments.stats import bootstrap_ci
 from tdflow.fb import load_fb, train_fb
+from tdflow.fb.config import get_fb_preset
 from tdflow.planning.cli import infer_task
 from tdflow.planning.dynamics import load_dynamics, train_dynamics
+from tdflow.planning.dynamics import preset as dynamics_preset
 from tdflow.planning.gpi import gpi_preset
 from tdflow.planning.registry import PLANNERS, PlannerInputs, PlannerSpec, get_planner, row_kind
 from tdflow.policies.evaluate import evaluate_return
-from tdflow.runs.cache import default_cache, ensure_data
+from tdflow.runs.cache import data_tag, default_cache, ensure_data
+from tdflow.runs.executors import Executor, LocalExecutor
 from tdflow.runs.hashing import file_sha256
-from tdflow.runs.jsonio import atomic_write_json
+from tdflow.runs.jsonio import atomic_write_json, jsonable
+from tdflow.runs.store import (
+    ROW_FORMAT,
+    RowKey,
+    check_model_provenance,
+    check_row_shape,
+    read_row,
+    row_path,
+    sidecar,
+    training_fingerprint,
+    versions,
+    write_row,
+)
 from tdflow.training.checkpoint import checkpoint_step, resume_cadence
 
 MAZE_TASKS = ("maze-fast_slow", "maze-loop", "maze-reach_bottom_left", "maze-reach_bottom_left_long",
@@ -188,6 +211,63 @@ def row_id(task: str, planner: str, cand: str | None, seed: int) -> str:
     return f"{task}__{planner}__{cand or 'none'}__s{seed}"
 
 
+def row_key(p: StudyPreset, task: str, r: StudyRow, seed: int) -> RowKey:
+    """The row-store key of a planner row; its ``row_id`` is :func:`row_id` (the file names rows always had)."""
+    return RowKey(f"gpi-{p.domain}", p.scale, task, r.name, seed, r.candidates or "none")
+
+
+# What the report reads from a planner row, with its JSON type (a row file without them is refused).
+STUDY_ROW_FIELDS: dict[str, type] = {"study": str, "domain": str, "task": str, "planner": str, "seed": int,
+                                     "episodes": int, "env_seeds": list, "returns": list, "return_mean": float}
+
+
+def read_study_row(path: Path, key: RowKey) -> dict[str, Any] | None:
+    """The finished planner row at ``path`` (checked: its key, its fields), or None.
+
+    Rows written before the study had a row store carry no ``format``/``key``; they are the same rows (same
+    file names, same fields), so they still count as finished, checked for their fields only.
+    """
+    if not path.is_file():
+        return None
+    try:
+        raw = json.loads(path.read_text())
+    except ValueError:
+        raw = None  # read_row says it is corrupt, in one line
+    if isinstance(raw, dict) and "format" not in raw:
+        return check_row_shape(raw, path, STUDY_ROW_FIELDS)
+    return read_row(path, key, STUDY_ROW_FIELDS)
+
+
+# ------------------------------------------------------------------------------------ fingerprints
+def _digest(payload: dict[str, Any]) -> str:
+    # through JSON first, so tuples (a fresh config) and lists (read back from a file) agree
+    blob = json.dumps(json.loads(json.dumps(payload, default=jsonable)), sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def fb_fingerprint(p: StudyPreset, seed: int, data_dir: Path) -> str:
+    """What decides a seed's FB: the domain, its resolved config, the seed and the dataset."""
+    cfg = get_fb_preset(p.domain, p.fb_preset, **dict(p.fb_overrides))
+    return _digest({"model": "fb", "domain": p.domain, "config": dataclasses.asdict(cfg), "seed": int(seed),
+                    "data": data_tag(Path(data_dir))})
+
+
+def ghm_fingerprint(p: StudyPreset, method: str, gamma: float, overrides: tuple[tuple[str, Any], ...], seed: int,
+                    data_dir: Path, fb: str) -> str:
+    """What decides a policy-conditioned GHM (``runs.store.training_fingerprint``): its resolved configs less the
+    how-settings (``amp``, ``compile`` and the cadences, which a cached GHM may differ in), the dataset and the
+    FB family it models, named by FB's fingerprint ``fb`` (known before FB is trained, unlike its file's hash)."""
+    train, mcfg = expected_configs(p.ghm_preset, method, {**dict(p.ghm_overrides), **dict(overrides)})
+    train = {k: v for k, v in train.items() if k not in HOW_FIELDS}
+    return training_fingerprint(p.domain, method, seed, gamma, train, mcfg, str(data_dir), f"fb:{fb}")
+
+
+def dynamics_fingerprint(p: StudyPreset, seed: int, data_dir: Path) -> str:
+    cfg = dynamics_preset(p.dynamics_preset)
+    return _digest({"model": "dynamics", "config": dataclasses.asdict(cfg), "seed": int(seed),
+                    "data": data_tag(Path(data_dir))})
+
+
 # ------------------------------------------------------------------------------------- artefacts
 def _timed(fn: Any) -> tuple[Any, float, float]:
     t0, c0 = time.perf_counter(), time.process_time()
@@ -202,8 +282,21 @@ def ortho_error(fb: Any, data: Any, seed: int, n: int = 20_000) -> float:
     return float(fb.orthonormality_error(data.next_obs[idx]))
 
 
-def ensure_fb(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool) -> tuple[Any, Path]:
-    path = models / f"fb_s{seed}.safetensors"
+def fb_file(models: Path, seed: int) -> Path:
+    return models / f"fb_s{seed}.safetensors"
+
+
+def ghm_file(models: Path, method: str, gamma: float, seed: int) -> Path:
+    return models / f"ghm_{method}_g{gamma}_s{seed}.pt"
+
+
+def dynamics_file(models: Path, seed: int) -> Path:
+    return models / f"dynamics_s{seed}.safetensors"
+
+
+def ensure_fb(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool,
+              fingerprint: str | None = None) -> tuple[Any, Path]:
+    path = fb_file(models, seed)
     if path.is_file():
         return load_fb(path, domain=p.domain), path
     print(f"[fb] seed {seed}: training FB ({p.fb_preset})", flush=True)
@@ -211,15 +304,18 @@ def ensure_fb(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool
                                             **dict(p.fb_overrides)))
     fb.save(path)
     orth = ortho_error(fb, data, seed)
-    atomic_write_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu, "orthonormality_error": orth})
+    atomic_write_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu, "orthonormality_error": orth,
+                                                  **({"fingerprint": fingerprint} if fingerprint else {})})
     print(f"[fb] seed {seed}: {wall:.0f} s wall, {cpu:.0f} s CPU; orthonormality error {orth:.3f}", flush=True)
     return fb, path
 
 
 def ensure_ghm(p: StudyPreset, data: Any, fb: Any, fb_path: Path, method: str, gamma: float,
-               overrides: tuple[tuple[str, Any], ...], seed: int, models: Path, progress: bool) -> Any:
-    """A policy-conditioned GHM of FB's family (the same recipe as ``tdflow train-ghm``), cached."""
-    path = models / f"ghm_{method}_g{gamma}_s{seed}.pt"
+               overrides: tuple[tuple[str, Any], ...], seed: int, models: Path, progress: bool,
+               fingerprint: str | None = None) -> Any:
+    """A policy-conditioned GHM of FB's family (the same recipe as ``tdflow train-ghm``), cached; its JSON
+    sidecar carries ``fingerprint`` (:func:`ghm_fingerprint`), checked when a later run reuses it."""
+    path = ghm_file(models, method, gamma, seed)
     over = dict(p.ghm_overrides)
     over.update(overrides)
     if path.is_file():
@@ -239,6 +335,8 @@ def ensure_ghm(p: StudyPreset, data: Any, fb: Any, fb_path: Path, method: str, g
     ghm.meta.update(domain=p.domain, fb={"path": str(fb_path), "sha256": file_sha256(fb_path), "z_dim": int(fb.z_dim)},
                     train_seconds={"wall": wall, "cpu": cpu})
     ghm.save(path)
+    if fingerprint:
+        atomic_write_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu, "fingerprint": fingerprint})
     ckpt.unlink(missing_ok=True)
     print(f"[ghm] seed {seed}: {method} g{gamma}: {wall:.0f} s wall, {cpu:.0f} s CPU", flush=True)
     return ghm
@@ -253,76 +351,229 @@ def _check_cached_ghm(ghm: Any, path: Path, preset: str, method: str, over: dict
                           f"delete it or use another --out")
 
 
-def ensure_dynamics(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool) -> Any:
-    path = models / f"dynamics_s{seed}.safetensors"
+def ensure_dynamics(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool,
+                    fingerprint: str | None = None) -> Any:
+    path = dynamics_file(models, seed)
     if path.is_file():
         return load_dynamics(path, obs_dim=data.state_dim, action_dim=data.action_dim)
     print(f"[dynamics] seed {seed}: training the one-step model ({p.dynamics_preset})", flush=True)
     model, wall, cpu = _timed(lambda: train_dynamics(data, p.dynamics_preset, seed=seed, progress=progress))
     model.save(path)
-    atomic_write_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu})
+    atomic_write_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu,
+                                                  **({"fingerprint": fingerprint} if fingerprint else {})})
     return model
 
 
-# ---------------------------------------------------------------------------------------- a seed
-def run_seed(p: StudyPreset, out: Path, data_dir: Path, seed: int, progress: bool = False,
-             threads: int = 1) -> list[dict[str, Any]]:
-    """Train the seed's models (cached) and evaluate every pending (task, planner) row of that seed."""
-    torch.set_num_threads(max(1, threads))
-    rows_dir, models = out / "rows", out / "models"
-    todo = [(t, r) for t in p.tasks for r in planner_rows(p) if not (rows_dir / f"{row_id(t, r[0], r[2], seed)}.json").is_file()]
-    if not todo:
-        return []
-    data = load(data_dir, domain=p.domain, progress=False).transitions()
-    fb, fb_path = ensure_fb(p, data, seed, models, progress)
-    needs = {n for _, r in todo for n in PLANNERS[r.kind].needs}
-    ghms = {m: ensure_ghm(p, data, fb, fb_path, m, p.gamma, (), seed, models, progress)
-            for m in {r.method for _, r in todo if r.method is not None and "ghm" in PLANNERS[r.kind].needs}}
+# ------------------------------------------------------------------------------------------- jobs
+@dataclass(frozen=True)
+class ModelKey:
+    """The key of a model job: its file's stem (``fb_s0``, ``ghm_td2-cfm_g0.99_s0``, ``dynamics_s0``), which
+    names its running marker as a row id names a row's."""
+
+    name: str
+
+    @property
+    def row_id(self) -> str:
+        return self.name
+
+
+@dataclass(frozen=True)
+class StudyJob:
+    """One unit of the study on an executor: a seed's model (``model`` = ``fb``, ``ghm``, ``ghm_switch``,
+    ``dynamics``) or a planner row (``row``). Paths only, so a worker reloads the data and the models it reads."""
+
+    key: ModelKey | RowKey
+    out: str
+    preset: StudyPreset
+    data_dir: str
+    seed: int
+    # the fingerprints of the seed's models this job trains or reads ("fb", "ghm", "ghm_switch", "dynamics")
+    models: tuple[tuple[str, str], ...]
+    model: str = ""
+    method: str | None = None
+    gamma: float = 0.0
+    overrides: tuple[tuple[str, Any], ...] = ()
+    task: str = ""
+    row: StudyRow | None = None
+    fingerprint: str = ""  # a planner row's: its config, episodes and the models it reads
+    threads: int = 1
+    progress: bool = False
+
+
+def study_row(job: StudyJob, where: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The study's row function on an executor (``runs.executors``' contract): never raises; returns
+    ``{"row_id", "status": "done"|"error", ...}``; the job writes its model or row file itself."""
+    torch.set_num_threads(max(1, job.threads))
+    try:
+        row = _train_model(job) if job.model else _planner_row(job, where)
+        return {"row_id": job.key.row_id, "status": "done", "row": row}
+    except TdflowError as e:
+        return {"row_id": job.key.row_id, "status": "error", "error": str(e)}
+    except Exception as e:  # noqa: BLE001 - one failing row must not take the other workers' rows down
+        return {"row_id": job.key.row_id, "status": "error", "error": f"{type(e).__name__}: {e}"}
+
+
+def _train_model(job: StudyJob) -> dict[str, Any]:
+    p, models, fps = job.preset, Path(job.out) / "models", dict(job.models)
+    data = load(job.data_dir, domain=p.domain, progress=False).transitions()
+    if job.model == "fb":
+        ensure_fb(p, data, job.seed, models, job.progress, fps["fb"])
+    elif job.model == "dynamics":
+        ensure_dynamics(p, data, job.seed, models, job.progress, fps["dynamics"])
+    else:
+        fb_path = fb_file(models, job.seed)
+        fb = load_fb(fb_path, domain=p.domain)
+        ensure_ghm(p, data, fb, fb_path, str(job.method), job.gamma, job.overrides, job.seed, models, job.progress,
+                   fps[job.model])
+    side = sidecar(models / f"{job.key.row_id}.json")
+    return {"model": job.key.row_id, "wall_s": side.get("wall_s"), "cpu_s": side.get("cpu_s")}
+
+
+def _planner_row(job: StudyJob, where: dict[str, Any] | None) -> dict[str, Any]:
+    """Evaluate one planner on its task's episodes with the seed's saved models and write its row."""
+    p, models, seed, task = job.preset, Path(job.out) / "models", job.seed, job.task
+    assert job.row is not None and isinstance(job.key, RowKey)
+    name, method, cand, kind = job.row
+    spec = PLANNERS[kind]
+    fb = load_fb(fb_file(models, seed), domain=p.domain)
+    # the GHMs on the device they were trained on (tdflow.train's default, "auto"), as the planners of a study's
+    # first run always had them (loading them on the CPU would make a GPU study plan on the CPU)
+    on = resolve_device("auto")
+    ghm = tdflow.load(ghm_file(models, method, p.gamma, seed), device=on) if method and "ghm" in spec.needs else None
     switch = None
-    if "ghm_switch" in needs and p.switch_gamma is not None:
-        switch = ensure_ghm(p, data, fb, fb_path, p.ghm_methods[0], p.switch_gamma, p.switch_overrides, seed,
-                            models, progress)
-    dyn = ensure_dynamics(p, data, seed, models, progress) if "dynamics" in needs else None
+    if "ghm_switch" in spec.needs and p.switch_gamma is not None:
+        switch = tdflow.load(ghm_file(models, p.ghm_methods[0], p.switch_gamma, seed), device=on)
+    dyn = None
+    if "dynamics" in spec.needs:
+        dyn = load_dynamics(dynamics_file(models, seed), obs_dim=fb.obs_dim, action_dim=fb.action_dim)
     # w_r: the same transitions for every planner of a task (the candidate planners' reward_samples)
     reward_samples = gpi_preset(p.planner_preset, **dict(p.planner_overrides)).reward_samples
-    done = []
-    for task in p.tasks:
-        mine = [r for t, r in todo if t == task]
-        if not mine:
-            continue
-        w_r, pool, n_r = infer_task(fb, data_dir, task, reward_samples, seed)
-        for name, method, cand, kind in mine:
-            if (rows_dir / f"{row_id(task, name, cand, seed)}.json").is_file():
-                continue  # another worker on the same folder finished it meanwhile
-            spec = PLANNERS[kind]
-            cfg = study_config(spec, p, cand)
-            planner = spec.build(PlannerInputs(task, fb, w_r, cfg, seed, pool, ghm=ghms.get(method or ""),
-                                               ghm_switch=switch, dynamics=dyn))
-            planner.reset()
-            (returns, wall, cpu) = _timed(partial(evaluate_return, planner, task, p.episodes, seed=1000,
-                                                  progress=progress))
-            lat, choices = planner.latency_summary(), planner.choice_summary()
-            row = {"study": p.name, "domain": p.domain, "task": task, "planner": name, "method": method,
-                   "candidates": cand, "seed": seed, "episodes": p.episodes, "env_seeds": [1000, 1000 + p.episodes - 1],
-                   "returns": np.asarray(returns).tolist(), "return_mean": float(np.mean(returns)),
-                   "return_std": float(np.std(returns)), "eval_wall_s": wall, "eval_cpu_s": cpu,
-                   "latency": lat, "choices": choices, "reward_samples": n_r,
-                   "config": _config_dict(cfg)}
-            atomic_write_json(rows_dir / f"{row_id(task, name, cand, seed)}.json", row)
-            print(f"[row] {task} {name}{'/' + cand if cand else ''} s{seed}: return {row['return_mean']:.1f} ± "
-                  f"{row['return_std']:.1f} ({wall:.0f} s wall, {cpu:.0f} s CPU)", flush=True)
-            done.append(row)
-    return done
+    w_r, pool, n_r = infer_task(fb, Path(job.data_dir), task, reward_samples, seed)
+    cfg = study_config(spec, p, cand)
+    planner = spec.build(PlannerInputs(task, fb, w_r, cfg, seed, pool, ghm=ghm, ghm_switch=switch, dynamics=dyn))
+    planner.reset()
+    (returns, wall, cpu) = _timed(partial(evaluate_return, planner, task, p.episodes, seed=1000,
+                                          progress=job.progress))
+    lat, choices = planner.latency_summary(), planner.choice_summary()
+    row = {"study": p.name, "domain": p.domain, "task": task, "planner": name, "method": method,
+           "candidates": cand, "seed": seed, "episodes": p.episodes, "env_seeds": [1000, 1000 + p.episodes - 1],
+           "returns": np.asarray(returns).tolist(), "return_mean": float(np.mean(returns)),
+           "return_std": float(np.std(returns)), "eval_wall_s": wall, "eval_cpu_s": cpu,
+           "latency": lat, "choices": choices, "reward_samples": n_r,
+           "config": _config_dict(cfg),
+           "format": ROW_FORMAT, "key": dataclasses.asdict(job.key), "fingerprint": job.fingerprint,
+           "models": dict(job.models), "versions": versions(),
+           # where it ran: the executor, its node (Ray's node id, the host name locally) and the attempt
+           "executor": dict(where or {"executor": "inline"})}
+    write_row(Path(job.out), job.key, row)
+    return row
 
 
-def _seed_job(args: tuple[StudyPreset, str, str, int, int]) -> int:
-    p, out, data_dir, seed, threads = args
-    return len(run_seed(p, Path(out), Path(data_dir), seed, progress=False, threads=threads))
+def _line(r: dict[str, Any]) -> str:
+    """A finished study job in one line: a planner row's return, a model's training time, or the error."""
+    if r["status"] != "done":
+        return f"{r['row_id']}: FAILED: {r['error']}"
+    row = r["row"]
+    if "return_mean" in row:
+        return (f"{r['row_id']}: return {row['return_mean']:.1f} ± {row['return_std']:.1f} "
+                f"({row['eval_wall_s']:.0f} s wall, {row['eval_cpu_s']:.0f} s CPU)")
+    if row.get("wall_s") is None:
+        return f"{r['row_id']}: trained"
+    return f"{r['row_id']}: trained ({row['wall_s']:.0f} s wall, {row['cpu_s']:.0f} s CPU)"
+
+
+# ------------------------------------------------------------------------------------------ plan
+def _row_fingerprint(p: StudyPreset, spec: PlannerSpec, cfg: Any, models: dict[str, str]) -> str:
+    """What decides a planner row: the planner, its config, the episodes and the models it reads."""
+    reward_samples = gpi_preset(p.planner_preset, **dict(p.planner_overrides)).reward_samples
+    return _digest({"planner": spec.name, "config": _config_dict(cfg), "episodes": p.episodes, "env_seed": 1000,
+                    "reward_samples": reward_samples, "models": models})
+
+
+def plan_study(p: StudyPreset, out: Path, data_dir: Path, seeds: range, threads: int = 1,
+               progress: bool = False) -> tuple[list[list[StudyJob]], int]:
+    """The jobs of the pending rows, in three stages: each seed's FB and dynamics model, then its GHMs (of FB's
+    policy family), then the planner rows. Returns the stages and the number of finished rows.
+
+    Checked before any work (one line each): a saved model must have been trained as the preset says (its
+    sidecar's fingerprint; a GHM's configs too), and a finished row must have been computed as it would be now
+    (its fingerprint), else delete it or use another ``--out``.
+    """
+    models = out / "models"
+    common: dict[str, Any] = {"out": str(out), "preset": p, "data_dir": str(data_dir), "threads": threads,
+                              "progress": progress}
+    stages: list[list[StudyJob]] = [[], [], []]
+    finished = 0
+    stale: list[tuple[Path, str, str]] = []
+    for seed in seeds:
+        fps = {"fb": fb_fingerprint(p, seed, data_dir), "dynamics": dynamics_fingerprint(p, seed, data_dir)}
+        ghm_fps = {m: ghm_fingerprint(p, m, p.gamma, (), seed, data_dir, fps["fb"]) for m in p.ghm_methods}
+        if p.switch_gamma is not None:
+            fps["ghm_switch"] = ghm_fingerprint(p, p.ghm_methods[0], p.switch_gamma, p.switch_overrides, seed,
+                                                data_dir, fps["fb"])
+        wanted: dict[str, StudyJob] = {}  # model file stem -> its job (each model once per seed)
+        for task in p.tasks:
+            for r in planner_rows(p):
+                spec, key = PLANNERS[r.kind], row_key(p, task, r, seed)
+                mine = {"fb": fps["fb"]}
+                if "ghm" in spec.needs and r.method is not None:
+                    mine["ghm"] = ghm_fps[r.method]
+                for need in ("ghm_switch", "dynamics"):
+                    if need in spec.needs and need in fps:
+                        mine[need] = fps[need]
+                cfg = study_config(spec, p, r.candidates)
+                fp = _row_fingerprint(p, spec, cfg, mine)
+                done = read_study_row(row_path(out, key), key)
+                if done is not None:
+                    finished += 1
+                    if "fingerprint" in done and done["fingerprint"] != fp:
+                        stale.append((row_path(out, key), done["fingerprint"], fp))
+                    continue
+                stages[2].append(StudyJob(key, **common, seed=seed, models=tuple(mine.items()), task=task, row=r,
+                                          fingerprint=fp))
+                for role in mine:
+                    job = _model_job(p, role, r, seed, mine, common)
+                    wanted.setdefault(job.key.row_id, job)
+        for job in wanted.values():
+            path = models / (job.key.row_id + (".pt" if job.model.startswith("ghm") else ".safetensors"))
+            if path.is_file():
+                _check_saved_model(job, path)
+            else:
+                stages[1 if job.model.startswith("ghm") else 0].append(job)
+    if stale:
+        path, have, want = stale[0]
+        raise TdflowError(f"{path}: computed with other settings (fingerprint {have}, this row's is {want}); "
+                          f"delete it to recompute{f' ({len(stale)} such rows)' if len(stale) > 1 else ''}, "
+                          "or use another --out")
+    return stages, finished
+
+
+def _model_job(p: StudyPreset, role: str, r: StudyRow, seed: int, fps: dict[str, str],
+               common: dict[str, Any]) -> StudyJob:
+    """The job that trains the model ``role`` (fb, ghm, ghm_switch, dynamics) that row ``r`` reads."""
+    if role in ("fb", "dynamics"):
+        return StudyJob(ModelKey(f"{role}_s{seed}"), **common, seed=seed, models=((role, fps[role]),), model=role)
+    method, gamma, over = ((str(r.method), p.gamma, ()) if role == "ghm" else
+                           (p.ghm_methods[0], float(p.switch_gamma or 0.0), p.switch_overrides))
+    return StudyJob(ModelKey(ghm_file(Path(), method, gamma, seed).stem), **common, seed=seed,
+                    models=(("fb", fps["fb"]), (role, fps[role])), model=role, method=method, gamma=gamma,
+                    overrides=over)
+
+
+def _check_saved_model(job: StudyJob, path: Path) -> None:
+    """A model already in ``models/`` is reused only if trained as the preset says (one line otherwise)."""
+    p = job.preset
+    if job.model.startswith("ghm"):
+        over = {**dict(p.ghm_overrides), **dict(job.overrides)}
+        _check_cached_ghm(tdflow.load(path), path, p.ghm_preset, str(job.method), over)
+    check_model_provenance(path, dict(job.models)[job.model])
 
 
 def run_study(p: StudyPreset, out: Path, cache: Path, seeds: int | None = None, jobs: int = 1,
-              data_path: Path | None = None, threads: int = 1, progress: bool = True) -> int:
-    """Prepare the data, then run the seeds (``jobs`` at a time in spawned processes). Returns rows computed."""
+              data_path: Path | None = None, threads: int = 1, progress: bool = True,
+              executor: Executor | None = None) -> int:
+    """Prepare the data, then run the pending rows on ``executor`` (default: ``jobs`` local processes; inline
+    for one), in the stages of :func:`plan_study`. Returns the planner rows computed."""
     n = p.seeds if seeds is None else int(seeds)
     if n < 1:
         raise TdflowError(f"--seeds must be >= 1, got {n}")
@@ -338,12 +589,18 @@ def run_study(p: StudyPreset, out: Path, cache: Path, seeds: int | None = None, 
         mine["planners"] = [k for k in PLANNERS if k in ran] + sorted(ran - set(PLANNERS))
     atomic_write_json(preset_file, mine)
     data_dir, _ = ensure_data(p.domain, p.data, cache, data_path)
-    print(f"[study] {p.name}: {len(p.tasks)} tasks x {len(planner_rows(p))} planners x {n} seeds -> {out}\n"
-          f"[study] {p.note}", flush=True)
-    if jobs <= 1 or n == 1:
-        return sum(len(run_seed(p, out, data_dir, s, progress, threads)) for s in range(n))
-    with ProcessPoolExecutor(max_workers=min(jobs, n), mp_context=mp.get_context("spawn")) as pool:
-        return sum(pool.map(_seed_job, [(p, str(out), str(data_dir), s, threads) for s in range(n)]))
+    inline = (executor is None and jobs <= 1) or (isinstance(executor, LocalExecutor) and executor.jobs == 1)
+    stages, finished = plan_study(p, out, data_dir, range(n), threads, progress and inline)
+    print(f"[study] {p.name}: {len(p.tasks)} tasks x {len(planner_rows(p))} planners x {n} seeds -> {out}: "
+          f"{finished} rows done, {len(stages[2])} to run\n[study] {p.note}", flush=True)
+    computed = 0
+    for stage in stages:  # a stage needs the models of the stages before it
+        if not stage:
+            continue
+        results = dispatch(stage, executor_for(executor, jobs, len(stage)), study_row, _line, "[study] rows")
+        raise_failed([r for r in results if r["status"] != "done"], len(stage))
+        computed += sum(1 for r in results if "return_mean" in r["row"])
+    return computed
 
 
 # ---------------------------------------------------------------------------------------- report
@@ -448,9 +705,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default=None, help="use this dataset folder instead of collecting one")
     parser.add_argument("--planners", default=None,
                         help=f"comma list of planners to run (default all: {','.join(PLANNERS)})")
-    parser.add_argument("--jobs", type=positive_int, default=1, help="seeds run in parallel (default 1)")
+    parser.add_argument("--jobs", type=positive_int, default=1,
+                        help="rows (models, then planner rows) run in parallel with --executor local (default 1)")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads per job (default 1)")
     parser.add_argument("--report-only", action="store_true", help="only write report.md/report.csv from the rows")
+    add_executor_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -469,7 +728,7 @@ def run(args: argparse.Namespace) -> int:
             raise TdflowError(f"--data {args.data}: folder does not exist")
         cache = Path(args.cache) if args.cache else default_cache()
         n = run_study(p, out, cache, args.seeds, args.jobs, Path(args.data) if args.data else None, args.threads,
-                      progress=sys.stderr.isatty())
+                      progress=sys.stderr.isatty(), executor=executor_from(args, args.jobs))
         print(f"[study] {n} rows computed")
     print(f"[report] {write_report(out)}")
     return 0
