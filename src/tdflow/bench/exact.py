@@ -5,15 +5,22 @@ on conditioning points drawn from the policy's occupancy (never the training set
 KL(m ‖ m̃)/dim (flows and diffusion), the EMD to exact samples, and that EMD's ratio to the one-step
 predictor's (the exact P(.|s, a), i.e. a perfect gamma = 0 model), next to the best constant
 Gaussian's EMD and the finite-sample floor (EMD between two exact sample sets).
+
+Each (world, method, seed, settings) training + evaluation is one row of a row store (``runs.store``) under
+``--run-dir`` (default ``runs/bench-exact``), run by an executor (``runs.executors``: ``--jobs`` local processes,
+or Ray tasks with ``--executor ray``): ``rows/<world>__<method>__<settings hash>__s<seed>.json``, written
+atomically. A second run with the same settings skips the finished rows (and a killed row resumes from its
+training checkpoint); other settings are other rows, so one folder holds any number of settings.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import hashlib
 import json
-import multiprocessing as mp
+import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -21,11 +28,25 @@ from typing import Any
 import torch
 
 import tdflow
-from tdflow.cliargs import parse_set
+from tdflow.api import expected_configs
+from tdflow.cliargs import out_dir, parse_set
 from tdflow.envs.toy import ExactWorld, RingWorld, make_world
 from tdflow.errors import TdflowError
 from tdflow.eval import exact as ex
+from tdflow.experiments.cli import add_executor_arguments, executor_from
+from tdflow.experiments.runner import dispatch, executor_for, raise_failed
 from tdflow.methods import METHODS
+from tdflow.runs.executors import Executor, LocalExecutor, Result
+from tdflow.runs.store import (
+    ROW_FORMAT,
+    RowKey,
+    read_row,
+    row_path,
+    training_fingerprint,
+    versions,
+    write_row,
+)
+from tdflow.training.checkpoint import resume_cadence
 from tdflow.training.settings import check_settings
 
 
@@ -74,12 +95,18 @@ def _setup(cfg: ExactBenchConfig):
 
 
 def run_one(cfg: ExactBenchConfig, method: str, progress: bool = True, threads: int | None = None,
-            **overrides) -> dict:
-    """Train one method on the world's dataset and evaluate it (a separate process can run this)."""
+            checkpoint: Path | None = None, **overrides) -> dict:
+    """Train one method on the world's dataset and evaluate it (a separate process can run this).
+
+    ``checkpoint``: a training checkpoint every ~5 % of the steps there, resumed from if it exists (a row
+    whose worker died continues where it stopped; the cadence does not change what is trained)."""
     if threads is not None:
         torch.set_num_threads(threads)
     world, s, a = _setup(cfg)
     data = world.dataset(cfg.dataset_size, seed=cfg.seed)
+    if checkpoint is not None:  # a --set checkpoint_every=... of the user's wins over the ~5 % cadence
+        overrides = {**resume_cadence(cfg.preset, {**overrides, "steps": cfg.steps}), **overrides,
+                     "checkpoint": checkpoint, "resume": True}
     t0, c0 = time.perf_counter(), time.process_time()
     ghm = tdflow.train(data, world.policy, method=method, gamma=cfg.gamma, steps=cfg.steps, seed=cfg.seed,
                        device="cpu", preset=cfg.preset, progress=progress, **overrides)
@@ -89,20 +116,105 @@ def run_one(cfg: ExactBenchConfig, method: str, progress: bool = True, threads: 
     return res
 
 
+# ------------------------------------------------------------------------------------------- rows
+# What a finished row must hold (runs.store.check_row_shape), with its JSON type.
+EXACT_ROW_FIELDS: dict[str, type] = {"world": str, "method": str, "seed": int, "result": dict}
+
+
+@dataclass(frozen=True)
+class ExactJob:
+    """One row: a method trained and evaluated on the world of ``cfg`` with ``overrides``."""
+
+    key: RowKey
+    out: str
+    cfg: ExactBenchConfig
+    method: str
+    overrides: tuple[tuple[str, Any], ...]
+    fingerprint: str
+    progress: bool = False
+    threads: int | None = 1
+
+
+def exact_key(cfg: ExactBenchConfig, method: str, overrides: dict[str, Any]) -> tuple[RowKey, str]:
+    """The row key of ``method`` under ``cfg`` and ``overrides``, and its training fingerprint.
+
+    The key's variant is a hash of the training fingerprint (``runs.store.training_fingerprint``: the resolved
+    configs as requested, the world's dataset and policy) and the evaluation's size, so changed settings make a
+    new row instead of reusing one; ``amp="auto"`` stays unresolved (what the hardware picks is not a setting).
+    """
+    train, mcfg = expected_configs(cfg.preset, method, {**overrides, "steps": cfg.steps})
+    fp = training_fingerprint(cfg.world, method, cfg.seed, cfg.gamma, train, mcfg,
+                              f"exact:{cfg.world}:{cfg.dataset_size}", f"exact:{cfg.world}")
+    blob = json.dumps({"train": fp, "eval_points": cfg.eval_points, "eval_samples": cfg.eval_samples}, sort_keys=True)
+    variant = hashlib.sha256(blob.encode()).hexdigest()[:12]
+    return RowKey("bench-exact", cfg.preset, cfg.world, method, cfg.seed, variant), fp
+
+
+def exact_row(job: ExactJob, where: dict[str, Any] | None = None) -> Result:
+    """The bench's row function on an executor (``runs.executors``' contract): never raises, writes its row."""
+    try:
+        out = Path(job.out)
+        ckpt = out / "checkpoints" / f"{job.key.row_id}.ckpt"
+        res = run_one(job.cfg, job.method, job.progress, job.threads, checkpoint=ckpt, **dict(job.overrides))
+        row = {"format": ROW_FORMAT, "key": asdict(job.key), "world": job.cfg.world, "method": job.method,
+               "seed": job.cfg.seed, "config": asdict(job.cfg), "overrides": dict(job.overrides),
+               "train_fingerprint": job.fingerprint, "result": res, "versions": versions(),
+               "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+               # where it ran: the executor, its node (Ray's node id, the host name locally) and the attempt
+               "executor": dict(where or {"executor": "inline"})}
+        write_row(out, job.key, row)
+        ckpt.unlink(missing_ok=True)  # the row replaces it
+        return {"row_id": job.key.row_id, "status": "done", "row": row}
+    except TdflowError as e:
+        return {"row_id": job.key.row_id, "status": "error", "error": str(e)}
+    except Exception as e:  # noqa: BLE001 - one failing row must not take the other workers' rows down
+        return {"row_id": job.key.row_id, "status": "error", "error": f"{type(e).__name__}: {e}"}
+
+
+def _line(r: Result) -> str:
+    if r["status"] != "done":
+        return f"{r['row_id']}: FAILED: {r['error']}"
+    res = r["row"]["result"]
+    return f"{r['row_id']}: EMD {res['emd']:.4f} (train {res['train_seconds']:.0f} s)"
+
+
 def run_exact(cfg: ExactBenchConfig, methods: list[str], progress: bool = True, jobs: int = 1,
-              **overrides) -> dict:
-    """Train and evaluate ``methods`` (``jobs`` at a time, one thread each when ``jobs > 1``).
+              run_dir: Path | str | None = None, executor: Executor | None = None, **overrides) -> dict:
+    """Train and evaluate ``methods`` as rows of the row store in ``run_dir`` (finished rows are read back, not
+    rerun; ``None``: a temporary folder, nothing kept), on ``executor`` (default ``jobs`` local processes, one
+    thread each when ``jobs > 1``).
 
     Returns ``{"config": ..., "baselines": ..., "rows": [...]}``.
     """
     world, s, a = _setup(cfg)
     base = baselines(world, s, a, cfg.gamma, cfg.eval_samples, cfg.seed)
-    if jobs > 1:
-        with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn")) as pool:
-            futures = [pool.submit(run_one, cfg, m, False, 1, **overrides) for m in methods]
-            rows = [f.result() for f in futures]
-    else:
-        rows = [run_one(cfg, m, progress, **overrides) for m in methods]
+    with contextlib.ExitStack() as stack:
+        out = (Path(run_dir) if run_dir is not None
+               else Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="tdflow-exact-"))))
+        results: dict[str, dict[str, Any]] = {}
+        pending: list[tuple[str, RowKey, str]] = []
+        for m in methods:
+            key, fp = exact_key(cfg, m, overrides)
+            row = read_row(row_path(out, key), key, EXACT_ROW_FIELDS)
+            if row is None:
+                pending.append((m, key, fp))
+            else:
+                results[m] = row["result"]
+        if run_dir is not None:
+            print(f"[exact] {cfg.world}: {len(methods)} rows, {len(methods) - len(pending)} already done, "
+                  f"{len(pending)} to run -> {out}", flush=True)
+        if pending:
+            executor = executor_for(executor, jobs, len(pending))
+            # `jobs == 1` inline: this process's threads and its progress bar, as the bench always ran; otherwise
+            # one thread per row and no bar, also where a lone pending row ends up inline (the same numbers as in
+            # a worker process, as the bench gave with --jobs > 1)
+            solo = jobs <= 1 and isinstance(executor, LocalExecutor) and executor.jobs == 1
+            job_list = [ExactJob(k, str(out), cfg, m, tuple(overrides.items()), fp, progress and solo,
+                                 None if solo else 1) for m, k, fp in pending]
+            done = dispatch(job_list, executor, exact_row, _line, "[exact] rows")
+            raise_failed([r for r in done if r["status"] != "done"], len(pending))
+            results.update({r["row"]["method"]: r["row"]["result"] for r in done})
+    rows = [dict(results[m]) for m in methods]
     for r in rows:
         r["emd_ratio_one_step"] = r["emd"] / base["one_step"]
     return {"config": asdict(cfg), "baselines": base, "rows": rows}
@@ -150,12 +262,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--horizon-warmup", type=float, default=0.0,
                    help="horizon curriculum over this fraction of the steps (TrainConfig.horizon_warmup; 0 = off)")
     p.add_argument("--gamma-start", type=float, default=0.9, help="the curriculum's first discount")
-    p.add_argument("--jobs", type=int, default=2, help="methods trained in parallel (one thread each)")
+    p.add_argument("--jobs", type=int, default=2,
+                   help="rows (methods) run in parallel with --executor local, one thread each (default 2)")
     p.add_argument("--paper-net", action="store_true", help="use the preset's network instead of the bench's")
     p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
+    p.add_argument("--run-dir", type=out_dir, default=None,
+                   help="row store of the runs: one JSON row per (world, method, seed, settings); a rerun skips "
+                        "finished rows (default runs/bench-exact)")
     p.add_argument("--set", dest="settings", action="append", default=[], metavar="FIELD=VALUE",
                    help="override one training, network or method setting (checked by tdflow.train), e.g. "
                         "--set lr=1e-4 (repeatable; values are JSON where they parse)")
+    add_executor_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -175,7 +292,9 @@ def run(args: argparse.Namespace) -> int:
     overrides.update(settings)
     for m in methods:  # every method's settings checked before any training, as tdflow.train checks them
         check_settings(cfg.preset, m, overrides)
-    result = run_exact(cfg, methods, jobs=args.jobs, **overrides)
+    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / "bench-exact"
+    result = run_exact(cfg, methods, jobs=args.jobs, run_dir=run_dir, executor=executor_from(args, args.jobs),
+                       **overrides)
     print(format_table(result))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
