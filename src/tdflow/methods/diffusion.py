@@ -58,6 +58,10 @@ class DiffusionConfig:
     """Steps of the target's reverse chain to the bootstrap level (``bootstrap="level"``)."""
     pf_ode_steps: int = 20
     """Midpoint steps for the probability-flow likelihood ODE."""
+    pf_ode_spacing: str = "log-snr"
+    """Steps of the likelihood ODE: evenly spaced in the log-SNR (the default) or in ``tau`` (``uniform``). With the
+    exact noise predictor of the linear-Gaussian world, 20 uniform steps over-state the log-density by 0.042
+    nats/dim, 20 log-SNR steps by 0.013 and 40 by 0.003 (docs/methods.md)."""
     clip_x0: float | None = 6.0
     """Clamp DDIM's clean-data prediction to +-clip_x0 training-data standard deviations (None = off)."""
     loss_weight: str = "none"
@@ -70,7 +74,8 @@ class DiffusionConfig:
     def __post_init__(self) -> None:
         for name, value, allowed in (("schedule", self.schedule, SCHEDULES), ("prediction", self.prediction, PREDICTIONS),
                                      ("spacing", self.spacing, SPACINGS), ("bootstrap", self.bootstrap, BOOTSTRAPS),
-                                     ("loss_weight", self.loss_weight, LOSS_WEIGHTS)):
+                                     ("loss_weight", self.loss_weight, LOSS_WEIGHTS),
+                                     ("pf_ode_spacing", self.pf_ode_spacing, SPACINGS)):
             if value not in allowed:
                 raise TdflowError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
         if not self.min_snr_gamma > 0:
@@ -185,14 +190,28 @@ class DiffusionMethod(Method):
         return self.sampler(self.eps(net, cond), x_T, num_steps)
 
     def log_prob(self, nets, x, cond, num_steps, divergence, num_probes, generator):
-        """PF-ODE likelihood. Flow time ``s in [0, 1]`` maps to ``tau = 1 - s (1 - tau_min)``, with
-        ``tau_min = 1/T`` the smallest trained level (the ODE is singular at ``tau = 0``) and the source
-        ``N(0, I)`` at ``tau = 1`` (exact up to ``alpha_bar(1) = 4.3e-5``)."""
+        """PF-ODE likelihood from the source ``N(0, I)`` at ``tau = 1`` (exact up to ``alpha_bar(1) = 4.3e-5``)
+        to ``tau_min = 1/T``, the smallest trained level (the ODE is singular at ``tau = 0``).
+
+        Flow time ``s in [0, 1]`` maps to ``tau(s)``: with ``pf_ode_spacing="uniform"``,
+        ``tau = 1 - s (1 - tau_min)``; with ``"log-snr"``, ``lambda(tau(s)) = lambda(1) + s (lambda(tau_min) -
+        lambda(1))``, so equal steps in ``s`` are equal steps in the log-SNR, and the ODE's velocity is the
+        drift times ``d tau / d s = -(1 - ab) / beta * (lambda(tau_min) - lambda(1))`` (``d lambda / d tau =
+        -beta / (1 - ab)``). The change of variables leaves the ODE, hence the exact density, unchanged; only
+        where the midpoint steps fall differs."""
         eps = self.eps(nets["field"], cond)
         sched, tau_min = self.schedule, 1.0 / self.cfg.num_levels
+        if self.cfg.pf_ode_spacing == "uniform":
+            def v(x_s: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+                tau = 1.0 - s * (1.0 - tau_min)
+                return -(1.0 - tau_min) * sched.pf_ode_velocity(x_s, eps(x_s, tau), tau)
+        else:
+            ends = sched.log_snr(torch.tensor([1.0, tau_min], dtype=torch.float64))
+            lam_0, span = float(ends[0]), float(ends[1] - ends[0])
 
-        def v(x_s: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-            tau = 1.0 - s * (1.0 - tau_min)
-            return -(1.0 - tau_min) * sched.pf_ode_velocity(x_s, eps(x_s, tau), tau)
+            def v(x_s: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+                tau = sched.tau_of_log_snr(lam_0 + s * span).clamp(tau_min, 1.0)
+                dtau_ds = -(1.0 - sched.alpha_bar(tau)) / sched.beta(tau) * span
+                return dtau_ds.unsqueeze(-1) * sched.pf_ode_velocity(x_s, eps(x_s, tau), tau)
 
         return ode_log_prob(v, x, num_steps or self.cfg.pf_ode_steps, divergence, num_probes, generator)

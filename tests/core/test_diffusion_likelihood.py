@@ -1,0 +1,75 @@
+"""The diffusion GHMs' probability-flow likelihood with a perfect model: ``DiffusionMethod.log_prob`` run with
+the exact noise predictor of a known Gaussian mixture must give the mixture's closed-form log-density, so
+the error measured here is the likelihood path's alone (its ODE discretisation)."""
+
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from tdflow.eval.exact import gaussian_mixture_eps
+from tdflow.methods.diffusion import DiffusionConfig, DiffusionMethod
+from tdflow.paths.schedules import VPSchedule
+
+D = torch.float64
+
+
+class ExactEpsNet(nn.Module):
+    """Stands in for the vector field: ``encode`` passes the condition through and the forward pass returns
+    the exact noise ``eps*(x, tau)`` of the mixture (ignoring the condition)."""
+
+    def __init__(self, eps):
+        super().__init__()
+        self.eps = eps
+
+    def encode(self, cond):
+        return cond
+
+    def forward(self, x, tau, encoded=None):
+        return self.eps(x, tau)
+
+
+def _mixture():
+    log_w = torch.log(torch.tensor([0.3, 0.7], dtype=D))
+    means = torch.tensor([[-1.2, 0.4], [0.8, -0.3]], dtype=D)
+    covs = torch.stack([torch.tensor([[0.09, 0.03], [0.03, 0.16]], dtype=D),
+                        torch.tensor([[0.25, -0.05], [-0.05, 0.04]], dtype=D)])
+    return log_w, means, covs
+
+
+def _bias(spacing: str, steps: int, n: int = 2000) -> float:
+    """Mean of ``log q_ode(x) - log p(x)`` per dimension over exact samples ``x ~ p``."""
+    log_w, means, covs = _mixture()
+    cfg = DiffusionConfig(prediction="eps", pf_ode_spacing=spacing, pf_ode_steps=steps)
+    method = DiffusionMethod(cfg, None)
+    eps = gaussian_mixture_eps(log_w, means, covs, VPSchedule())
+    g = torch.Generator().manual_seed(0)
+    k = torch.multinomial(log_w.exp(), n, replacement=True, generator=g)
+    x = means[k] + torch.einsum("nij,nj->ni", torch.linalg.cholesky(covs)[k], torch.randn(n, 2, generator=g, dtype=D))
+    log_p = torch.logsumexp(log_w + torch.distributions.MultivariateNormal(means, covs).log_prob(x[:, None]), -1)
+    log_q = method.log_prob({"field": ExactEpsNet(eps)}, x, torch.zeros(n, 1, dtype=D), None, "exact", 1, g)
+    return float((log_q - log_p).mean()) / 2
+
+
+def test_log_snr_likelihood_path_is_close_to_the_closed_form():
+    """40 log-SNR steps: within 0.01 nats/dim of the exact density; 20 log-SNR steps at least twice as close
+    as 20 steps evenly spaced in tau (the paper's grid), which over-state the density."""
+    fine, coarse, uniform = _bias("log-snr", 40), _bias("log-snr", 20), _bias("uniform", 20)
+    assert abs(fine) < 0.01
+    assert abs(coarse) < abs(uniform) / 2
+    assert uniform > 0.01  # the uniform grid's error is a real, one-signed bias
+
+
+def test_log_snr_likelihood_converges_to_the_closed_form():
+    """The change of variables to log-SNR time leaves the ODE unchanged: with many steps both spacings reach
+    the exact density."""
+    assert math.isclose(_bias("log-snr", 200), 0.0, abs_tol=2e-3)
+    assert math.isclose(_bias("uniform", 400), 0.0, abs_tol=2e-3)
+
+
+def test_bad_likelihood_spacing_is_refused():
+    from tdflow.errors import TdflowError
+
+    with pytest.raises(TdflowError, match="pf_ode_spacing"):
+        DiffusionConfig(pf_ode_spacing="cosine")
