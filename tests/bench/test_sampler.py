@@ -2,7 +2,7 @@
 
 import json
 
-from tdflow.bench.sampler import format_table, run_sampler_bench, settings
+from tdflow.bench.sampler import format_likelihood, format_table, likelihood_bias, run_sampler_bench, settings
 from tdflow.cli import main
 from tdflow.paths.schedules import VPSchedule
 
@@ -22,4 +22,18 @@ def test_sampler_cli_writes_json(tmp_path, capsys):
     assert main(["bench", "sampler", "--samples", "500", "--conditions", "1", "--gamma", "0.5", "--spacings",
                  "log-snr", "--orders", "2", "--steps", "5", "--out", str(out)]) == 0
     assert json.loads(out.read_text())["rows"][0]["steps"] == 5
-    assert "log-snr" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "log-snr" in text and "likelihood path" in text
+    assert {r["steps"] for r in json.loads(out.read_text())["likelihood"]} == {20, 40}
+
+
+def test_likelihood_check_finds_the_uniform_grid_bias():
+    """With the exact noise predictor, 20 uniform likelihood steps over-state the world's density; log-SNR
+    steps are closer, and 40 log-SNR steps are within 0.01 nats/dim."""
+    rows = likelihood_bias(VPSchedule(), ["uniform", "log-snr"], [20, 40], samples=500, conditions=1, gamma=0.95,
+                           seed=0)
+    bias = {(r["spacing"], r["steps"]): r["bias_per_dim"] for r in rows}
+    assert bias[("uniform", 20)] > 0.01
+    assert abs(bias[("log-snr", 20)]) < bias[("uniform", 20)] / 2
+    assert abs(bias[("log-snr", 40)]) < 0.01
+    assert "bias/dim" in format_likelihood(rows)

@@ -6,28 +6,12 @@ import math
 
 import pytest
 import torch
-from torch import nn
 
-from tdflow.eval.exact import gaussian_mixture_eps
+from tdflow.eval.exact import ExactNoiseNet, gaussian_mixture_eps
 from tdflow.methods.diffusion import DiffusionConfig, DiffusionMethod
 from tdflow.paths.schedules import VPSchedule
 
 D = torch.float64
-
-
-class ExactEpsNet(nn.Module):
-    """Stands in for the vector field: ``encode`` passes the condition through and the forward pass returns
-    the exact noise ``eps*(x, tau)`` of the mixture (ignoring the condition)."""
-
-    def __init__(self, eps):
-        super().__init__()
-        self.eps = eps
-
-    def encode(self, cond):
-        return cond
-
-    def forward(self, x, tau, encoded=None):
-        return self.eps(x, tau)
 
 
 def _mixture():
@@ -48,7 +32,7 @@ def _bias(spacing: str, steps: int, n: int = 2000) -> float:
     k = torch.multinomial(log_w.exp(), n, replacement=True, generator=g)
     x = means[k] + torch.einsum("nij,nj->ni", torch.linalg.cholesky(covs)[k], torch.randn(n, 2, generator=g, dtype=D))
     log_p = torch.logsumexp(log_w + torch.distributions.MultivariateNormal(means, covs).log_prob(x[:, None]), -1)
-    log_q = method.log_prob({"field": ExactEpsNet(eps)}, x, torch.zeros(n, 1, dtype=D), None, "exact", 1, g)
+    log_q = method.log_prob({"field": ExactNoiseNet(eps)}, x, torch.zeros(n, 1, dtype=D), None, "exact", 1, g)
     return float((log_q - log_p).mean()) / 2
 
 

@@ -11,6 +11,10 @@ error is the sampler's alone, separate from anything learned:
 
 For each sampler setting (spacing x order x steps) it prints the ratio of the sample variance to the true
 variance (the trace of the covariance for the world), with the sampling noise of that ratio.
+
+The likelihood path is checked the same way: ``DiffusionMethod.log_prob`` (the probability-flow ODE) run with
+the exact noise predictor on exact samples of the world's successor measures gives ``mean(log q - log p)`` per
+dimension, the density error of the ODE's discretisation alone, for each likelihood spacing and step count.
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ import torch
 
 from tdflow.cliargs import discount, int_list, positive_int
 from tdflow.envs.toy import LinearGaussianWorld
-from tdflow.eval.exact import evaluation_points, gaussian_mixture_eps
+from tdflow.eval.exact import ExactNoiseNet, evaluation_points, gaussian_mixture_eps
+from tdflow.methods.diffusion import DiffusionConfig, DiffusionMethod
 from tdflow.paths.schedules import SCHEDULES, SPACINGS, VPSchedule
 from tdflow.paths.solvers import EpsFn, ddim_sample
 from tdflow.progress import progress_bar
@@ -80,6 +85,45 @@ def run_sampler_bench(schedule: VPSchedule, configs: list[tuple[str, int, int]],
             "ratio_noise_sd": math.sqrt(2 / (samples - 1)), "rows": rows}
 
 
+def likelihood_bias(schedule: VPSchedule, spacings: list[str], steps: tuple[int, ...] | list[int], samples: int,
+                    conditions: int, gamma: float, seed: int) -> list[dict]:
+    """Per likelihood setting: ``mean(log q_ode - log p) / d`` over exact samples of ``conditions`` successor
+    measures of the linear-Gaussian world (standardised as a GHM is; ``> 0``: the ODE over-states the density)."""
+    world = LinearGaussianWorld()
+    data = world.dataset(100_000, seed=seed)
+    both = torch.cat([data.obs, data.next_obs]).double()
+    mean, std = both.mean(0), both.std(0)
+    s, a = evaluation_points(world, conditions, torch.Generator().manual_seed(10_000 + seed))
+    log_w, means, covs = world.successor_mixture(s, a, gamma)
+    covs_n = covs / (std[:, None] * std[None, :])
+    chol, d = torch.linalg.cholesky(covs_n), world.state_dim
+    g = torch.Generator().manual_seed(seed)
+    points = []
+    for b in range(conditions):  # exact standardised samples and their closed-form log-density
+        mu = (means[b] - mean) / std
+        k = torch.multinomial(log_w.exp(), samples, replacement=True, generator=g)
+        x = mu[k] + torch.einsum("nij,nj->ni", chol[k], torch.randn(samples, d, generator=g, dtype=torch.float64))
+        log_p = torch.logsumexp(log_w + torch.distributions.MultivariateNormal(mu, covs_n).log_prob(x[:, None]), -1)
+        points.append((ExactNoiseNet(gaussian_mixture_eps(log_w, mu, covs_n, schedule)), x, log_p))
+    rows = []
+    for spacing in spacings:
+        for n in steps:
+            cfg = DiffusionConfig(beta_min=schedule.beta_min, beta_max=schedule.beta_max, num_levels=schedule.num_steps,
+                                  schedule=schedule.kind, prediction="eps", pf_ode_spacing=spacing, pf_ode_steps=n)
+            method = DiffusionMethod(cfg, None)
+            bias = [float((method.log_prob({"field": net}, x, torch.zeros(samples, 1, dtype=torch.float64), None,
+                                           "exact", 1, g) - log_p).mean()) / d for net, x, log_p in points]
+            rows.append({"spacing": spacing, "steps": n, "bias_per_dim": sum(bias) / len(bias), "per_condition": bias})
+    return rows
+
+
+def format_likelihood(rows: list[dict]) -> str:
+    lines = ["likelihood path with the exact noise predictor: mean(log q_ode - log p) per dim (0 = exact; > 0: the "
+             "density is over-stated)", f"{'spacing':8s} {'steps':>5s} {'bias/dim':>9s}"]
+    lines += [f"{r['spacing']:8s} {r['steps']:5d} {r['bias_per_dim']:9.4f}" for r in rows]
+    return "\n".join(lines)
+
+
 def format_table(result: dict) -> str:
     head = " ".join(f"{'s=' + k:>7s}" for k in map(str, SIGMAS))
     lines = [f"sample variance / true variance, schedule {result['schedule']}, {result['samples']} samples "
@@ -115,6 +159,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--conditions", type=positive_int, default=8, help="world conditions (default 8)")
     p.add_argument("--gamma", type=discount, default=0.95, help="the world's discount (default 0.95)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and the conditions (default 0)")
+    p.add_argument("--likelihood-steps", type=int_list(), default=(20, 40),
+                   help="comma list of likelihood-ODE step counts checked per spacing (default 20,40)")
+    p.add_argument("--likelihood-samples", type=positive_int, default=2000,
+                   help="exact samples per condition for the likelihood check (default 2000)")
     p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
 
 
@@ -123,6 +171,11 @@ def run(args: argparse.Namespace) -> int:
     result = run_sampler_bench(VPSchedule(kind=args.schedule), settings(args.spacings, args.orders, args.steps),
                                args.samples, args.conditions, args.gamma, args.seed)
     print(format_table(result))
+    schedule = VPSchedule(kind=args.schedule)
+    result["likelihood"] = likelihood_bias(schedule, args.spacings, args.likelihood_steps, args.likelihood_samples,
+                                           min(args.conditions, 4), args.gamma, args.seed)
+    print()
+    print(format_likelihood(result["likelihood"]))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1))

@@ -214,6 +214,23 @@ def gaussian_mixture_eps(log_w: torch.Tensor, means: torch.Tensor, covs: torch.T
     return eps
 
 
+
+class ExactNoiseNet(torch.nn.Module):
+    """Stands in for a diffusion GHM's vector field with a known noise predictor ``eps(x (n, d), tau (n,))``
+    (e.g. :func:`gaussian_mixture_eps`): ``encode`` passes the condition through and the forward pass ignores
+    it. ``DiffusionMethod.sample`` / ``log_prob`` (with ``prediction="eps"``) then run the project's own
+    sampler and likelihood ODE with a perfect model, so their error is the numerics' alone."""
+
+    def __init__(self, eps: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]):
+        super().__init__()
+        self.eps = eps
+
+    def encode(self, cond: torch.Tensor) -> torch.Tensor:
+        return cond
+
+    def forward(self, x: torch.Tensor, tau: torch.Tensor, encoded: torch.Tensor | None = None) -> torch.Tensor:
+        return self.eps(x, tau)
+
 def ring_mode_test(world: RingWorld, samples: torch.Tensor, s: torch.Tensor, a: torch.Tensor, gamma: float,
                    min_expected: float = 5.0) -> dict:
     """Does a model put mass on the ring's modes in the exact proportions?
