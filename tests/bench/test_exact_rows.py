@@ -1,0 +1,71 @@
+"""``tdflow bench exact`` on the row store: one row per (world, method, seed, settings), a rerun skips the
+finished rows, other settings are other rows, and the numbers are the ones the bench gave before it had rows."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tdflow.bench import exact
+from tdflow.bench.exact import ExactBenchConfig, run_exact
+from tdflow.cli import main
+
+
+def tiny(world: str) -> ExactBenchConfig:
+    return ExactBenchConfig(world=world, steps=4, dataset_size=2000, eval_points=4, eval_samples=64, preset="tiny")
+
+
+def _numbers(result: dict[str, Any]) -> dict[str, Any]:
+    rows = [{k: v for k, v in r.items() if k not in ("train_seconds", "train_cpu_seconds")} for r in result["rows"]]
+    return {"config": result["config"], "baselines": result["baselines"], "rows": rows}
+
+
+@pytest.mark.parametrize("world", ["linear-gaussian", "ring"])
+def test_rows_give_the_numbers_of_the_bench_before_rows(world: str, tmp_path: Path) -> None:
+    """What the bench computed before it had rows: the baselines, then run_one's training and evaluation per
+    method (no checkpoint, in this process) and the ratio; a row (checkpointed training, run by the executor,
+    read back from its JSON) holds the same numbers, to the last digit."""
+    cfg = tiny(world)
+    got = _numbers(run_exact(cfg, ["td2-cfm"], progress=False, run_dir=tmp_path, amp="none"))
+    world_, s, a = exact._setup(cfg)
+    base = exact.baselines(world_, s, a, cfg.gamma, cfg.eval_samples, cfg.seed)
+    before = exact.run_one(cfg, "td2-cfm", progress=False, amp="none")
+    before["emd_ratio_one_step"] = before["emd"] / base["one_step"]
+    assert got == _numbers({"config": asdict(cfg), "baselines": base, "rows": [before]})
+    assert len(list((tmp_path / "rows").glob("*.json"))) == 1
+
+
+def test_a_rerun_skips_finished_rows_and_other_settings_are_other_rows(tmp_path: Path, monkeypatch,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    run_dir = tmp_path / "rows-here"
+    argv = ["bench", "exact", "--world", "linear-gaussian", "--steps", "4", "--methods", "td2-cfm", "--preset", "tiny",
+            "--paper-net", "--eval-points", "4", "--eval-samples", "64", "--amp", "none", "--jobs", "1",
+            "--run-dir", str(run_dir)]
+    assert main([*argv, "--out", str(tmp_path / "first.json")]) == 0
+    (row_file,) = (run_dir / "rows").glob("*.json")
+    assert row_file.name.startswith("linear-gaussian__td2-cfm__") and row_file.name.endswith("__s0.json")
+    row = json.loads(row_file.read_text())
+    assert row["format"] == 1 and row["key"]["experiment"] == "bench-exact" and row["executor"]["executor"] == "local"
+    first = json.loads((tmp_path / "first.json").read_text())
+    assert set(first) == {"config", "baselines", "rows"}  # --out FILE: the JSON it always wrote
+    assert first["rows"][0] == {**row["result"], "emd_ratio_one_step": first["rows"][0]["emd_ratio_one_step"]}
+    table = capsys.readouterr().out.splitlines()
+
+    def no_training(*args: Any, **kwargs: Any) -> Any:
+        raise AssertionError("a finished row was run again")
+
+    monkeypatch.setattr(exact, "run_one", no_training)
+    assert main([*argv, "--out", str(tmp_path / "again.json")]) == 0
+    assert json.loads((tmp_path / "again.json").read_text()) == first  # read back from its row
+    again = capsys.readouterr().out.splitlines()
+    assert [line for line in again if not line.startswith("[exact]")] == [
+        line for line in table if not line.startswith(("[exact]", "[1/1]"))]
+    assert "1 already done, 0 to run" in "\n".join(again)
+
+    monkeypatch.undo()
+    assert main([*argv[:5], "3", *argv[6:]]) == 0  # --steps 3: a new row beside the first
+    assert len(list((run_dir / "rows").glob("*.json"))) == 2 and json.loads(row_file.read_text()) == row
