@@ -77,8 +77,6 @@ def saved_model(out: Path, key: RowKey) -> Path | None:
     return saved_model_file(Path(out) / "models", key.row_id)
 
 
-
-
 def training_checkpoint(out: Path, key: RowKey) -> Path:
     return Path(out) / "checkpoints" / f"{key.row_id}.ckpt"
 
