@@ -31,7 +31,7 @@ def test_likelihood_check_finds_the_uniform_grid_bias():
     """With the exact noise predictor, 20 uniform likelihood steps over-state the world's density; log-SNR
     steps are closer, and 40 log-SNR steps are within 0.01 nats/dim."""
     rows = likelihood_bias(VPSchedule(), ["uniform", "log-snr"], [20, 40], samples=500, conditions=1, gamma=0.95,
-                           seed=0)
+                           seed=0, progress=False)
     bias = {(r["spacing"], r["steps"]): r["bias_per_dim"] for r in rows}
     assert bias[("uniform", 20)] > 0.01
     assert abs(bias[("log-snr", 20)]) < bias[("uniform", 20)] / 2

@@ -86,7 +86,7 @@ def run_sampler_bench(schedule: VPSchedule, configs: list[tuple[str, int, int]],
 
 
 def likelihood_bias(schedule: VPSchedule, spacings: list[str], steps: tuple[int, ...] | list[int], samples: int,
-                    conditions: int, gamma: float, seed: int) -> list[dict]:
+                    conditions: int, gamma: float, seed: int, progress: bool = True) -> list[dict]:
     """Per likelihood setting: ``mean(log q_ode - log p) / d`` over exact samples of ``conditions`` successor
     measures of the linear-Gaussian world (standardised as a GHM is; ``> 0``: the ODE over-states the density)."""
     world = LinearGaussianWorld()
@@ -106,14 +106,20 @@ def likelihood_bias(schedule: VPSchedule, spacings: list[str], steps: tuple[int,
         log_p = torch.logsumexp(log_w + torch.distributions.MultivariateNormal(mu, covs_n).log_prob(x[:, None]), -1)
         points.append((ExactNoiseNet(gaussian_mixture_eps(log_w, mu, covs_n, schedule)), x, log_p))
     rows = []
+    bar = progress_bar(total=len(spacings) * len(steps) * conditions, desc="likelihood check", unit="run",
+                       disable=not progress)
     for spacing in spacings:
         for n in steps:
             cfg = DiffusionConfig(beta_min=schedule.beta_min, beta_max=schedule.beta_max, num_levels=schedule.num_steps,
                                   schedule=schedule.kind, prediction="eps", pf_ode_spacing=spacing, pf_ode_steps=n)
             method = DiffusionMethod(cfg, None)
-            bias = [float((method.log_prob({"field": net}, x, torch.zeros(samples, 1, dtype=torch.float64), None,
-                                           "exact", 1, g) - log_p).mean()) / d for net, x, log_p in points]
+            bias = []
+            for net, x, log_p in points:
+                log_q = method.log_prob({"field": net}, x, torch.zeros(samples, 1, dtype=torch.float64), None, "exact", 1, g)
+                bias.append(float((log_q - log_p).mean()) / d)
+                bar.update()
             rows.append({"spacing": spacing, "steps": n, "bias_per_dim": sum(bias) / len(bias), "per_condition": bias})
+    bar.close()
     return rows
 
 
