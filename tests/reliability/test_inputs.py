@@ -170,9 +170,21 @@ TRAIN_CASES = [
 def _edited(edit: Callable[[dict[str, Any]], Any], source: str = "ckpt") -> Callable[[Ctx], Path]:
     """A setup writing ``bad.ckpt``: the good checkpoint (or GHM file) read, changed by ``edit``, saved."""
     def setup(c: Ctx) -> Path:
-        payload = torch.load(c.ckpt if source == "ckpt" else c.ghm_file, weights_only=True)
-        edit(payload)
-        torch.save(payload, c.root / "bad.ckpt")
+        if source == "ckpt":
+            payload = torch.load(c.ckpt, weights_only=True)
+            edit(payload)
+            torch.save(payload, c.root / "bad.ckpt")
+            return c.root / "bad.ckpt"
+        # A GHM file is a safetensors artefact: edit its tensors in place through a payload-shaped view of them
+        # and write them back under the same header.
+        from safetensors import safe_open
+        from safetensors.torch import save_file
+
+        with safe_open(str(c.ghm_file), framework="pt") as f:
+            header, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (not a dict)
+        edit({"nets": {k.removeprefix("nets."): v for k, v in tensors.items() if k.startswith("nets.")},
+              "norm": {"mean": tensors["norm.mean"], "std": tensors["norm.std"]}})
+        save_file(tensors, str(c.root / "bad.ckpt"), metadata=header)
         return c.root / "bad.ckpt"
     return setup
 
