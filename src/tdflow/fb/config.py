@@ -9,17 +9,17 @@ project machine. ``tiny`` is for the tests.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from tdflow.config import FrozenConfig
 from tdflow.errors import TdflowError, check_gamma
 
 REDUCTIONS = ("min", "mean")
 
 
 @dataclass(frozen=True)
-class FBConfig:
+class FBConfig(FrozenConfig):
     """Forward-Backward pre-training settings (Table 8 names in the comments)."""
 
     z_dim: int = 100  # embedding dim d; z lives on the sphere of radius sqrt(d)
@@ -86,29 +86,6 @@ class FBConfig:
             if getattr(self, name) not in REDUCTIONS:
                 raise TdflowError(f"FBConfig.{name} must be one of {', '.join(REDUCTIONS)}, "
                                   f"got {getattr(self, name)!r}")
-
-    def replace(self, **overrides: Any) -> FBConfig:
-        """A copy with ``overrides`` (unknown names raise a one-line TdflowError)."""
-        known = {f.name for f in dataclasses.fields(self)}
-        bad = sorted(set(overrides) - known)
-        if bad:
-            raise TdflowError(f"FBConfig: unknown field(s) {', '.join(bad)}; "
-                              f"known: {', '.join(sorted(known))}")
-        return dataclasses.replace(self, **overrides)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["backward_hidden"] = list(self.backward_hidden)
-        d["adam_betas"] = list(self.adam_betas)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> FBConfig:
-        d = dict(d)
-        for k in ("backward_hidden", "adam_betas"):
-            if k in d:
-                d[k] = tuple(d[k])
-        return cls().replace(**d)
 
 
 # Table 8 per domain. The maze learning rates (F 1e-4, B 1e-6, pi 1e-6) are as the spec's table

@@ -20,7 +20,6 @@ See ``docs/mppi.md`` for the presets and the measured errors.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import sys
@@ -34,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from tdflow.config import FrozenConfig
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.models.activations import mish
@@ -48,7 +48,7 @@ VERSION = "1"
 
 
 @dataclass(frozen=True)
-class DynamicsConfig:
+class DynamicsConfig(FrozenConfig):
     """Training and architecture of the one-step model (defaults = the ``paper`` preset)."""
 
     steps: int = 500_000
@@ -78,20 +78,6 @@ class DynamicsConfig:
         for name in ("weight_decay", "adam_eps"):
             if float(getattr(self, name)) < 0.0:
                 raise TdflowError(f"DynamicsConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-
-    def replace(self, **overrides: Any) -> DynamicsConfig:
-        """A copy with ``overrides`` (unknown names raise a one-line TdflowError)."""
-        known = {f.name for f in dataclasses.fields(self)}
-        bad = sorted(set(overrides) - known)
-        if bad:
-            raise TdflowError(f"DynamicsConfig: unknown field(s) {', '.join(bad)}; "
-                              f"known: {', '.join(sorted(known))}")
-        return dataclasses.replace(self, **overrides)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["hidden"] = list(self.hidden)
-        return d
 
 
 # paper: the field's width and depth (512 x 3), batch 1024 and Table 5's optimiser; steps assumed.

@@ -19,7 +19,6 @@ compatibility checks and the per-step latency record. Subclasses only define :me
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow.config import FrozenConfig
 from tdflow.envs import domain_of, make, reward_fn
 from tdflow.errors import TdflowError
 from tdflow.planning.base import FBLike, GHMLike
@@ -39,7 +39,7 @@ RewardFn = Callable[[torch.Tensor], Any]
 
 
 @dataclass(frozen=True)
-class CandidateConfig:
+class CandidateConfig(FrozenConfig):
     """What every candidate planner shares (the GPI presets below set all of it)."""
 
     num_candidates: int = 256
@@ -73,18 +73,6 @@ class CandidateConfig:
             _positive_int(self, "ode_steps")
         if not isinstance(self.redraw, bool):
             raise TdflowError(f"{type(self).__name__}.redraw must be True or False, got {self.redraw!r}")
-
-    def replace(self, **overrides: Any) -> Any:
-        """A copy with ``overrides`` (unknown names raise a one-line TdflowError)."""
-        known = {f.name for f in dataclasses.fields(self)}
-        bad = sorted(set(overrides) - known)
-        if bad:
-            raise TdflowError(f"{type(self).__name__}: unknown field(s) {', '.join(bad)}; "
-                              f"known: {', '.join(sorted(known))}")
-        return dataclasses.replace(self, **overrides)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 def _positive_int(cfg: Any, name: str) -> None:

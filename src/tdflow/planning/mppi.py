@@ -26,7 +26,6 @@ Episode ``e`` of a batch draws its noise from its own generator seeded ``seed + 
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow.config import FrozenConfig
 from tdflow.envs import make, reward_fn
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.planning.base import DynamicsLike
@@ -47,7 +47,7 @@ LOCOMOTION_HORIZON = 32
 
 
 @dataclass(frozen=True)
-class MPPIConfig:
+class MPPIConfig(FrozenConfig):
     """MPPI settings (defaults = the ``paper`` preset)."""
 
     horizon: int | None = None
@@ -97,15 +97,6 @@ class MPPIConfig:
             raise TdflowError(f"MPPIConfig.replan_every ({self.replan_every}) exceeds the {domain} "
                               f"horizon ({h})")
         return h
-
-    def replace(self, **overrides: Any) -> MPPIConfig:
-        """A copy with ``overrides`` (unknown names raise a one-line TdflowError)."""
-        known = {f.name for f in dataclasses.fields(self)}
-        bad = sorted(set(overrides) - known)
-        if bad:
-            raise TdflowError(f"MPPIConfig: unknown field(s) {', '.join(bad)}; "
-                              f"known: {', '.join(sorted(known))}")
-        return dataclasses.replace(self, **overrides)
 
 
 # paper: exactly §6.4 (256 / 10 / 64, H = 128 maze, 32 others), replanning every step.

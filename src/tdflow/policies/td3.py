@@ -20,7 +20,6 @@ actions are in ``[-1, 1]`` (tanh head). See ``docs/policies.md`` for the presets
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
 import os
 import sys
@@ -32,6 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from tdflow.config import FrozenConfig
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.models.ensemble import EnsembleLinear
 from tdflow.progress import progress_bar
@@ -40,7 +40,7 @@ from tdflow.training.polyak import polyak_update
 
 
 @dataclass(frozen=True)
-class TD3Config:
+class TD3Config(FrozenConfig):
     """TD3(+BC) hyper-parameters (defaults: Fujimoto et al. 2018 / Fujimoto & Gu 2021)."""
 
     steps: int = 1_000_000  # gradient steps of the critic
@@ -72,26 +72,6 @@ class TD3Config:
         for name in ("policy_noise", "noise_clip", "alpha_bc"):
             if float(getattr(self, name)) < 0.0:
                 raise TdflowError(f"TD3Config.{name} must be >= 0, got {getattr(self, name)!r}")
-
-    def replace(self, **overrides: Any) -> TD3Config:
-        """A copy with ``overrides`` (unknown names raise a one-line TdflowError)."""
-        known = {f.name for f in dataclasses.fields(self)}
-        bad = sorted(set(overrides) - known)
-        if bad:
-            raise TdflowError(f"TD3Config: unknown field(s) {', '.join(bad)}; known: {', '.join(sorted(known))}")
-        return dataclasses.replace(self, **overrides)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["hidden"] = list(self.hidden)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TD3Config:
-        d = dict(d)
-        if "hidden" in d:
-            d["hidden"] = tuple(d["hidden"])
-        return cls().replace(**d)
 
 
 # "paper": the TD3 / TD3+BC reference scale (1M steps, batch 256, 256-256 MLPs), since the paper gives
