@@ -5,7 +5,8 @@ import json
 
 import pytest
 
-from tdflow.config import FrozenConfig
+from tdflow.configbase import FrozenConfig, pick_preset
+from tdflow.data.rnd import RNDConfig
 from tdflow.errors import TdflowError
 from tdflow.fb.config import FBConfig
 from tdflow.planning.dynamics import DynamicsConfig
@@ -13,7 +14,7 @@ from tdflow.planning.gpi import GPIConfig
 from tdflow.planning.mppi import MPPIConfig
 from tdflow.policies.td3 import TD3Config
 
-CONFIGS = (TD3Config, FBConfig, DynamicsConfig, GPIConfig, MPPIConfig)
+CONFIGS = (TD3Config, FBConfig, DynamicsConfig, GPIConfig, MPPIConfig, RNDConfig)
 
 
 @pytest.mark.parametrize("cls", CONFIGS, ids=lambda c: c.__name__)
@@ -37,3 +38,11 @@ def test_replace_runs_the_config_checks():
     with pytest.raises(TdflowError, match="TD3Config.steps"):
         TD3Config().replace(steps=0)
     assert TD3Config().replace(hidden=[64, 64]).hidden == (64, 64)  # the config's own coercion still applies
+
+
+def test_pick_preset_names_the_table_and_applies_overrides():
+    table = {"cpu": TD3Config(steps=10), "paper": TD3Config()}
+    assert pick_preset(table, "cpu", "TD3") is table["cpu"]
+    assert pick_preset(table, "cpu", "TD3", steps=20).steps == 20
+    with pytest.raises(TdflowError, match=r"^unknown TD3 preset 'gpu'; choose from cpu, paper$"):
+        pick_preset(table, "gpu", "TD3")

@@ -15,19 +15,20 @@ Two presets (:data:`PRESETS`):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from tdflow.configbase import FrozenConfig, pick_preset
 from tdflow.errors import TdflowError
 from tdflow.training.polyak import polyak_update
 
 
 @dataclass(frozen=True)
-class RNDConfig:
+class RNDConfig(FrozenConfig):
     """Hyper-parameters of the DDPG+RND explorer (defaults: URLB's ``rnd`` agent on states)."""
 
     feature_dim: int = 50  # actor trunk width (Linear -> LayerNorm -> tanh)
@@ -62,9 +63,7 @@ PRESETS: dict[str, RNDConfig] = {
 
 def get_preset(name: str, **overrides: Any) -> RNDConfig:
     """Return the named preset, optionally with some fields replaced."""
-    if name not in PRESETS:
-        raise TdflowError(f"unknown rnd preset {name!r}; choose from {', '.join(PRESETS)}")
-    return replace(PRESETS[name], **overrides)
+    return pick_preset(PRESETS, name, "rnd", **overrides)
 
 
 class Actor(nn.Module):

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from tdflow.config import FrozenConfig
+from tdflow.configbase import FrozenConfig
 from tdflow.errors import TdflowError, check_gamma
 
 REDUCTIONS = ("min", "mean")

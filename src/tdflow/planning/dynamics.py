@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tdflow.config import FrozenConfig
+from tdflow.configbase import FrozenConfig, pick_preset
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.models.activations import mish
@@ -93,9 +93,7 @@ PRESETS: dict[str, DynamicsConfig] = {
 
 def preset(name: str, **overrides: Any) -> DynamicsConfig:
     """Named config with overrides, e.g. ``preset("cpu", ensemble=3)``."""
-    if name not in PRESETS:
-        raise TdflowError(f"unknown dynamics preset {name!r}; choose from {', '.join(PRESETS)}")
-    return PRESETS[name].replace(**overrides)
+    return pick_preset(PRESETS, name, "dynamics", **overrides)
 
 
 _preset = preset  # train_dynamics has an argument named ``preset``

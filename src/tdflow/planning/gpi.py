@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tdflow.config import FrozenConfig
+from tdflow.configbase import FrozenConfig, pick_preset
 from tdflow.envs import domain_of, make, reward_fn
 from tdflow.errors import TdflowError
 from tdflow.planning.base import FBLike, GHMLike
@@ -121,9 +121,7 @@ def default_chunk(device: Any) -> int:
 
 def get_preset(table: dict[str, Any], name: str, **overrides: Any) -> Any:
     """``table[name]`` with ``overrides`` applied (unknown preset or field -> TdflowError)."""
-    if name not in table:
-        raise TdflowError(f"unknown planner preset {name!r}; choose from {', '.join(table)}")
-    return table[name].replace(**overrides) if overrides else table[name]
+    return pick_preset(table, name, "planner", **overrides)
 
 
 def gpi_preset(name: str, **overrides: Any) -> GPIConfig:

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tdflow.config import FrozenConfig
+from tdflow.configbase import FrozenConfig, pick_preset
 from tdflow.envs import make, reward_fn
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.planning.base import DynamicsLike
@@ -112,9 +112,7 @@ PRESETS: dict[str, MPPIConfig] = {
 
 def preset(name: str, **overrides: Any) -> MPPIConfig:
     """Named config with overrides, e.g. ``preset("cpu", replan_every=4)``."""
-    if name not in PRESETS:
-        raise TdflowError(f"unknown MPPI preset {name!r}; choose from {', '.join(PRESETS)}")
-    return PRESETS[name].replace(**overrides)
+    return pick_preset(PRESETS, name, "MPPI", **overrides)
 
 
 def _config(cfg: MPPIConfig | str) -> MPPIConfig:

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from tdflow.config import FrozenConfig
+from tdflow.configbase import FrozenConfig, pick_preset
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.models.ensemble import EnsembleLinear
 from tdflow.progress import progress_bar
@@ -86,9 +86,7 @@ PRESETS: dict[str, TD3Config] = {
 
 def preset(name: str, **overrides: Any) -> TD3Config:
     """Named config with overrides, e.g. ``preset("cpu", steps=5000)``."""
-    if name not in PRESETS:
-        raise TdflowError(f"unknown TD3 preset {name!r}; choose from {', '.join(PRESETS)}")
-    return PRESETS[name].replace(**overrides)
+    return pick_preset(PRESETS, name, "TD3", **overrides)
 
 
 # ---------------------------------------------------------------------------------------------
