@@ -49,19 +49,26 @@ def settings(spacings: list[str], orders: list[int], steps: tuple[int, ...] | li
     return [(sp, o, n) for sp in spacings for o in orders for n in steps]
 
 
-def run_sampler_bench(schedule: VPSchedule, configs: list[tuple[str, int, int]], samples: int, conditions: int,
-                      gamma: float, seed: int, progress: bool = True) -> dict:
-    """Variance ratios of every sampler setting, on the 1-D Gaussians and the world's successor measures."""
-    g = torch.Generator().manual_seed(seed)
-    noise_1d = torch.randn(samples, 1, generator=g, dtype=torch.float64)
+def _world_mixtures(conditions: int, gamma: float, seed: int) -> tuple:
+    """The linear-Gaussian world, its dataset's mean/std ``(d,)``, and the successor measures of ``conditions``
+    evaluation points as Gaussian mixtures in standardised units: log-weights ``(K,)``, means ``(B, K, d)`` (raw
+    units), covariances ``(K, d, d)`` (standardised), and the points ``(s, a)``."""
     world = LinearGaussianWorld()
     data = world.dataset(100_000, seed=seed)
     both = torch.cat([data.obs, data.next_obs]).double()
     mean, std = both.mean(0), both.std(0)
     s, a = evaluation_points(world, conditions, torch.Generator().manual_seed(10_000 + seed))
     log_w, means, covs = world.successor_mixture(s, a, gamma)
+    return world, mean, std, log_w, means, covs / (std[:, None] * std[None, :]), (s, a)
+
+
+def run_sampler_bench(schedule: VPSchedule, configs: list[tuple[str, int, int]], samples: int, conditions: int,
+                      gamma: float, seed: int, progress: bool = True) -> dict:
+    """Variance ratios of every sampler setting, on the 1-D Gaussians and the world's successor measures."""
+    g = torch.Generator().manual_seed(seed)
+    noise_1d = torch.randn(samples, 1, generator=g, dtype=torch.float64)
+    world, mean, std, log_w, means, covs_n, (s, a) = _world_mixtures(conditions, gamma, seed)
     _, cov_true = world.successor_moments(s, a, gamma)
-    covs_n = covs / (std[:, None] * std[None, :])
     noise_w = torch.randn(conditions, samples, world.state_dim, generator=g, dtype=torch.float64)
     rows = []
     bar = progress_bar(total=len(configs) * (len(SIGMAS) + conditions), desc="sampler bench", unit="run",
@@ -89,13 +96,7 @@ def likelihood_bias(schedule: VPSchedule, spacings: list[str], steps: tuple[int,
                     conditions: int, gamma: float, seed: int, progress: bool = True) -> list[dict]:
     """Per likelihood setting: ``mean(log q_ode - log p) / d`` over exact samples of ``conditions`` successor
     measures of the linear-Gaussian world (standardised as a GHM is; ``> 0``: the ODE over-states the density)."""
-    world = LinearGaussianWorld()
-    data = world.dataset(100_000, seed=seed)
-    both = torch.cat([data.obs, data.next_obs]).double()
-    mean, std = both.mean(0), both.std(0)
-    s, a = evaluation_points(world, conditions, torch.Generator().manual_seed(10_000 + seed))
-    log_w, means, covs = world.successor_mixture(s, a, gamma)
-    covs_n = covs / (std[:, None] * std[None, :])
+    world, mean, std, log_w, means, covs_n, _ = _world_mixtures(conditions, gamma, seed)
     chol, d = torch.linalg.cholesky(covs_n), world.state_dim
     g = torch.Generator().manual_seed(seed)
     points = []
