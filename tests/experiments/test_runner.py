@@ -201,7 +201,7 @@ def test_pending_rows_run_seed_major(done: tuple[Path, Path], tmp_path: Path, mo
 def test_interrupted_row_resumes_from_its_checkpoint_bit_for_bit(done: tuple[Path, Path], tmp_path: Path,
                                                                  monkeypatch: pytest.MonkeyPatch,
                                                                  capsys: pytest.CaptureFixture[str]) -> None:
-    # A row stopped part-way (a session's end, Ctrl-C) continues from its last training checkpoint on the
+    # A row stopped part-way (a job's time limit, Ctrl-C) continues from its last training checkpoint on the
     # next run, and ends with the very model an uninterrupted run trains; its curve has each step once.
     from tdflow.training.trainer import Trainer
 
