@@ -35,7 +35,9 @@ def test_rows_give_the_numbers_of_the_bench_before_rows(world: str, tmp_path: Pa
     base = exact.baselines(world_, s, a, cfg.gamma, cfg.eval_samples, cfg.seed)
     before = exact.run_one(cfg, "td2-cfm", progress=False, amp="none")
     before["emd_ratio_one_step"] = before["emd"] / base["one_step"]
-    assert got == _numbers({"config": asdict(cfg), "baselines": base, "rows": [before]})
+    want = _numbers({"config": asdict(cfg), "baselines": base, "rows": [before]})
+    # through JSON text, so that a NaN (a mode test with too few samples on the ring) compares equal to itself
+    assert json.dumps(got, sort_keys=True) == json.dumps(want, sort_keys=True)
     assert len(list((tmp_path / "rows").glob("*.json"))) == 1
 
 

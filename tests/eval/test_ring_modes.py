@@ -35,3 +35,13 @@ def test_wrong_proportions_and_off_ring_mass_fail():
     x = world.successor_sample(s, a, GAMMA, 2000, g)
     blurred = x + 0.3 * torch.randn(x.shape, generator=g)
     assert ring_mode_test(world, blurred, s, a, GAMMA)["off_ring"] > 0.3
+
+
+def test_too_few_samples_on_the_ring_give_no_test_not_an_error():
+    """With almost every sample off the ring no cell reaches the expected count of 5: the condition's χ² and
+    p are NaN (no test), and the other statistics are still computed."""
+    world, s, a = _setup()
+    x = world.successor_sample(s, a, GAMMA, 4, torch.Generator().manual_seed(3))
+    out = ring_mode_test(world, x, s, a, GAMMA)
+    assert all(v != v for v in out["p_value"]) and out["frac_p_below_0.01"] == 0.0
+    assert out["off_ring"] == 0.0 and 0.0 < out["modes_hit"] <= 1.0

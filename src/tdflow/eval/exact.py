@@ -263,6 +263,10 @@ def ring_mode_test(world: RingWorld, samples: torch.Tensor, s: torch.Tensor, a: 
         m = counts[j].sum()
         expected = w[j] * m
         big = expected >= min_expected
+        if not bool(big.any()):  # too few samples on the ring for any cell of its own: no test (NaN)
+            chi2.append(float("nan"))
+            p.append(float("nan"))
+            continue
         obs_cells = torch.cat([counts[j][big], counts[j][~big].sum().reshape(1)])
         exp_cells = torch.cat([expected[big], expected[~big].sum().reshape(1)])
         if float(exp_cells[-1]) < min_expected:  # too little pooled mass for a cell of its own: merge it
