@@ -119,14 +119,9 @@ def default_chunk(device: Any) -> int:
     return 1024 if torch.device(device).type == "cpu" else 65_536
 
 
-def get_preset(table: dict[str, Any], name: str, **overrides: Any) -> Any:
-    """``table[name]`` with ``overrides`` applied (unknown preset or field -> TdflowError)."""
-    return pick_preset(table, name, "planner", **overrides)
-
-
 def gpi_preset(name: str, **overrides: Any) -> GPIConfig:
     """The GHM-GPI preset ``paper``, ``cpu`` or ``tiny`` (also used by FB-GPI)."""
-    return get_preset(GPI_PRESETS, name, **overrides)
+    return pick_preset(GPI_PRESETS, name, "planner", **overrides)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow.configbase import pick_preset
 from tdflow.envs import reward_fn
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.planning.base import FBLike, GHMLike
@@ -38,7 +39,6 @@ from tdflow.planning.gpi import (
     _positive_int,
     check_ghm,
     default_chunk,
-    get_preset,
     policy_samples,
     to_torch_reward,
 )
@@ -137,7 +137,7 @@ SWITCHING_PRESETS: dict[str, SwitchingConfig] = {
 
 def switching_preset(name: str, **overrides: Any) -> SwitchingConfig:
     """The switching-GPI preset ``paper``, ``cpu`` or ``tiny``."""
-    return get_preset(SWITCHING_PRESETS, name, **overrides)
+    return pick_preset(SWITCHING_PRESETS, name, "planner", **overrides)
 
 
 class SwitchingGPIPlanner(CandidatePlanner):
