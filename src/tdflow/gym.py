@@ -85,10 +85,8 @@ class TaskEnv(gymnasium.Env):
         return obs, float(reward), False, bool(last), self._info()
 
     def _close_task(self) -> None:
-        # an OGBench task holds the package's own gymnasium environment (the DMC/maze Env holds nothing to close)
-        close = getattr(self.env, "close", None)
-        if close is not None:
-            close()
+        # the DMC/maze Env frees its MuJoCo data, an OGBench task closes the package's own gymnasium environment
+        self.env.close()
 
     def close(self) -> None:
         self._close_task()

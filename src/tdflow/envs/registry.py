@@ -121,6 +121,11 @@ class Env:
         """The GHM state ``(state_dim,)`` of the current physics (float32 observation part)."""
         return ghm_state(self.spec.domain, self.observation()[None], self.get_state()[None])[0]
 
+    def close(self) -> None:
+        """Free the simulator's native MuJoCo data (``Physics.free``); the env cannot be stepped afterwards.
+        Closing twice is harmless."""
+        self.physics.free()
+
 
 def make(name: str, seed: int = 0, reward_variant: str | None = None) -> Env:
     """Build task ``name`` (see :func:`task_names`) with its initial-state RNG seeded by ``seed``.
