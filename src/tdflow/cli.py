@@ -67,6 +67,12 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         _discard_stdout()
         return 141
+    finally:
+        # a Ray instance a command started stops with the command (not at interpreter exit, so that a caller
+        # running several commands in one process, or its own ray.init after one, finds Ray as it was)
+        executors = sys.modules.get("tdflow.runs.executors")
+        if executors is not None:
+            executors.close_executors()
 
 
 def _discard_stdout() -> None:

@@ -22,6 +22,7 @@ A job names its row by ``job.key.row_id`` and its run folder by ``job.out``; whi
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import logging
 import multiprocessing as mp
@@ -215,7 +216,7 @@ def _ray_row(fn: RowFn, job: Any) -> Result:
 class RayExecutor:
     """Each row a Ray task with ``cpus``/``gpus`` per row (fractions allowed) and ``retries`` on worker death.
 
-    ``address``: ``None`` starts a local Ray instance (or uses the one this process already started),
+    ``address``: ``None`` starts a local Ray instance (or uses the one this process is connected to),
     ``"auto"`` joins the cluster started on this machine with ``ray start``, ``HOST:PORT`` a remote head.
     """
 
@@ -228,14 +229,18 @@ class RayExecutor:
                               f"got {cpus}, {gpus}, {retries}")
         self.address, self.cpus, self.gpus, self.retries = address, float(cpus), float(gpus), int(retries)
 
-    def _init(self) -> tuple[Any, bool]:
-        """The ray module, connected; and whether this call connected it (then :meth:`run` disconnects)."""
+    def _init(self) -> Any:
+        """The ray module, connected. The first :meth:`run` that finds Ray unconnected connects this executor
+        to :attr:`address`, and the connection lasts until :meth:`close` (the CLI calls
+        :func:`close_executors` as a command ends; failing that, at exit), so a command that runs several
+        stages on one executor (``gpi-study``: models, then GHMs, then planner rows) starts a local instance
+        once, not once per stage. A connection the caller made (its own ``ray.init``) is used as it is."""
         try:
             import ray  # optional dependency: `pip install tdflow[ray]`
         except ImportError:
             raise TdflowError("--executor ray needs Ray: pip install 'tdflow[ray]'") from None
         if ray.is_initialized():
-            return ray, False
+            return ray
         try:
             # "local": a new instance of its own, even where `ray start` left one this process could join
             ray.init(address=self.address or "local", include_dashboard=False, log_to_driver=True,
@@ -243,29 +248,48 @@ class RayExecutor:
         except (ConnectionError, ValueError, RuntimeError) as e:
             raise TdflowError(f"--executor ray: cannot reach Ray at {self.address or 'a new local instance'} "
                               f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
-        return ray, True
+        if not _CONNECTED:
+            atexit.register(close_executors)
+        _CONNECTED.append(self)
+        return ray
+
+    def close(self) -> None:
+        """Stop the local instance this executor started (or leave the cluster it joined); nothing if it
+        connected nothing. The next :meth:`run` connects again."""
+        if self in _CONNECTED:
+            _CONNECTED.remove(self)
+            import ray  # optional dependency: present, since this executor connected through it
+
+            if ray.is_initialized():
+                ray.shutdown()
 
     def run(self, fn: RowFn, jobs: Sequence[Any], on_result: Callable[[Result], None]) -> list[Result]:
-        ray, connected = self._init()
-        try:
-            task = ray.remote(num_cpus=self.cpus, num_gpus=self.gpus, max_retries=self.retries,
-                              retry_exceptions=False)(_ray_row)
-            refs = {task.remote(fn, j): j for j in jobs}
-            results = []
-            while refs:
-                done, _ = ray.wait(list(refs), num_returns=1)
-                job = refs.pop(done[0])
-                try:
-                    result = ray.get(done[0])
-                except ray.exceptions.RayError as e:  # retries used up: the worker or its node kept dying
-                    running_marker(job).unlink(missing_ok=True)
-                    result = _died(job, f"{type(e).__name__}, {self.retries + 1} attempts")
-                results.append(result)
-                on_result(result)
-            return results
-        finally:
-            if connected:  # a local instance this run started stops with it; a cluster is only left
-                ray.shutdown()
+        ray = self._init()
+        task = ray.remote(num_cpus=self.cpus, num_gpus=self.gpus, max_retries=self.retries,
+                          retry_exceptions=False)(_ray_row)
+        refs = {task.remote(fn, j): j for j in jobs}
+        results = []
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1)
+            job = refs.pop(done[0])
+            try:
+                result = ray.get(done[0])
+            except ray.exceptions.RayError as e:  # retries used up: the worker or its node kept dying
+                running_marker(job).unlink(missing_ok=True)
+                result = _died(job, f"{type(e).__name__}, {self.retries + 1} attempts")
+            results.append(result)
+            on_result(result)
+        return results
+
+
+# The Ray executors whose connection is open (at most one: Ray connects a process once).
+_CONNECTED: list[RayExecutor] = []
+
+
+def close_executors() -> None:
+    """Close every executor's Ray connection (a command's end; registered at exit too)."""
+    for executor in list(_CONNECTED):
+        executor.close()
 
 
 def make_executor(name: str, jobs: int = 1, address: str | None = None, cpus_per_row: float = 1.0,
