@@ -10,6 +10,9 @@
 5. The table (mean and 95 % BCa interval over seeds; values only below 3 seeds) and, with ``--report DIR``,
    ``DIR/ogbench-pointmaze-<maze>-<preset>.md`` and ``.csv``.
 
+The run folder (``--out``) may hold both mazes' rows: ``tasks.json`` holds the policies of both, and each maze
+records its preset in ``preset-<maze>.json`` (:func:`record_preset`; another preset of that maze is refused).
+
 The presets are the ``ogbench`` (medium) and ``ogbench-large`` experiments of ``tdflow run``
 (:mod:`tdflow.experiments.presets`), and the preparation is the runner's cache; the benchmark adds the success
 table of all 5 tasks' policies and the acceptance line of TD²-CFM against TD-CFM.
@@ -39,6 +42,7 @@ from tdflow.methods import METHODS as METHODS_ALL
 from tdflow.policies import load_policy
 from tdflow.runs.cache import default_cache, ensure_data, ensure_ground_truth, ensure_policy, policy_summary
 from tdflow.runs.jsonio import atomic_write_json, read_json
+from tdflow.runs.store import check_out_dir
 
 METHODS = ("td2-cfm", "td-cfm")
 SCALES = ("cpu", "paper", "tiny")
@@ -71,12 +75,31 @@ def domain_of_preset(preset: ExperimentPreset) -> str:
     return OGBENCH_MAZES[preset.experiment]
 
 
+def preset_record(out: Path, preset: ExperimentPreset) -> Path:
+    """``out/preset-<maze>.json``: the record of the preset that the maze's rows in ``out`` belong to."""
+    return out / f"preset-{domain_of_preset(preset).removeprefix('ogbench-pointmaze-')}.json"
+
+
+def record_preset(out: Path, preset: ExperimentPreset) -> None:
+    """Record ``preset`` for its maze in ``out`` (:func:`preset_record`), or refuse in one line a folder whose
+    rows of that maze belong to another preset (:func:`tdflow.runs.store.check_out_dir`).
+
+    One run folder may hold both mazes' rows, so each maze keeps its own record. A folder of an older tdflow has
+    one ``preset.json``, of the maze that ran there last: when it names this maze's experiment it is this maze's
+    record (checked; left as it is), else it says nothing about this maze.
+    """
+    old = read_json(out / "preset.json")
+    if not preset_record(out, preset).is_file() and str(old.get("name", "")).partition("/")[0] == preset.experiment:
+        check_out_dir(out, preset.name, preset.to_dict())  # the file exists: it checks, and writes nothing
+    check_out_dir(out, preset.name, preset.to_dict(), marker_name=preset_record(out, preset).name)
+
+
 def run_rows(preset: ExperimentPreset, out: Path, cache: Path, methods: list[str], seeds: int, device: str,
              threads: int, episodes: int) -> dict[str, dict[str, Any]]:
     """Prepare and run every unfinished row; returns the policy summaries of the maze's 5 tasks."""
     domain = domain_of_preset(preset)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "preset.json", {"name": preset.name, "preset": preset.to_dict()})
+    record_preset(out, preset)
     data, data_s = ensure_data(domain, preset.data, cache)
     print(f"[data] {data} ({data_s:.0f} s)", flush=True)
     policies = {t: ensure_policy(t, preset.policy, data, cache, episodes) for t in ogbench_tasks(preset.experiment)}

@@ -126,10 +126,14 @@ def write_row(out: Path, key: RowKey, row: dict[str, Any]) -> Path:
     return path
 
 
-def check_out_dir(out: Path, name: str, preset: dict[str, Any], settings: dict[str, Any] | None = None) -> None:
-    """Record the preset (and its ``--set`` overrides) in ``out/preset.json``; refuse an ``out`` that holds
-    rows of another preset, or of the same preset with other ``--set`` overrides."""
-    marker = Path(out) / "preset.json"
+def check_out_dir(out: Path, name: str, preset: dict[str, Any], settings: dict[str, Any] | None = None,
+                  marker_name: str = "preset.json") -> None:
+    """Record the preset (and its ``--set`` overrides) in ``out/<marker_name>`` (``preset.json``); refuse an
+    ``out`` that holds rows of another preset, or of the same preset with other ``--set`` overrides.
+
+    ``marker_name``: for a folder that holds several presets' rows side by side, one record per part (``tdflow
+    bench ogbench``: ``preset-<maze>.json``, one per maze)."""
+    marker = Path(out) / marker_name
     mine = json.loads(json.dumps(settings or {}))  # tuples and lists compare equal once both went through JSON
     if marker.is_file():
         old = json.loads(marker.read_text())
