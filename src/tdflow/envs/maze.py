@@ -24,6 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np  # noqa: E402
 from dm_control import mujoco  # noqa: E402
+from dm_control.mujoco.wrapper.mjbindings import enums  # noqa: E402
 from dm_control.rl import control  # noqa: E402
 from dm_control.suite import base, common  # noqa: E402
 
@@ -67,6 +68,39 @@ def maze_xml(variant: str = "nogoal") -> str:
 def maze_physics(variant: str = "nogoal") -> mujoco.Physics:
     """A fresh ``dm_control.mujoco.Physics`` of the maze (suite materials/skybox from dm_control)."""
     return mujoco.Physics.from_xml_string(maze_xml(variant), common.ASSETS)
+
+
+@cache
+def wall_boxes() -> np.ndarray:
+    """The maze's walls seen from above, read from its MJCF model: ``(W, 4)`` float64 rows
+    ``(x_min, x_max, y_min, y_max)``, one per wall geom in the model's order (the 4 outer walls, then the 2 arms
+    of the cross).
+
+    A wall is a collidable geom of the world body other than the floor (a plane whose normal is vertical). A box
+    spans its world-frame extent; an outer wall is a plane (infinite for collision) drawn over its visual size,
+    so its box has zero width across its normal: a line segment.
+    """
+    physics = maze_physics()
+    physics.forward()  # the geoms' world frames
+    m, d = physics.model, physics.data
+    out = []
+    for g in range(m.ngeom):
+        if m.geom_bodyid[g] != 0 or not (m.geom_contype[g] or m.geom_conaffinity[g]):
+            continue
+        rot = d.geom_xmat[g].reshape(3, 3)
+        size = np.array(m.geom_size[g], dtype=np.float64)
+        if m.geom_type[g] == enums.mjtGeom.mjGEOM_PLANE:
+            if abs(rot[2, 2]) > 0.5:  # the floor
+                continue
+            size[2] = 0.0  # a plane has no thickness
+        elif m.geom_type[g] != enums.mjtGeom.mjGEOM_BOX:
+            raise TdflowError(f"maze wall geom {m.geom(g).name!r} is neither a box nor a plane; update wall_boxes")
+        half = np.abs(rot) @ size
+        x, y = d.geom_xpos[g, :2]
+        out.append((x - half[0], x + half[0], y - half[1], y + half[1]))
+    boxes = np.round(np.array(out, dtype=np.float64), 12)  # the rotations' round-off
+    boxes.flags.writeable = False
+    return boxes
 
 
 class MazeTask(base.Task):

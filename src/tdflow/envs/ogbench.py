@@ -156,6 +156,13 @@ class MazeInfo:
         ij = np.asarray(ij, dtype=np.float64)
         return np.stack([ij[..., 1] * self.unit - self.offset[0], ij[..., 0] * self.unit - self.offset[1]], -1)
 
+    def wall_boxes(self) -> np.ndarray:
+        """The walls seen from above: ``(W, 4)`` rows ``(x_min, x_max, y_min, y_max)``, one per wall cell of
+        ``maze_map`` (row-major), each the package's wall block: a ``unit`` square on the cell's centre."""
+        c = self.centre(np.argwhere(self.maze_map == 1))
+        h = self.unit / 2.0
+        return np.stack([c[:, 0] - h, c[:, 0] + h, c[:, 1] - h, c[:, 1] + h], 1)
+
     def free_cells(self) -> np.ndarray:
         """``(F, 2)`` the ``(i, j)`` of every free cell, row-major."""
         return np.argwhere(self.maze_map == 0)

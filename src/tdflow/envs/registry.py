@@ -175,6 +175,23 @@ def ghm_state(domain: str, obs: Any, physics: Any = None) -> np.ndarray:
     return np.concatenate([o, p[:, 2:7]], axis=1)
 
 
+def walls(domain: str) -> np.ndarray | None:
+    """The walls of a maze domain seen from above, from its env definition: ``(W, 4)`` rows
+    ``(x_min, x_max, y_min, y_max)`` in the GHM state's ``(x, y)`` (one per wall geom; an outer wall of the
+    point-mass maze is a segment, of zero width). None for a domain without walls (the DMC bodies).
+
+    ``maze``: :func:`tdflow.envs.maze.wall_boxes`; an OGBench point maze: its wall blocks
+    (:meth:`tdflow.envs.ogbench.MazeInfo.wall_boxes`; needs the ``ogbench`` extra).
+    """
+    if domain == "maze":
+        return maze.wall_boxes()
+    if domain in og.DOMAINS:
+        return og.maze_info(domain).wall_boxes()
+    if domain not in DOMAINS:
+        raise TdflowError(f"unknown domain {domain!r}; choose from {', '.join(DOMAINS + og.DOMAINS)}")
+    return None
+
+
 def throughput(domain: str, steps: int = 2000, seed: int = 0) -> float:
     """Simulator steps per second of ``domain`` (its first task) under uniform random actions,
     resets included; the wrapper's overhead is part of the measurement."""
