@@ -12,23 +12,28 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from tdflow.configbase import ranged
 from tdflow.errors import TdflowError
 from tdflow.models.vector_field import NetConfig
+
+LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation settings shared by every method (Algorithm 1, Table 5)."""
+    """Optimisation settings shared by every method (Algorithm 1, Table 5). Each field's range is declared
+    at the field (``configbase.ranged``) and checked when ``tdflow.train`` starts (``validation``), not here."""
 
-    steps: int = 20_000
-    batch_size: int = 256
-    lr: float = 3e-4
-    weight_decay: float = 1e-3
-    adam_betas: tuple[float, float] = (0.9, 0.999)
-    adam_eps: float = 1e-4
-    ema: float | None = None
+    steps: int = ranged(20_000)
+    batch_size: int = ranged(256)
+    lr: float = ranged(3e-4, lo=0.0)
+    """0 freezes the online weights (a test of the averages uses it)."""
+    weight_decay: float = ranged(1e-3, lo=0.0)
+    adam_betas: tuple[float, float] = ranged((0.9, 0.999), lo=0.0, hi=1.0, hi_open=True)
+    adam_eps: float = ranged(1e-4, lo=0.0, lo_open=True)
+    ema: float | None = ranged(None, lo=0.0, hi=1.0, lo_open=True)
     """Target-network rate ``1 - zeta``. ``None`` = :func:`auto_ema` (tied to ``steps`` and ``gamma``)."""
-    ema_final: float | None = None
+    ema_final: float | None = ranged(None, lo=0.0, hi=1.0, lo_open=True)
     """Target-rate decay: the rate falls geometrically from ``ema`` at the first step to ``ema_final`` at the
     last (:func:`ema_factor`); ``None`` keeps it constant. Fast early turnovers, precise late fits."""
     amp: str = "auto"
@@ -43,24 +48,24 @@ class TrainConfig:
     needs a C++ compiler, else training falls back to eager with a warning. See docs/performance.md."""
     normalize: bool = True
     """Standardise states per dimension with the data's mean/std (§9 item 17); undone on output."""
-    lr_schedule: str = "constant"
+    lr_schedule: str = ranged("constant", choices=LR_SCHEDULES)
     """``"constant"`` or ``"cosine"``: after ``lr_warmup`` the rate decays as a half cosine from ``lr`` to
     ``lr_final * lr`` at the last step (see docs/methods.md for what it measured)."""
-    lr_warmup: float = 0.0
+    lr_warmup: float = ranged(0.0, lo=0.0, hi=1.0, hi_open=True)
     """Fraction of the steps over which the rate rises linearly from ``lr / (warm-up steps)`` to ``lr``."""
-    lr_final: float = 0.0
+    lr_final: float = ranged(0.0, lo=0.0, hi=1.0)
     """With ``lr_schedule="cosine"``: the last step's rate as a fraction of ``lr``."""
-    sample_ema: float | None = None
+    sample_ema: float | None = ranged(None, lo=0.0, hi=1.0, lo_open=True)
     """Rate of a Polyak average of the online weights, kept beside the target network and used by the
     returned GHM for sampling and densities (``None``: the online weights themselves). The TD target keeps
     its own rate ``ema``; this average never feeds back into training."""
-    horizon_warmup: float = 0.0
+    horizon_warmup: float = ranged(0.0, lo=0.0, hi=1.0)
     """Horizon curriculum: over this fraction of the steps the training discount ``gamma_t`` grows so that
     the effective horizon ``1/(1-gamma_t)`` rises linearly from ``1/(1-gamma_start)`` to ``1/(1-gamma)``
     (0 = off, train at ``gamma`` throughout). gamma-models burn in faster at a short horizon."""
-    gamma_start: float = 0.9
-    log_every: int = 200
-    checkpoint_every: int = 0
+    gamma_start: float = ranged(0.9, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    log_every: int = ranged(200)
+    checkpoint_every: int = ranged(0, lo=0)
     """Save a checkpoint every N steps (0 = only at the end) when a checkpoint path is given."""
     net: NetConfig = field(default_factory=NetConfig)
 
@@ -75,9 +80,6 @@ def lr_factor(schedule: str, step: int, steps: int, warmup: float, final: float)
         return 1.0
     q = (step - n_warm) / max(1, steps - 1 - n_warm)
     return final + (1.0 - final) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, q)))
-
-
-LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")
 
 
 def ema_at(ema: float, ema_final: float | None, step: int, steps: int) -> float:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from tdflow.configbase import FrozenConfig, pick_preset
+from tdflow.configbase import FrozenConfig, pick_preset, ranged
 from tdflow.errors import TdflowError
 from tdflow.training.polyak import polyak_update
 
@@ -31,22 +31,22 @@ from tdflow.training.polyak import polyak_update
 class RNDConfig(FrozenConfig):
     """Hyper-parameters of the DDPG+RND explorer (defaults: URLB's ``rnd`` agent on states)."""
 
-    feature_dim: int = 50  # actor trunk width (Linear -> LayerNorm -> tanh)
-    hidden_dim: int = 1024  # actor/critic hidden width
-    rnd_hidden_dim: int = 1024  # RND predictor/target hidden width
-    rnd_rep_dim: int = 512  # RND output width
-    lr: float = 1e-4  # Adam, for actor, critic and RND predictor
-    gamma: float = 0.99  # discount of the intrinsic return
-    tau: float = 0.01  # critic target Polyak rate
-    nstep: int = 3  # n-step returns
-    batch_size: int = 1024
-    update_every_steps: int = 2  # one gradient update every this many env steps
-    num_seed_frames: int = 4000  # uniform-random actions, no updates, before this many steps
-    stddev: float = 0.2  # fixed exploration-noise std
-    stddev_clip: float = 0.3  # clip of the target-policy / actor-loss noise
-    rnd_scale: float = 1.0  # intrinsic reward scale
-    obs_clip: float = 5.0  # RND inputs: BatchNorm-normalised, then clipped to +-obs_clip
-    replay_size: int = 1_000_000  # transitions kept for sampling (most recent episodes)
+    feature_dim: int = ranged(50)  # actor trunk width (Linear -> LayerNorm -> tanh)
+    hidden_dim: int = ranged(1024)  # actor/critic hidden width
+    rnd_hidden_dim: int = ranged(1024)  # RND predictor/target hidden width
+    rnd_rep_dim: int = ranged(512)  # RND output width
+    lr: float = ranged(1e-4, lo=0.0, hi=1.0, lo_open=True)  # Adam, for actor, critic and RND predictor
+    gamma: float = ranged(0.99, lo=0.0, hi=1.0, lo_open=True, hi_open=True)  # discount of the intrinsic return
+    tau: float = ranged(0.01, lo=0.0, hi=1.0, lo_open=True)  # critic target Polyak rate
+    nstep: int = ranged(3)  # n-step returns
+    batch_size: int = ranged(1024)
+    update_every_steps: int = ranged(2)  # one gradient update every this many env steps
+    num_seed_frames: int = ranged(4000, lo=0)  # uniform-random actions, no updates, before this many steps
+    stddev: float = ranged(0.2, lo=0.0)  # fixed exploration-noise std
+    stddev_clip: float = ranged(0.3, lo=0.0)  # clip of the target-policy / actor-loss noise
+    rnd_scale: float = ranged(1.0, lo=0.0)  # intrinsic reward scale
+    obs_clip: float = ranged(5.0, lo=0.0, lo_open=True)  # RND inputs: BatchNorm-normalised, then clipped to +-obs_clip
+    replay_size: int = ranged(1_000_000)  # transitions kept for sampling (most recent episodes)
     bf16: bool = False  # bfloat16 autocast for the gradient updates (CPU AMX / GPU)
 
 

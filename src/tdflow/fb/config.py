@@ -12,8 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from tdflow.configbase import FrozenConfig
-from tdflow.errors import TdflowError, check_gamma
+from tdflow.configbase import FrozenConfig, ranged
+from tdflow.errors import TdflowError
 
 REDUCTIONS = ("min", "mean")
 
@@ -22,70 +22,43 @@ REDUCTIONS = ("min", "mean")
 class FBConfig(FrozenConfig):
     """Forward-Backward pre-training settings (Table 8 names in the comments)."""
 
-    z_dim: int = 100  # embedding dim d; z lives on the sphere of radius sqrt(d)
-    steps: int = 3_000_000  # gradient steps
-    batch_size: int = 1024
-    gamma: float = 0.98  # discount gamma (FB)
-    lr_f: float = 1e-4  # Adam LR of the forward ensemble
-    lr_b: float = 1e-4  # Adam LR of the backward net
-    lr_actor: float = 1e-4  # Adam LR of pi
-    adam_betas: tuple[float, float] = (0.9, 0.999)
-    adam_eps: float = 1e-8
-    tau: float = 0.01  # target EMA rate, 1 - 0.99
-    ortho_coef: float = 1.0  # orthonormality loss coefficient
-    goal_prob: float = 0.0  # embedding-prior goal prob.: fraction of training z = B(s) of dataset states
-    policy_noise: float = 0.2  # TD3 target policy noise std
-    noise_clip: float = 0.3  # TD3 target policy clipping
-    policy_update_freq: int = 1  # actor step every this many FB steps
-    num_forward: int = 2  # forward heads in the ensemble
-    actor_reduction: str = "min"  # ensemble reduction of F^T z for the actor ("min" = mean - std for 2 heads)
-    target_reduction: str = "mean"  # reduction of the target M-bar (FB-CPR line: no target pessimism)
-    forward_hidden: int = 1024  # F: width of the two input branches and of the trunk
-    forward_feature: int = 512  # F: output width of each input branch (phi(s, a), phi(s, z))
+    z_dim: int = ranged(100)  # embedding dim d; z lives on the sphere of radius sqrt(d)
+    steps: int = ranged(3_000_000)  # gradient steps
+    batch_size: int = ranged(1024, lo=2)  # >= 2: the loss needs off-diagonal pairs
+    gamma: float = ranged(0.98, lo=0.0, hi=1.0, lo_open=True, hi_open=True)  # discount gamma (FB)
+    lr_f: float = ranged(1e-4, lo=0.0, hi=1.0, lo_open=True)  # Adam LR of the forward ensemble
+    lr_b: float = ranged(1e-4, lo=0.0, hi=1.0, lo_open=True)  # Adam LR of the backward net
+    lr_actor: float = ranged(1e-4, lo=0.0, hi=1.0, lo_open=True)  # Adam LR of pi
+    adam_betas: tuple[float, float] = ranged((0.9, 0.999), lo=0.0, hi=1.0, hi_open=True)
+    adam_eps: float = ranged(1e-8, lo=0.0)
+    tau: float = ranged(0.01, lo=0.0, hi=1.0, lo_open=True)  # target EMA rate, 1 - 0.99
+    ortho_coef: float = ranged(1.0, lo=0.0)  # orthonormality loss coefficient
+    # embedding-prior goal prob.: fraction of training z = B(s) of dataset states
+    goal_prob: float = ranged(0.0, lo=0.0, hi=1.0)
+    policy_noise: float = ranged(0.2, lo=0.0)  # TD3 target policy noise std
+    noise_clip: float = ranged(0.3, lo=0.0)  # TD3 target policy clipping
+    policy_update_freq: int = ranged(1)  # actor step every this many FB steps
+    num_forward: int = ranged(2)  # forward heads in the ensemble
+    # ensemble reduction of F^T z for the actor ("min" = mean - std for 2 heads)
+    actor_reduction: str = ranged("min", choices=REDUCTIONS)
+    # reduction of the target M-bar (FB-CPR line: no target pessimism)
+    target_reduction: str = ranged("mean", choices=REDUCTIONS)
+    forward_hidden: int = ranged(1024)  # F: width of the two input branches and of the trunk
+    forward_feature: int = ranged(512)  # F: output width of each input branch (phi(s, a), phi(s, z))
     backward_hidden: tuple[int, ...] = (256, 256)  # B: hidden widths
-    actor_hidden: int = 1024
-    actor_feature: int = 512
-    reward_samples: int = 250_000  # reward-labelled samples for w_r (capped by the dataset size)
+    actor_hidden: int = ranged(1024)
+    actor_feature: int = ranged(512)
+    reward_samples: int = ranged(250_000)  # reward-labelled samples for w_r (capped by the dataset size)
     normalize_obs: bool = True
     # bf16 autocast of the network forward passes: True, False or "auto" (bf16 where the hardware runs it
     # faster: training.precision.resolve_amp, as for TrainConfig.amp; the model's meta["amp_resolved"] says)
     bf16: bool | str = "auto"
 
     def __post_init__(self) -> None:
-        check_gamma(self.gamma)
-        for name in ("z_dim", "steps", "batch_size", "policy_update_freq", "num_forward", "forward_hidden",
-                     "forward_feature", "actor_hidden", "actor_feature", "reward_samples"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise TdflowError(f"FBConfig.{name} must be a positive integer, got {v!r}")
-        if self.batch_size < 2:
-            raise TdflowError(f"FBConfig.batch_size must be >= 2 (the loss needs off-diagonal pairs), "
-                              f"got {self.batch_size}")
-        try:
-            hidden = tuple(int(h) for h in self.backward_hidden)
-        except (TypeError, ValueError):
-            raise TdflowError(f"FBConfig.backward_hidden must be widths, got {self.backward_hidden!r}") \
-                from None
-        if not hidden or min(hidden) < 1:
-            raise TdflowError(f"FBConfig.backward_hidden must be positive widths, "
-                              f"got {self.backward_hidden!r}")
-        object.__setattr__(self, "backward_hidden", hidden)
-        object.__setattr__(self, "adam_betas", tuple(float(b) for b in self.adam_betas))
-        for name in ("lr_f", "lr_b", "lr_actor", "tau"):
-            v = getattr(self, name)
-            if not 0.0 < float(v) <= 1.0:
-                raise TdflowError(f"FBConfig.{name} must lie in (0, 1], got {v!r}")
-        if not 0.0 <= float(self.goal_prob) <= 1.0:
-            raise TdflowError(f"FBConfig.goal_prob must lie in [0, 1], got {self.goal_prob!r}")
-        for name in ("policy_noise", "noise_clip", "ortho_coef"):
-            if float(getattr(self, name)) < 0.0:
-                raise TdflowError(f"FBConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        super().__post_init__()
+        # a value set across two types (the generic check only sees "a bool or a str")
         if self.bf16 not in (True, False, "auto") or not isinstance(self.bf16, (bool, str)):
             raise TdflowError(f"FBConfig.bf16 must be true, false or 'auto', got {self.bf16!r}")
-        for name in ("actor_reduction", "target_reduction"):
-            if getattr(self, name) not in REDUCTIONS:
-                raise TdflowError(f"FBConfig.{name} must be one of {', '.join(REDUCTIONS)}, "
-                                  f"got {getattr(self, name)!r}")
 
 
 # Table 8 per domain. The maze learning rates (F 1e-4, B 1e-6, pi 1e-6) are as the spec's table

@@ -18,6 +18,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from tdflow.configbase import check_fields, ranged
 from tdflow.errors import TdflowError
 from tdflow.methods.base import Method
 from tdflow.models.vector_field import VectorField
@@ -35,55 +36,48 @@ PAPER_FORMULATION: dict[str, Any] = {"prediction": "eps", "schedule": "linear", 
 
 @dataclass(frozen=True)
 class DiffusionConfig:
-    """DDPM/DDIM settings (Table 5 where the paper gives them)."""
+    """DDPM/DDIM settings (Table 5 where the paper gives them). Unlike the other methods' configs, the ranges
+    declared at the fields are checked at construction (they always refused a bad choice there); ``beta_min <
+    beta_max`` is checked when ``tdflow.train`` starts (``validation``)."""
 
-    beta_min: float = 0.1
-    beta_max: float = 20.0
-    num_levels: int = 1000
+    beta_min: float = ranged(0.1, lo=0.0, lo_open=True)
+    beta_max: float = ranged(20.0, lo=0.0, lo_open=True)
+    num_levels: int = ranged(1000)
     """Discretisation of the VP SDE (T)."""
-    schedule: str = "linear"
+    schedule: str = ranged("linear", choices=SCHEDULES)
     """``linear`` (the paper's VP schedule) or ``cosine`` (same end point)."""
-    prediction: str = "v"
+    prediction: str = ranged("v", choices=PREDICTIONS)
     """What the network outputs: ``eps`` (the paper's), ``v = sqrt(ab) eps - sqrt(1 - ab) x0``, or ``x0``."""
-    ddim_steps: int = 20
+    ddim_steps: int = ranged(20)
     """DDIM steps for sampling and for TD-DD's bootstrap samples (§9 item 2: 20, as Table 5; eta = 0)."""
-    spacing: str = "log-snr"
+    spacing: str = ranged("log-snr", choices=SPACINGS)
     """DDIM levels: ``uniform`` in tau (the paper's sub-grid) or evenly spaced in the log-SNR."""
-    solver_order: int = 2
+    solver_order: int = ranged(2, lo=1, hi=2)
     """1: DDIM; 2: DDIM with the second-order multistep correction (DPM-Solver++(2M)); same cost."""
-    bootstrap: str = "level"
+    bootstrap: str = ranged("level", choices=BOOTSTRAPS)
     """TD²-DD's bootstrap level. ``level``: the one-step term's level, reached by the target's reverse chain
     in ``bootstrap_steps`` steps. ``grid`` (the paper's): a uniform stop on the ``ddim_steps`` sampling grid."""
-    bootstrap_steps: int = 10
+    bootstrap_steps: int = ranged(10)
     """Steps of the target's reverse chain to the bootstrap level (``bootstrap="level"``)."""
-    pf_ode_steps: int = 20
+    pf_ode_steps: int = ranged(20)
     """Midpoint steps for the probability-flow likelihood ODE."""
-    pf_ode_spacing: str = "log-snr"
+    pf_ode_spacing: str = ranged("log-snr", choices=SPACINGS)
     """Steps of the likelihood ODE: evenly spaced in the log-SNR (the default) or in ``tau`` (``uniform``). With the
     exact noise predictor of the linear-Gaussian world, 20 uniform steps over-state the log-density by 0.042
     nats/dim, 20 log-SNR steps by 0.013 and 40 by 0.003 (docs/methods.md)."""
-    clip_x0: float | None = 6.0
+    clip_x0: float | None = ranged(6.0, lo=0.0, lo_open=True)
     """Clamp DDIM's clean-data prediction to +-clip_x0 training-data standard deviations (None = off)."""
-    loss_weight: str = "none"
+    loss_weight: str = ranged("none", choices=LOSS_WEIGHTS)
     """Per-level weight of the regression. ``none``: the plain squared error of the ``prediction`` output
     (for ``v``, the clean-data error weighted by SNR + 1). ``min-snr``: min-SNR-gamma (Hang et al., 2023),
     the clean-data error weighted by ``min(SNR, min_snr_gamma)``, whatever the parametrisation."""
-    min_snr_gamma: float = 5.0
+    min_snr_gamma: float = ranged(5.0, lo=0.0, lo_open=True)
     """The truncation of ``loss_weight="min-snr"``."""
 
     def __post_init__(self) -> None:
-        for name, value, allowed in (("schedule", self.schedule, SCHEDULES), ("prediction", self.prediction, PREDICTIONS),
-                                     ("spacing", self.spacing, SPACINGS), ("bootstrap", self.bootstrap, BOOTSTRAPS),
-                                     ("loss_weight", self.loss_weight, LOSS_WEIGHTS),
-                                     ("pf_ode_spacing", self.pf_ode_spacing, SPACINGS)):
-            if value not in allowed:
-                raise TdflowError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
-        if not self.min_snr_gamma > 0:
-            raise TdflowError(f"min_snr_gamma must be > 0, got {self.min_snr_gamma!r}")
-        if self.solver_order not in (1, 2):
-            raise TdflowError(f"solver_order must be 1 or 2, got {self.solver_order!r}")
-        if self.spacing == "log-snr" and isinstance(self.ddim_steps, int) and self.ddim_steps < 2:
-            raise TdflowError(f"ddim_steps must be >= 2 with log-snr spacing, got {self.ddim_steps}")
+        check_fields(self)
+        if self.spacing == "log-snr" and self.ddim_steps < 2:
+            raise TdflowError(f"DiffusionConfig.ddim_steps must be >= 2 with log-snr spacing, got {self.ddim_steps}")
 
     @property
     def schedule_obj(self) -> VPSchedule:

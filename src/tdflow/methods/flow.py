@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from tdflow.configbase import ranged
 from tdflow.methods.base import Method
 from tdflow.models.vector_field import VectorField
 from tdflow.paths.affine import get_path
@@ -15,15 +16,15 @@ from tdflow.paths.solvers import VelocityFn, midpoint, ode_log_prob
 
 @dataclass(frozen=True)
 class FlowConfig:
-    """Flow-matching settings (Table 5)."""
+    """Flow-matching settings (Table 5); the ranges are checked when ``tdflow.train`` starts (``validation``)."""
 
     path: str = "linear"
     """Probability path: ``"linear"`` (conditional OT, sigma_min = 0) or ``"cosine"`` (curved ablation)."""
-    train_ode_steps: int = 10
+    train_ode_steps: int = ranged(10)
     """Midpoint steps for the bootstrap integration during training (dt = 0.1)."""
-    eval_ode_steps: int = 10
+    eval_ode_steps: int = ranged(10)
     """Midpoint steps for sampling and for the likelihood ODE (dt = 0.1)."""
-    time_power: float = 1.0
+    time_power: float = ranged(1.0, lo=0.0, lo_open=True)
     """Training flow times ``t = u ** (1 / time_power)``, ``u ~ U[0, 1)``: density ``p t^(p-1)``. 1 is the
     paper's uniform times; ``p > 1`` weights the regression towards ``t -> 1``, where a thin target's field
     is steep. Any positive density keeps the minimiser (the marginal field at every t)."""

@@ -13,18 +13,21 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from tdflow.configbase import ranged
 from tdflow.methods.base import Batch, Context, Method, register, td_mix
 from tdflow.models.generative import ResMLP
 
 
 @dataclass(frozen=True)
 class GANConfig:
-    penalty_start: float = 0.05
+    """TD-GAN settings (Table 7); the ranges are checked when ``tdflow.train`` starts (``validation``)."""
+
+    penalty_start: float = ranged(0.05, lo=0.0)
     """R1 + R2 coefficient at the start of training (decays linearly)."""
-    penalty_end: float = 0.005
-    beta2_start: float = 0.9
+    penalty_end: float = ranged(0.005, lo=0.0)
+    beta2_start: float = ranged(0.9, lo=0.0, hi=1.0, hi_open=True)
     """Adam beta2 at the start (increases linearly)."""
-    beta2_end: float = 0.99
+    beta2_end: float = ranged(0.99, lo=0.0, hi=1.0, hi_open=True)
 
 
 def _lerp(a: float, b: float, p: float) -> float:

@@ -14,13 +14,16 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from tdflow.configbase import ranged
 from tdflow.methods.base import Batch, Context, Method, register, td_mix
 from tdflow.models.generative import ResMLP
 
 
 @dataclass(frozen=True)
 class VAEConfig:
-    beta: float = 0.5
+    """TD-VAE settings (Table 6); the ranges are checked when ``tdflow.train`` starts (``validation``)."""
+
+    beta: float = ranged(0.5, lo=0.0)
     """Weight of the KL term."""
     min_log_std: float = -7.0
     """Floor on the decoder's log standard deviation (keeps the likelihood bounded)."""

@@ -21,28 +21,30 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from tdflow.configbase import ranged
 from tdflow.models.activations import Mish
 from tdflow.models.embeddings import TimeEmbedding, mlp
 
 
 @dataclass(frozen=True)
 class NetConfig:
-    """Network sizes. Defaults are the single-policy paper values (Table 5)."""
+    """Network sizes. Defaults are the single-policy paper values (Table 5). The widths are non-empty tuples of
+    positive ints; the ranges are checked when ``tdflow.train`` starts (``validation``), not here."""
 
     widths: tuple[int, ...] = (512, 512, 512)
     """Block widths of the encoder stages (mirrored in the decoder)."""
     cond_widths: tuple[int, ...] = (512, 512, 512)
     """Widths of the conditioning-encoder MLP."""
-    time_freq_dim: int = 256
-    """Sinusoidal time-embedding dimension."""
+    time_freq_dim: int = ranged(256)
+    """Sinusoidal time-embedding dimension (even: ``validation`` checks it)."""
     time_widths: tuple[int, ...] = (256, 256)
     """Time-embedding MLP widths."""
-    x_fourier: int = 0
+    x_fourier: int = ranged(0, lo=0)
     """Random Fourier features of the state input ``x_t`` (vector fields only): 0 = the paper's linear input
     layer; ``m > 0`` feeds ``[x, sin(2 pi x B), cos(2 pi x B)]`` with a fixed ``B ~ N(0, x_fourier_scale^2)`` of
     shape ``(d, m)`` (Tancik et al. 2020: an MLP on raw low-dimensional coordinates is slow to fit sharp,
     thin structure, e.g. a policy's path through a maze)."""
-    x_fourier_scale: float = 1.0
+    x_fourier_scale: float = ranged(1.0, lo=0.0, lo_open=True)
     """Standard deviation of the frequencies ``B``, in cycles per unit of the normalised state."""
 
 

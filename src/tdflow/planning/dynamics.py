@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tdflow.configbase import FrozenConfig, pick_preset
+from tdflow.configbase import FrozenConfig, pick_preset, ranged
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.models.activations import mish
@@ -51,33 +51,23 @@ VERSION = "1"
 class DynamicsConfig(FrozenConfig):
     """Training and architecture of the one-step model (defaults = the ``paper`` preset)."""
 
-    steps: int = 500_000
+    steps: int = ranged(500_000)
     """Gradient steps (the paper gives none; see docs/mppi.md)."""
-    batch_size: int = 1024
+    batch_size: int = ranged(1024)
     hidden: tuple[int, ...] = (512, 512, 512)
     """One residual block per entry; all entries must be equal (the residual adds h to itself)."""
-    ensemble: int = 1
+    ensemble: int = ranged(1)
     """Number of independently trained members; ``predict`` averages them."""
-    lr: float = 1e-4
-    weight_decay: float = 1e-3
-    adam_eps: float = 1e-4
+    lr: float = ranged(1e-4, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    weight_decay: float = ranged(1e-3, lo=0.0)
+    adam_eps: float = ranged(1e-4, lo=0.0)
     lr_decay: bool = False
     """Cosine-decay the learning rate to 0 over ``steps`` (off for the paper preset, as Table 5)."""
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "ensemble"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise TdflowError(f"DynamicsConfig.{name} must be a positive integer, got {v!r}")
-        hidden = tuple(self.hidden) if isinstance(self.hidden, (tuple, list)) else ()
-        if not hidden or any(int(h) < 1 for h in hidden) or len(set(int(h) for h in hidden)) != 1:
+        super().__post_init__()
+        if len(set(self.hidden)) != 1:
             raise TdflowError(f"DynamicsConfig.hidden must be equal positive widths, got {self.hidden!r}")
-        object.__setattr__(self, "hidden", tuple(int(h) for h in hidden))
-        if not 0.0 < float(self.lr) < 1.0:
-            raise TdflowError(f"DynamicsConfig.lr must lie in (0, 1), got {self.lr!r}")
-        for name in ("weight_decay", "adam_eps"):
-            if float(getattr(self, name)) < 0.0:
-                raise TdflowError(f"DynamicsConfig.{name} must be >= 0, got {getattr(self, name)!r}")
 
 
 # paper: the field's width and depth (512 x 3), batch 1024 and Table 5's optimiser; steps assumed.

@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from tdflow.configbase import FrozenConfig, pick_preset
+from tdflow.configbase import FrozenConfig, pick_preset, ranged
 from tdflow.envs import domain_of, make, reward_fn
 from tdflow.errors import TdflowError
 from tdflow.planning.base import FBLike, GHMLike
-from tdflow.planning.candidates import check_kind, draw_candidates, project_w_r
+from tdflow.planning.candidates import CANDIDATE_KINDS, draw_candidates, project_w_r
 from tdflow.planning.latency import latency_summary
 from tdflow.policies.base import Policy
 
@@ -42,60 +42,35 @@ RewardFn = Callable[[torch.Tensor], Any]
 class CandidateConfig(FrozenConfig):
     """What every candidate planner shares (the GPI presets below set all of it)."""
 
-    num_candidates: int = 256
+    num_candidates: int = ranged(256)
     """``K``: candidates per planning step, ``w_r`` included (paper: 256 = w_r + 255 draws)."""
-    candidates: str = "train"
+    candidates: str = ranged("train", choices=CANDIDATE_KINDS, what="the candidate distribution D(W)")
     """D(W): ``random``, ``local`` or ``train`` (paper Fig. 3 reports all three)."""
-    local_scale: float = 1.0
+    local_scale: float = ranged(1.0, lo=0.0, lo_open=True)
     """σ of the ``local`` perturbation ``project(w_r + U[−σ, σ]^d)`` (not given by the paper)."""
     redraw: bool = True
     """Draw fresh candidates at every planning step (True) or once per episode (False)."""
-    replan_every: int = 1
+    replan_every: int = ranged(1)
     """Plan every this many env steps and hold ``z*`` in between (the paper plans every step)."""
-    episodes: int = 100
+    episodes: int = ranged(100)
     """Evaluation episodes of 1,000 steps (paper: 100)."""
-    ode_steps: int | None = None
+    ode_steps: int | None = ranged(None)
     """GHM sampling steps; ``None`` = the method's default (10 midpoint steps, dt = 0.1, Table 5)."""
-    chunk: int | None = None
+    chunk: int | None = ranged(None)
     """Most GHM rows (conditions × samples) per network call; ``None`` = :func:`default_chunk`."""
-    reward_samples: int = 250_000
+    reward_samples: int = ranged(250_000)
     """Reward-labelled transitions for ``w_r = E[B(S') R]`` (Table 8; capped by the dataset)."""
-
-    def __post_init__(self) -> None:
-        for name in ("num_candidates", "replan_every", "episodes", "reward_samples"):
-            _positive_int(self, name)
-        if self.chunk is not None:
-            _positive_int(self, "chunk")
-        check_kind(self.candidates)
-        if not float(self.local_scale) > 0.0:
-            raise TdflowError(f"{type(self).__name__}.local_scale must be > 0, got {self.local_scale!r}")
-        if self.ode_steps is not None:
-            _positive_int(self, "ode_steps")
-        if not isinstance(self.redraw, bool):
-            raise TdflowError(f"{type(self).__name__}.redraw must be True or False, got {self.redraw!r}")
-
-
-def _positive_int(cfg: Any, name: str) -> None:
-    v = getattr(cfg, name)
-    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-        raise TdflowError(f"{type(cfg).__name__}.{name} must be a positive integer, got {v!r}")
 
 
 @dataclass(frozen=True)
 class GPIConfig(CandidateConfig):
     """GHM-GPI settings; defaults are the paper's (256 candidates × 128 samples, every step)."""
 
-    num_samples: int = 128
+    num_samples: int = ranged(128)
     """``M``: GHM samples per candidate (paper: 128)."""
     common_noise: bool = False
     """Score all candidates of a state with the same ``M`` GHM source-noise draws (common random numbers;
     beyond the paper, which does not say; see :func:`ghm_values`)."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _positive_int(self, "num_samples")
-        if not isinstance(self.common_noise, bool):
-            raise TdflowError(f"GPIConfig.common_noise must be True or False, got {self.common_noise!r}")
 
 
 # ``cpu``: sized from the measured cost of the ``cpu``-preset GHM (SMALL_NET) on one core of the project

@@ -34,9 +34,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from tdflow.configbase import FrozenConfig, pick_preset
+from tdflow.configbase import FrozenConfig, pick_preset, ranged
 from tdflow.envs import make, reward_fn
-from tdflow.errors import TdflowError, check_gamma
+from tdflow.errors import TdflowError
 from tdflow.planning.base import DynamicsLike
 from tdflow.planning.latency import latency_summary
 from tdflow.policies.base import Policy
@@ -50,44 +50,35 @@ LOCOMOTION_HORIZON = 32
 class MPPIConfig(FrozenConfig):
     """MPPI settings (defaults = the ``paper`` preset)."""
 
-    horizon: int | None = None
+    horizon: int | None = ranged(None)
     """Planning horizon H; None: 128 for the maze, 32 for the other domains (paper §6.4)."""
-    num_candidates: int = 256
-    num_rounds: int = 10
-    num_elites: int = 64
-    temperature: float = 0.5
+    num_candidates: int = ranged(256)
+    num_rounds: int = ranged(10)
+    num_elites: int = ranged(64)
+    temperature: float = ranged(0.5, lo=0.0, lo_open=True)
     """Softmax temperature over the elites, in units of their return std (see the module docstring)."""
-    gamma: float = 0.99
-    init_std: float = 1.0
+    gamma: float = ranged(0.99, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    init_std: float = ranged(1.0, lo=0.0, lo_open=True)
     """σ at the start of every planning step (the mean is warm-started; the std is not)."""
-    min_std: float = 0.05
-    max_std: float = 1.0
-    replan_every: int = 1
+    min_std: float = ranged(0.05, lo=0.0, lo_open=True)
+    max_std: float = ranged(1.0, lo=0.0, lo_open=True)
+    replan_every: int = ranged(1)
     """Plan every this many env steps and execute the planned means in between (1 = MPC)."""
     include_mean: bool = True
     """Candidate 0 of every round is the current mean, so a round never loses the best-so-far mean."""
 
     def __post_init__(self) -> None:
-        check_gamma(self.gamma)
-        for name in ("num_candidates", "num_rounds", "num_elites", "replan_every"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise TdflowError(f"MPPIConfig.{name} must be a positive integer, got {v!r}")
-        if self.horizon is not None and (isinstance(self.horizon, bool) or not isinstance(self.horizon, int)
-                                         or self.horizon < 1):
-            raise TdflowError(f"MPPIConfig.horizon must be a positive integer or None, got {self.horizon!r}")
+        super().__post_init__()
         if self.num_elites > self.num_candidates:
             raise TdflowError(f"MPPIConfig.num_elites ({self.num_elites}) exceeds num_candidates "
                               f"({self.num_candidates})")
         if self.horizon is not None and self.replan_every > self.horizon:
             raise TdflowError(f"MPPIConfig.replan_every ({self.replan_every}) exceeds horizon "
                               f"({self.horizon})")
-        if not float(self.temperature) > 0.0:
-            raise TdflowError(f"MPPIConfig.temperature must be > 0, got {self.temperature!r}")
-        if not 0.0 < float(self.min_std) <= float(self.max_std):
-            raise TdflowError(f"MPPIConfig: need 0 < min_std <= max_std, got {self.min_std!r}, "
+        if not self.min_std <= self.max_std:
+            raise TdflowError(f"MPPIConfig: need min_std <= max_std, got {self.min_std!r}, "
                               f"{self.max_std!r}")
-        if not float(self.min_std) <= float(self.init_std) <= float(self.max_std):
+        if not self.min_std <= self.init_std <= self.max_std:
             raise TdflowError(f"MPPIConfig.init_std must lie in [min_std, max_std], got {self.init_std!r}")
 
     def horizon_for(self, domain: str) -> int:

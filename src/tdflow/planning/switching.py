@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tdflow.configbase import pick_preset
+from tdflow.configbase import pick_preset, ranged
 from tdflow.envs import reward_fn
 from tdflow.errors import TdflowError, check_gamma
 from tdflow.planning.base import FBLike, GHMLike
@@ -36,7 +36,6 @@ from tdflow.planning.gpi import (
     CandidateConfig,
     CandidatePlanner,
     RewardFn,
-    _positive_int,
     check_ghm,
     default_chunk,
     policy_samples,
@@ -107,16 +106,11 @@ def switching_q(obs: torch.Tensor, z1: torch.Tensor, z2: torch.Tensor, draw_swit
 class SwitchingConfig(CandidateConfig):
     """Switching-GPI settings: ``K`` candidates give ``K × K`` pairs (diagonal = the plain policies)."""
 
-    num_candidates: int = 16
-    num_outer: int = 16
+    num_candidates: int = ranged(16)
+    num_outer: int = ranged(16)
     """``N``: samples of ``m^{z1}_{γβ}`` per ``z1`` (outer level)."""
-    num_inner: int = 8
+    num_inner: int = ranged(8)
     """``M``: samples of ``m^{z2}_γ`` per outer point and ``z2`` (inner level)."""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _positive_int(self, "num_outer")
-        _positive_int(self, "num_inner")
 
     def samples_per_step(self) -> int:
         """GHM samples per state and planning step: ``K·N`` outer + ``K·N·K·M`` inner."""

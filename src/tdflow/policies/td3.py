@@ -31,8 +31,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from tdflow.configbase import FrozenConfig, pick_preset
-from tdflow.errors import TdflowError, check_gamma
+from tdflow.configbase import FrozenConfig, pick_preset, ranged
+from tdflow.errors import TdflowError
 from tdflow.models.ensemble import EnsembleLinear
 from tdflow.progress import progress_bar
 from tdflow.training.logging import Logger, make_logger
@@ -43,35 +43,18 @@ from tdflow.training.polyak import polyak_update
 class TD3Config(FrozenConfig):
     """TD3(+BC) hyper-parameters (defaults: Fujimoto et al. 2018 / Fujimoto & Gu 2021)."""
 
-    steps: int = 1_000_000  # gradient steps of the critic
-    batch_size: int = 256
+    steps: int = ranged(1_000_000)  # gradient steps of the critic
+    batch_size: int = ranged(256)
     hidden: tuple[int, ...] = (256, 256)  # MLP widths of actor and of each critic
-    lr_actor: float = 3e-4
-    lr_critic: float = 3e-4
-    gamma: float = 0.99
-    tau: float = 0.005  # Polyak rate of the target networks
-    policy_noise: float = 0.2  # std of the target-policy smoothing noise
-    noise_clip: float = 0.5
-    policy_delay: int = 2  # actor/target update every this many critic steps
-    alpha_bc: float = 0.4  # weight of the BC term; 0 = plain TD3 (1/alpha of Fujimoto & Gu)
+    lr_actor: float = ranged(3e-4, lo=0.0, hi=1.0, lo_open=True)
+    lr_critic: float = ranged(3e-4, lo=0.0, hi=1.0, lo_open=True)
+    gamma: float = ranged(0.99, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    tau: float = ranged(0.005, lo=0.0, hi=1.0, lo_open=True)  # Polyak rate of the target networks
+    policy_noise: float = ranged(0.2, lo=0.0)  # std of the target-policy smoothing noise
+    noise_clip: float = ranged(0.5, lo=0.0)
+    policy_delay: int = ranged(2)  # actor/target update every this many critic steps
+    alpha_bc: float = ranged(0.4, lo=0.0)  # weight of the BC term; 0 = plain TD3 (1/alpha of Fujimoto & Gu)
     normalize_obs: bool = True
-
-    def __post_init__(self) -> None:
-        check_gamma(self.gamma)
-        for name in ("steps", "batch_size", "policy_delay"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise TdflowError(f"TD3Config.{name} must be a positive integer, got {v!r}")
-        if not self.hidden or any(int(h) < 1 for h in self.hidden):
-            raise TdflowError(f"TD3Config.hidden must be positive widths, got {self.hidden!r}")
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
-        for name in ("lr_actor", "lr_critic", "tau"):
-            v = getattr(self, name)
-            if not 0.0 < float(v) <= 1.0:
-                raise TdflowError(f"TD3Config.{name} must lie in (0, 1], got {v!r}")
-        for name in ("policy_noise", "noise_clip", "alpha_bc"):
-            if float(getattr(self, name)) < 0.0:
-                raise TdflowError(f"TD3Config.{name} must be >= 0, got {getattr(self, name)!r}")
 
 
 # "paper": the TD3 / TD3+BC reference scale (1M steps, batch 256, 256-256 MLPs), since the paper gives
