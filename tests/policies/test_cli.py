@@ -35,9 +35,12 @@ def test_train_policy_cli(exorl_dir, tmp_path, capsys) -> None:
                "--hidden", "16,16", "--episodes", "2", "--out", str(out), "--json", str(js), "--no-progress"])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "TD3" in text and "random" in text and "±" in text
+    assert "TD3" in text and "random" in text and "±" in text and "scripted" in text
     res = json.loads(js.read_text())
     assert len(res["td3_returns"]) == 2 and len(res["random_returns"]) == 2
+    # maze tasks also report the scripted controller on the same starts (it holds the top-left goal)
+    assert len(res["scripted_returns"]) == 2 and res["scripted_mean"] > 900.0
+    assert res["td3_over_scripted"] == pytest.approx(res["td3_mean"] / res["scripted_mean"])
     from tdflow.policies import load_policy
 
     pol = load_policy(out, task="maze-reach_top_left")

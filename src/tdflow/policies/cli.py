@@ -5,7 +5,8 @@ Example::
     tdflow train-policy maze-loop --data datasets/maze/rnd --preset cpu --out policies/maze-loop.safetensors
 
 After training it prints the policy's return over ``--episodes`` simulator episodes next to a uniform
-random policy's return on the same start states (mean ± std).
+random policy's return on the same start states (mean ± std), and for a maze task the scripted
+controller's (:mod:`tdflow.policies.scripted`) with TD3's mean as a percentage of it.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from tdflow.envs import domain_of, make
 from tdflow.errors import TdflowError
 from tdflow.policies.base import RandomPolicy
 from tdflow.policies.evaluate import evaluate_return, format_returns
+from tdflow.policies.scripted import ScriptedMazePolicy
 from tdflow.policies.td3 import preset
 from tdflow.policies.train import load_offline, train_policy
 from tdflow.training.logging import Logger, add_logging_arguments, log_dir_beside
@@ -105,8 +107,15 @@ def run(args: argparse.Namespace) -> int:
         r_td3 = evaluate_return(policy, args.task, args.episodes, seed=args.eval_seed)
         r_rand = evaluate_return(RandomPolicy(spec.action_dim, seed=args.seed), args.task, args.episodes,
                                  seed=args.eval_seed)
+        scripted = ""
+        if domain == "maze":
+            r_scr = evaluate_return(ScriptedMazePolicy(args.task), args.task, args.episodes, seed=args.eval_seed)
+            share = 100.0 * float(np.mean(r_td3)) / float(np.mean(r_scr))
+            scripted = f"scripted {format_returns(r_scr)} (TD3 = {share:.0f} % of it)   "
+            result.update(scripted_returns=r_scr.tolist(), scripted_mean=float(np.mean(r_scr)),
+                          td3_over_scripted=share / 100.0)
         print(f"return over {args.episodes} episodes (env seeds {args.eval_seed}..):  "
-              f"TD3 {format_returns(r_td3)}   random {format_returns(r_rand)}   "
+              f"TD3 {format_returns(r_td3)}   random {format_returns(r_rand)}   {scripted}"
               f"({time.perf_counter() - t0:.0f} s)")
         result.update(td3_returns=r_td3.tolist(), random_returns=r_rand.tolist(),
                       td3_mean=float(np.mean(r_td3)), random_mean=float(np.mean(r_rand)))
