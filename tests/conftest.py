@@ -7,6 +7,9 @@ import pytest
 import torch
 
 os.environ.setdefault("MUJOCO_GL", "disable")
+# Ray workers (the tests' own ray.init, `ray start` clusters) at the test's priority rather than Ray's default
+# niceness 15, under which a loaded machine starves them past the kill tests' watch timeouts.
+os.environ.setdefault("RAY_worker_niceness", str(os.nice(0)))
 # The caches that default to the home folder (~/.cache/tdflow: ground truths, read-only datasets' arrays) or to
 # the working directory (runs/cache) go to a folder of this test process instead, so that no test reads
 # what an earlier run left there and the pytest-xdist workers of `make test` never share a cache.
@@ -50,3 +53,28 @@ def _write_random_exorl(folder, task: str, episodes: int, seed: int = 0) -> None
 def write_random_exorl():
     """The writer of :func:`_write_random_exorl` (a fixture, so test packages share it without imports)."""
     return _write_random_exorl
+
+
+# The slowest test files, slowest first (per-file times of `make test`, measured 2026-12-17). `make test` hands
+# whole files to its 2 pytest-xdist workers in collection order (--dist loadfile), so a slow file collected
+# last runs alone at the end while the other worker idles; starting with the slowest files leaves only short
+# ones for the end (longest-processing-time-first scheduling). The order changes when tests run, not what runs.
+SLOW_FILES_FIRST = (
+    "tests/planning/test_study.py",
+    "tests/runs/test_executors.py",
+    "tests/runs/test_study_executors.py",
+    "tests/gradvar/test_theory.py",
+    "tests/test_cli_polish.py",
+    "tests/core/test_smoke.py",
+    "tests/experiments/test_runner.py",
+    "tests/data/test_demo.py",
+    "tests/planning/test_plan_cli.py",
+    "tests/bench/test_sampler.py",
+    "tests/bench/test_accuracy.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {path: i for i, path in enumerate(SLOW_FILES_FIRST)}
+    root = str(config.rootpath)
+    items.sort(key=lambda item: rank.get(os.path.relpath(str(item.path), root), len(rank)))  # stable sort

@@ -23,3 +23,11 @@ def test_registered_markers_are_used():
     assert registered <= used, f"markers registered but used by no test: {sorted(registered - used)}"
     deselected = set(re.findall(r"not ([a-z_]+)", opts["addopts"]))
     assert deselected <= registered, f"addopts deselects unregistered markers: {sorted(deselected - registered)}"
+
+
+def test_the_slow_files_listed_first_exist():
+    """tests/conftest.py's scheduling list names files that exist (a renamed file would drop out silently)."""
+    from tests.conftest import SLOW_FILES_FIRST
+
+    missing = [p for p in SLOW_FILES_FIRST if not (ROOT / p).is_file()]
+    assert not missing and len(set(SLOW_FILES_FIRST)) == len(SLOW_FILES_FIRST), missing

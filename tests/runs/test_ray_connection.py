@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from tdflow.runs import executors
-from tdflow.runs.executors import RayExecutor, close_executors
+from tdflow.runs.executors import RAY_NICENESS, RayExecutor, close_executors
 
 
 class FakeRay(types.ModuleType):
@@ -76,3 +76,19 @@ def test_the_command_closes_its_connection(fake_ray: FakeRay, monkeypatch: pytes
     monkeypatch.setattr(cli, "_main", command)
     assert cli.main([]) == 0
     assert fake_ray.inits == ["10.0.0.1:6379"] and fake_ray.shutdowns == 1 and not fake_ray.up
+
+
+def test_a_local_instance_runs_its_rows_at_the_drivers_priority(fake_ray: FakeRay,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    monkeypatch.delenv(RAY_NICENESS, raising=False)
+    RayExecutor(address="10.0.0.1:6379")._init()  # a cluster's workers: as its raylets were started
+    assert RAY_NICENESS not in os.environ
+    close_executors()
+    RayExecutor()._init()  # a local instance started here: Ray's default would be niceness 15
+    assert os.environ.get(RAY_NICENESS) == str(os.nice(0))
+    close_executors()
+    monkeypatch.setenv(RAY_NICENESS, "7")  # the user's choice stands
+    RayExecutor()._init()
+    assert os.environ.get(RAY_NICENESS) == "7"

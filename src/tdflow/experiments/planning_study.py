@@ -151,7 +151,8 @@ def _presets() -> dict[tuple[str, str], StudyPreset]:
             data=DataSpec(steps=2000, preset="cpu"),
             fb_preset="tiny", fb_overrides=(), ghm_preset="tiny", ghm_overrides=(("steps", 20),),
             switch_overrides=(("steps", 20),),
-            dynamics_preset="tiny", planner_preset="tiny", planner_overrides=(), mppi_preset="tiny", episodes=1,
+            dynamics_preset="tiny", planner_preset="tiny", planner_overrides=(("replan_every", 25),),
+            mppi_preset="tiny", episodes=1,
             note="tiny test scale: numbers are meaningless")
     return out
 

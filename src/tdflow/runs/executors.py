@@ -241,6 +241,11 @@ class RayExecutor:
             raise TdflowError("--executor ray needs Ray: pip install 'tdflow[ray]'") from None
         if ray.is_initialized():
             return ray
+        if self.address is None:
+            # Ray runs its workers at niceness 15 by default, so the rows of a local instance (this command's
+            # whole work) would yield to everything else on the machine, even to the driver waiting on them.
+            # They run at the driver's priority instead, unless the user set RAY_worker_niceness.
+            os.environ.setdefault(RAY_NICENESS, str(os.nice(0)))
         try:
             # "local": a new instance of its own, even where `ray start` left one this process could join
             ray.init(address=self.address or "local", include_dashboard=False, log_to_driver=True,
@@ -281,6 +286,9 @@ class RayExecutor:
             on_result(result)
         return results
 
+
+# Ray's variable for its workers' niceness (spelt as Ray's config names are, in lower case).
+RAY_NICENESS = "RAY_worker_niceness"
 
 # The Ray executors whose connection is open (at most one: Ray connects a process once).
 _CONNECTED: list[RayExecutor] = []
