@@ -51,3 +51,28 @@ def test_run_list_with_seeds_tasks_and_methods(capsys):
     assert main([*base, "--seeds", "2-0"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--seeds" in err and "runs backwards" in err and "\n" not in err
+
+
+@pytest.mark.parametrize("argv", [["run", "table1"], ["bench", "quality"], ["bench", "ogbench"],
+                                  ["gpi-study", "maze"]])
+def test_every_command_with_seeds_takes_lists_and_ranges(argv, capsys):
+    import importlib
+
+    from tdflow.cli import COMMANDS
+
+    parser = argparse.ArgumentParser(prog=f"tdflow {argv[0]}")  # as tdflow.cli.main builds it
+    importlib.import_module(COMMANDS[argv[0]][0]).add_arguments(parser)
+    assert parser.parse_args([*argv[1:], "--seeds", "0-2,5"]).seeds == (0, 1, 2, 5)
+    assert parser.parse_args([*argv[1:], "--seeds", "3"]).seeds == (0, 1, 2)  # the count form
+    with pytest.raises(SystemExit):
+        parser.parse_args([*argv[1:], "--seeds", "2-0"])
+    assert "runs backwards" in capsys.readouterr().err
+
+
+def test_the_planning_study_runs_the_seeds_given(tmp_path):
+    from tdflow.experiments import planning_study as study
+
+    p = study.get_study_preset("maze", "tiny")
+    with pytest.raises(TdflowError, match="--seeds"):
+        study.run_study(p, tmp_path / "run", tmp_path / "cache", seeds=[1, 1])
+    assert not (tmp_path / "cache").exists()  # refused before any work

@@ -25,18 +25,21 @@ import csv
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from tdflow.cliargs import seed_list
 from tdflow.devices import resolve_device
 from tdflow.envs.ogbench import require_ogbench
 from tdflow.errors import TdflowError
 from tdflow.experiments.presets import OGBENCH_MAZES, ExperimentPreset, get_preset, ogbench_tasks
 from tdflow.experiments.report import load_rows
 from tdflow.experiments.rows import Prepared, RowJob, RowKey, run_row
+from tdflow.experiments.runner import seed_range
 from tdflow.experiments.stats import bootstrap_ci
 from tdflow.methods import METHODS as METHODS_ALL
 from tdflow.policies import load_policy
@@ -59,7 +62,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=SCALES, default="cpu", help="cpu (default), paper or tiny (tests)")
     parser.add_argument("--maze", choices=tuple(MAZE_EXPERIMENTS), default="medium",
                         help="which OGBench point maze: medium (default) or large")
-    parser.add_argument("--seeds", type=int, default=None, help="seeds 0..N-1 (default: the preset's, 3)")
+    parser.add_argument("--seeds", type=seed_list, default=None, metavar="N|a,b|a-b",
+                        help="N: seeds 0..N-1; or the seeds themselves, e.g. 3,4 or 0-2 or 0-2,7 (default: the "
+                             "preset's, 3)")
     parser.add_argument("--methods", default=",".join(METHODS), help="comma list of GHM methods (default td2-cfm,td-cfm)")
     parser.add_argument("--out", default=None,
                         help="run folder (default runs/ogbench-<preset>, for the large maze runs/ogbench-large-<preset>)")
@@ -94,8 +99,8 @@ def record_preset(out: Path, preset: ExperimentPreset) -> None:
     check_out_dir(out, preset.name, preset.to_dict(), marker_name=preset_record(out, preset).name)
 
 
-def run_rows(preset: ExperimentPreset, out: Path, cache: Path, methods: list[str], seeds: int, device: str,
-             threads: int, episodes: int) -> dict[str, dict[str, Any]]:
+def run_rows(preset: ExperimentPreset, out: Path, cache: Path, methods: list[str], seeds: int | Sequence[int] | None,
+             device: str, threads: int, episodes: int) -> dict[str, dict[str, Any]]:
     """Prepare and run every unfinished row; returns the policy summaries of the maze's 5 tasks."""
     domain = domain_of_preset(preset)
     out.mkdir(parents=True, exist_ok=True)
@@ -115,7 +120,7 @@ def run_rows(preset: ExperimentPreset, out: Path, cache: Path, methods: list[str
             stem = ensure_ground_truth(task, load_policy(path, task=task), pid, v.gamma, preset.eval, cache)
             print(f"[ground truth] {task} gamma={v.gamma}: {stem.name} ({time.perf_counter() - t0:.0f} s)", flush=True)
             prep = Prepared(str(data), str(path), pid, str(stem))
-            for seed in range(seeds):  # seed-major: a run stopped part-way has every method at its first seeds
+            for seed in seed_range(preset.seeds, seeds):  # seed-major: a run stopped part-way has every method at its first seeds
                 for m in methods:
                     key_ = RowKey(preset.experiment, preset.scale, task, m, seed, v.name)
                     if (out / "rows" / f"{key_.row_id}.json").is_file():
@@ -217,7 +222,7 @@ def run(args: argparse.Namespace) -> int:
             raise TdflowError("--methods: give at least one method")
         resolve_device(args.device, "--device")
         require_ogbench()  # without the package: its one line, before any work
-        run_rows(preset, out, cache, methods, args.seeds or preset.seeds, args.device, args.threads, args.episodes)
+        run_rows(preset, out, cache, methods, args.seeds, args.device, args.threads, args.episodes)
     lines, recs = report_lines(out, preset)
     print("\n" + "\n".join(lines))
     if args.report:

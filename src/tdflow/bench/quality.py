@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdflow.cliargs import seed_list
 from tdflow.eval.metrics import spread_ratio
 from tdflow.experiments.cli import (
     _csv,
@@ -46,7 +47,8 @@ REF = "td2-cfm"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="cpu", help="cpu (default), paper, or tiny (tests)")
-    parser.add_argument("--seeds", type=int, default=None, help="seeds (default: the preset's, 3)")
+    parser.add_argument("--seeds", type=seed_list, default=None, metavar="N|a,b|a-b",
+                        help="N: seeds 0..N-1; or the seeds themselves, e.g. 3,4 or 0-2 or 0-2,7 (default: the preset's, 3)")
     parser.add_argument("--methods", default="all", help="comma list or 'all' (the 7 of Table 1)")
     parser.add_argument("--out", default=None, help="run folder (default runs/quality-<preset>)")
     parser.add_argument("--cache", default=None, help="cache folder (default $TDFLOW_CACHE or runs/cache)")

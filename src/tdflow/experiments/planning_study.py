@@ -30,6 +30,7 @@ import hashlib
 import json
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -40,13 +41,13 @@ import torch
 
 import tdflow
 from tdflow.api import HOW_FIELDS, config_difference, expected_configs
-from tdflow.cliargs import out_dir, positive_int
+from tdflow.cliargs import out_dir, positive_int, seed_list
 from tdflow.data import load
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
 from tdflow.experiments.cli import add_executor_arguments, executor_from
 from tdflow.experiments.presets import DataSpec
-from tdflow.experiments.runner import dispatch, executor_for, raise_failed
+from tdflow.experiments.runner import dispatch, executor_for, raise_failed, seed_range
 from tdflow.experiments.stats import bootstrap_ci
 from tdflow.fb import load_fb, train_fb
 from tdflow.fb.config import get_fb_preset
@@ -491,7 +492,7 @@ def _row_fingerprint(p: StudyPreset, spec: PlannerSpec, cfg: Any, models: dict[s
                     "reward_samples": reward_samples, "models": models})
 
 
-def plan_study(p: StudyPreset, out: Path, data_dir: Path, seeds: range, threads: int = 1,
+def plan_study(p: StudyPreset, out: Path, data_dir: Path, seeds: Sequence[int], threads: int = 1,
                progress: bool = False) -> tuple[list[list[StudyJob]], int]:
     """The jobs of the pending rows, in three stages: each seed's FB and dynamics model, then its GHMs (of FB's
     policy family), then the planner rows. Returns the stages and the number of finished rows.
@@ -570,14 +571,15 @@ def _check_saved_model(job: StudyJob, path: Path) -> None:
     check_model_provenance(path, dict(job.models)[job.model])
 
 
-def run_study(p: StudyPreset, out: Path, cache: Path, seeds: int | None = None, jobs: int = 1,
+def run_study(p: StudyPreset, out: Path, cache: Path, seeds: int | Sequence[int] | None = None, jobs: int = 1,
               data_path: Path | None = None, threads: int = 1, progress: bool = True,
               executor: Executor | None = None) -> int:
     """Prepare the data, then run the pending rows on ``executor`` (default: ``jobs`` local processes; inline
     for one), in the stages of :func:`plan_study`. Returns the planner rows computed."""
-    n = p.seeds if seeds is None else int(seeds)
+    seed_ids = seed_range(p.seeds, seeds)
+    n = len(seed_ids)
     if n < 1:
-        raise TdflowError(f"--seeds must be >= 1, got {n}")
+        raise TdflowError(f"--seeds must name at least one seed, got {seeds!r}")
     out.mkdir(parents=True, exist_ok=True)
     preset_file = out / "preset.json"
     mine = {**dataclasses.asdict(p), "name": p.name}
@@ -591,7 +593,7 @@ def run_study(p: StudyPreset, out: Path, cache: Path, seeds: int | None = None, 
     atomic_write_json(preset_file, mine)
     data_dir, _ = ensure_data(p.domain, p.data, cache, data_path)
     inline = (executor is None and jobs <= 1) or (isinstance(executor, LocalExecutor) and executor.jobs == 1)
-    stages, finished = plan_study(p, out, data_dir, range(n), threads, progress and inline)
+    stages, finished = plan_study(p, out, data_dir, seed_ids, threads, progress and inline)
     print(f"[study] {p.name}: {len(p.tasks)} tasks x {len(planner_rows(p))} planners x {n} seeds -> {out}: "
           f"{finished} rows done, {len(stages[2])} to run\n[study] {p.note}", flush=True)
     computed = 0
@@ -700,7 +702,9 @@ def write_report(out: Path) -> Path:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("domain", help=f"one of {', '.join(GPI_TASKS)}")
     parser.add_argument("--preset", default="cpu", help="paper, cpu or tiny (default cpu)")
-    parser.add_argument("--seeds", type=positive_int, default=None, help="number of seeds 0..N-1 (default: the preset's)")
+    parser.add_argument("--seeds", type=seed_list, default=None, metavar="N|a,b|a-b",
+                        help="N: seeds 0..N-1; or the seeds themselves, e.g. 3,4 or 0-2 or 0-2,7 (default: the "
+                             "preset's)")
     parser.add_argument("--out", type=out_dir, default=None, help="study folder (default runs/gpi-<domain>-<preset>)")
     parser.add_argument("--cache", type=out_dir, default=None, help="data cache (default $TDFLOW_CACHE or runs/cache)")
     parser.add_argument("--data", default=None, help="use this dataset folder instead of collecting one")
