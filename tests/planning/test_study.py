@@ -45,7 +45,7 @@ def test_study_rows_resume_and_report(tmp_path):
     assert "| maze-reach_top_left |" in report and "% over FB" in report
     assert report.index("gpi-td2-cfm (train)") < report.index("gpi-crn-td2-cfm (train)") < report.index("| mppi")
     (out / "rows" / "maze-reach_top_left__gpi-td2-cfm__train__s0.json").unlink()
-    longer = dataclasses.replace(p, ghm_overrides=(("steps", 21),))  # a changed preset must not reuse the GHM
+    longer = study.with_study_settings(p, {"steps": 21})  # `--set steps=21`: a changed GHM is never reused
     with pytest.raises(TdflowError, match=r"ghm_td2-cfm_g0.99_s0.pt: trained with steps=20, this study's preset says 21"):
         study.run_study(longer, out, cache, progress=False)
     with pytest.raises(TdflowError, match="holds the study"):

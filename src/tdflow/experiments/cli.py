@@ -76,11 +76,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_reuse_argument(parser)
 
 
-def add_set_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="FIELD=VALUE",
-                        help="override one GHM training, network or method setting of the preset, e.g. --set lr=1e-4 "
-                             "or --set widths=[256,256] (repeatable; values are JSON where they parse; checked as "
-                             "tdflow.train checks them)")
+SET_HELP = ("override one GHM training, network or method setting of the preset, e.g. --set lr=1e-4 or --set "
+            "widths=[256,256] (repeatable; values are JSON where they parse; checked as tdflow.train checks them)")
+
+
+def add_set_argument(parser: argparse.ArgumentParser, help_text: str = SET_HELP) -> None:
+    """``--set FIELD=VALUE`` (repeatable) into ``args.settings``; ``help_text``: a command's own wording of where the
+    overrides go."""
+    parser.add_argument("--set", dest="settings", action="append", default=[], metavar="FIELD=VALUE", help=help_text)
 
 
 def settings_from(args: argparse.Namespace, preset: ExperimentPreset) -> ExperimentPreset:

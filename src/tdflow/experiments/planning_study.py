@@ -41,11 +41,11 @@ import torch
 
 import tdflow
 from tdflow.api import HOW_FIELDS, config_difference, expected_configs
-from tdflow.cliargs import out_dir, positive_int, seed_list
+from tdflow.cliargs import out_dir, parse_set, positive_int, seed_list
 from tdflow.data import load
 from tdflow.devices import resolve_device
 from tdflow.errors import TdflowError
-from tdflow.experiments.cli import add_executor_arguments, executor_from
+from tdflow.experiments.cli import add_executor_arguments, add_set_argument, executor_from
 from tdflow.experiments.presets import DataSpec
 from tdflow.experiments.runner import dispatch, executor_for, raise_failed, seed_range
 from tdflow.experiments.stats import bootstrap_ci
@@ -74,6 +74,7 @@ from tdflow.runs.store import (
     write_row,
 )
 from tdflow.training.checkpoint import checkpoint_step, resume_cadence
+from tdflow.training.settings import check_settings
 
 MAZE_TASKS = ("maze-fast_slow", "maze-loop", "maze-reach_bottom_left", "maze-reach_bottom_left_long",
               "maze-reach_bottom_right", "maze-reach_top_left", "maze-reach_top_right", "maze-square")
@@ -111,6 +112,9 @@ class StudyPreset:
     episodes: int = 3
     planners: tuple[str, ...] = field(default_factory=lambda: tuple(PLANNERS))  # registered names
     note: str = ""
+    settings: tuple[tuple[str, Any], ...] = ()
+    """``--set FIELD=VALUE`` overrides already merged into ``ghm_overrides`` (:func:`with_study_settings`);
+    recorded in ``preset.json``. The GHMs' fingerprints carry them, so a model or row of other settings is refused."""
 
     @property
     def name(self) -> str:
@@ -159,6 +163,53 @@ def _presets() -> dict[tuple[str, str], StudyPreset]:
 
 
 PRESETS = _presets()
+
+# --set fields the study fixes itself, with what sets them instead
+_NOT_SETTINGS = {"seed": "use --seeds", "gamma": "the study's discounts are its preset's",
+                 "method": "the GHM methods are the preset's", "preset": "use --preset",
+                 "checkpoint_every": "the study checkpoints each GHM about every 5 % of its run"}
+
+
+def with_study_settings(p: StudyPreset, settings: dict[str, Any]) -> StudyPreset:
+    """``p`` with ``--set FIELD=VALUE`` overrides merged into its GHM overrides (``ghm_overrides``), so they reach
+    every GHM of ``ghm_methods`` at ``gamma``; the switching GHM at ``switch_gamma`` is trained with those and its
+    own ``switch_overrides`` on top, which keep their values (at cpu and tiny: its ``steps``).
+
+    Each GHM's resulting settings are checked by ``training.settings.check_settings``, the check of ``tdflow run``,
+    ``bench quality`` and ``tdflow.train``: an unknown field (a method field one of the study's methods lacks too)
+    or a value out of range is one line, before any work."""
+    if not settings:
+        return p
+    for k in settings:
+        if k in _NOT_SETTINGS:
+            raise TdflowError(f"--set {k}=...: {k} is not a training setting here; {_NOT_SETTINGS[k]}")
+    out = dataclasses.replace(p, ghm_overrides=tuple({**dict(p.ghm_overrides), **settings}.items()),
+                              settings=(*p.settings, *settings.items()),
+                              note=f"{p.note}; --set " + " ".join(f"{k}={json.dumps(v)}" for k, v in settings.items()))
+    ghms = [(f"the {m} GHM", m, dict(out.ghm_overrides)) for m in out.ghm_methods]
+    if out.switch_gamma is not None:
+        ghms.append((f"the switching GHM (gamma {out.switch_gamma})", out.ghm_methods[0],
+                     {**dict(out.ghm_overrides), **dict(out.switch_overrides)}))
+    for what, method, over in ghms:
+        try:
+            check_settings(out.ghm_preset, method, over)
+        except TdflowError as e:
+            raise TdflowError(f"--set, for {what}: {e}") from None
+    return out
+
+
+def preset_from(args: argparse.Namespace) -> StudyPreset:
+    """The preset a ``tdflow gpi-study`` command runs: the domain's at ``--preset``, its ``--planners`` and ``--set``
+    overrides; a bad one is one line, before any work."""
+    p = get_study_preset(args.domain, args.preset)
+    if args.planners:
+        kinds = tuple(k.strip() for k in args.planners.split(",") if k.strip())
+        bad = [k for k in kinds if k not in PLANNERS]
+        if bad or not kinds:
+            raise TdflowError(f"--planners: unknown planner {bad[0] if bad else args.planners!r}; "
+                              f"choose from {', '.join(PLANNERS)}")
+        p = dataclasses.replace(p, planners=kinds)
+    return with_study_settings(p, parse_set(getattr(args, "settings", []) or []))
 
 
 def get_study_preset(domain: str, scale: str) -> StudyPreset:
@@ -714,19 +765,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rows (models, then planner rows) run in parallel with --executor local (default 1)")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch threads per job (default 1)")
     parser.add_argument("--report-only", action="store_true", help="only write report.md/report.csv from the rows")
+    add_set_argument(parser, "override one GHM training, network or method setting of the preset's GHMs, e.g. --set "
+                             "lr=1e-4 (repeatable; values are JSON where they parse; checked as tdflow.train checks "
+                             "them): it goes to every gamma 0.99 GHM and to the switching GHM (gamma 0.95) too, "
+                             "except a field the switching GHM's own preset settings name (its steps at cpu and "
+                             "tiny); a changed setting refuses the models and rows already in --out")
     add_executor_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
-    p = get_study_preset(args.domain, args.preset)
-    if args.planners:
-        kinds = tuple(k.strip() for k in args.planners.split(",") if k.strip())
-        bad = [k for k in kinds if k not in PLANNERS]
-        if bad or not kinds:
-            raise TdflowError(f"--planners: unknown planner {bad[0] if bad else args.planners!r}; "
-                              f"choose from {', '.join(PLANNERS)}")
-        p = dataclasses.replace(p, planners=kinds)
+    p = preset_from(args)
     out = Path(args.out) if args.out else Path("runs") / f"gpi-{args.domain}-{args.preset}"
     if not args.report_only:
         if args.data is not None and not Path(args.data).is_dir():
