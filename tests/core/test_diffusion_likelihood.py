@@ -9,7 +9,6 @@ import torch
 
 from tdflow.eval.exact import ExactNoiseNet, gaussian_mixture_eps
 from tdflow.methods.diffusion import DiffusionConfig, DiffusionMethod
-from tdflow.paths.schedules import VPSchedule
 
 D = torch.float64
 
@@ -22,12 +21,13 @@ def _mixture():
     return log_w, means, covs
 
 
-def _bias(spacing: str, steps: int, n: int = 2000) -> float:
-    """Mean of ``log q_ode(x) - log p(x)`` per dimension over exact samples ``x ~ p``."""
+def _bias(spacing: str, steps: int, n: int = 2000, schedule: str = "linear") -> float:
+    """Mean of ``log q_ode(x) - log p(x)`` per dimension over exact samples ``x ~ p`` (the exact noise of the
+    method's own schedule)."""
     log_w, means, covs = _mixture()
-    cfg = DiffusionConfig(prediction="eps", pf_ode_spacing=spacing, pf_ode_steps=steps)
+    cfg = DiffusionConfig(prediction="eps", pf_ode_spacing=spacing, pf_ode_steps=steps, schedule=schedule)
     method = DiffusionMethod(cfg, None)
-    eps = gaussian_mixture_eps(log_w, means, covs, VPSchedule())
+    eps = gaussian_mixture_eps(log_w, means, covs, cfg.schedule_obj)
     g = torch.Generator().manual_seed(0)
     k = torch.multinomial(log_w.exp(), n, replacement=True, generator=g)
     x = means[k] + torch.einsum("nij,nj->ni", torch.linalg.cholesky(covs)[k], torch.randn(n, 2, generator=g, dtype=D))
@@ -37,19 +37,29 @@ def _bias(spacing: str, steps: int, n: int = 2000) -> float:
 
 
 def test_log_snr_likelihood_path_is_close_to_the_closed_form():
-    """40 log-SNR steps: within 0.01 nats/dim of the exact density; 20 log-SNR steps at least twice as close
-    as 20 steps evenly spaced in tau (the paper's grid), which over-state the density."""
+    """Linear schedule: 40 log-SNR steps within 0.01 nats/dim of the exact density; 20 log-SNR steps at least
+    twice as close as 20 steps evenly spaced in tau (the paper's grid), which over-state the density."""
     fine, coarse, uniform = _bias("log-snr", 40), _bias("log-snr", 20), _bias("uniform", 20)
     assert abs(fine) < 0.01
     assert abs(coarse) < abs(uniform) / 2
     assert uniform > 0.01  # the uniform grid's error is a real, one-signed bias
 
 
-def test_log_snr_likelihood_converges_to_the_closed_form():
+def test_cosine_schedule_likelihood_path_is_close_to_the_closed_form():
+    """The default (cosine) schedule: the default 20 log-SNR steps and 40 steps within 0.01 nats/dim (measured
+    0.0078 and 0.0018; 20 steps evenly in tau 0.0029, since the cosine schedule is itself spread more evenly
+    in log-SNR over tau)."""
+    assert DiffusionConfig().schedule == "cosine"
+    assert abs(_bias("log-snr", 20, schedule="cosine")) < 0.01
+    assert abs(_bias("log-snr", 40, schedule="cosine")) < 0.01
+
+
+@pytest.mark.parametrize("schedule", ["linear", "cosine"])
+def test_log_snr_likelihood_converges_to_the_closed_form(schedule):
     """The change of variables to log-SNR time leaves the ODE unchanged: with many steps both spacings reach
-    the exact density."""
-    assert math.isclose(_bias("log-snr", 200), 0.0, abs_tol=2e-3)
-    assert math.isclose(_bias("uniform", 400), 0.0, abs_tol=2e-3)
+    the exact density, on either schedule."""
+    assert math.isclose(_bias("log-snr", 200, schedule=schedule), 0.0, abs_tol=2e-3)
+    assert math.isclose(_bias("uniform", 400, schedule=schedule), 0.0, abs_tol=2e-3)
 
 
 def test_bad_likelihood_spacing_is_refused():

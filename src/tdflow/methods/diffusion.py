@@ -3,9 +3,10 @@ parametrisation (epsilon, v or x0 prediction), the DDIM sampler and the probabil
 (paper §2.4, §5.3).
 
 The defaults are tdflow's measured choice (``docs/methods.md``, "Diffusion"): a log-SNR-spaced,
-second-order DDIM (DPM-Solver++(2M)), v-prediction, and TD²-DD's bootstrap level drawn like the one-step
+second-order DDIM (DPM-Solver++(2M)), v-prediction, the cosine noise schedule, and TD²-DD's bootstrap level drawn like the one-step
 term's, reached by the target's own reverse chain. :data:`PAPER_FORMULATION` is the paper's reading
-(epsilon prediction, 20 uniform first-order DDIM steps, the bootstrap stopped on the DDIM sub-grid), kept
+(epsilon prediction, the linear schedule, 20 uniform first-order DDIM steps, the bootstrap stopped on the
+DDIM sub-grid), kept
 so the ablation can be re-run: ``tdflow.train(..., **PAPER_FORMULATION)``.
 """
 
@@ -44,8 +45,10 @@ class DiffusionConfig:
     beta_max: float = ranged(20.0, lo=0.0, lo_open=True)
     num_levels: int = ranged(1000)
     """Discretisation of the VP SDE (T)."""
-    schedule: str = ranged("linear", choices=SCHEDULES)
-    """``linear`` (the paper's VP schedule) or ``cosine`` (same end point)."""
+    schedule: str = ranged("cosine", choices=SCHEDULES)
+    """``cosine`` (the default: more of the uniformly drawn training levels at low noise; on the
+    linear-Gaussian world KL/dim 0.056 and 0.088 over two seeds against the linear schedule's 0.103,
+    docs/methods.md) or ``linear`` (the paper's VP schedule; same end point)."""
     prediction: str = ranged("v", choices=PREDICTIONS)
     """What the network outputs: ``eps`` (the paper's), ``v = sqrt(ab) eps - sqrt(1 - ab) x0``, or ``x0``."""
     ddim_steps: int = ranged(20)
