@@ -22,6 +22,8 @@ from tdflow.experiments.presets import Variant
 TINY = {"gpi-study": ["maze", "--preset", "tiny"], "bench ogbench": ["--preset", "tiny"]}
 # the commands that train GHMs; a command with --seeds or a GHM method flag is found without being listed here
 GHM_TRAINERS = {"run", "bench quality", "bench ogbench", "gpi-study", "train", "train-ghm"}
+# the commands that train the other models: TD3 policies, FB, the RND explorer
+OTHER_TRAINERS = {"train-policy", "train-fb", "collect"}
 
 
 def _no_work(*args: object, **kwargs: object) -> None:
@@ -89,10 +91,11 @@ def _parsers() -> Iterator[tuple[str, argparse.ArgumentParser]]:
         yield from walk(name, parser)
 
 
-def test_every_command_that_trains_ghms_takes_set() -> None:
+def test_every_training_command_takes_set() -> None:
     flags = {name: {o for a in p._actions for o in a.option_strings} for name, p in _parsers()}
     assert set(flags) >= GHM_TRAINERS
     found = {n for n, f in flags.items() if f & {"--seeds", "--method", "--methods"}}
     assert found >= GHM_TRAINERS - {"gpi-study"}  # the flags find them (the study's methods are its preset's)
-    missing = sorted(n for n in found | GHM_TRAINERS if "--set" not in flags[n])
+    assert set(flags) >= OTHER_TRAINERS
+    missing = sorted(n for n in found | GHM_TRAINERS | OTHER_TRAINERS if "--set" not in flags[n])
     assert not missing, f"commands that train GHMs without --set: {missing}"

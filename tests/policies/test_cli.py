@@ -57,3 +57,22 @@ def test_train_policy_cli_errors(tmp_path, capsys, monkeypatch) -> None:
     assert "unknown task" in capsys.readouterr().err
     assert main(["train-policy", "maze-loop", "--data", str(tmp_path), "--preset", "gpu"]) == 2
     assert "unknown TD3 preset" in capsys.readouterr().err
+
+
+def test_train_policy_set_overrides_and_refusals(tmp_path, capsys) -> None:
+    """--set reaches the TD3 config (over the named flags) and is checked there, before any data is read."""
+    import argparse
+
+    from tdflow.policies import cli as policy_cli
+
+    parser = argparse.ArgumentParser()
+    policy_cli.add_arguments(parser)
+    args = parser.parse_args(["maze-loop", "--steps", "100", "--set", "tau=0.04", "--set", "steps=200",
+                              "--set", "hidden=[64,64]"])
+    cfg = policy_cli._config(args)
+    assert (cfg.tau, cfg.steps, cfg.hidden) == (0.04, 200, (64, 64))
+    for bad, why in [("nosuch=1", "unknown field"), ("tau=2", "TD3Config.tau must lie in"),
+                     ("steps=0", "TD3Config.steps")]:
+        assert main(["train-policy", "maze-loop", "--data", str(tmp_path / "nodata"), "--set", bad]) == 2
+        err = capsys.readouterr().err
+        assert why in err and err.count("\n") == 1, err

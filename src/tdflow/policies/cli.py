@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tdflow.cliargs import int_list, nonneg_float, nonneg_int, out_file, positive_int
+from tdflow.cliargs import int_list, nonneg_float, nonneg_int, out_file, parse_set, positive_int
 from tdflow.devices import resolve_device
 from tdflow.envs import domain_of, make
 from tdflow.errors import TdflowError
@@ -47,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bc", type=nonneg_float, default=None, help="alpha_bc, the BC weight (0 = plain TD3)")
     parser.add_argument("--batch-size", type=positive_int, default=None, help="minibatch size (overrides the preset)")
     parser.add_argument("--hidden", type=int_list(), default=None, help="MLP widths, e.g. 256,256 (overrides)")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override one TD3Config field of the preset, e.g. --set tau=0.04 (repeatable; values "
+                             "are JSON where they parse; unknown fields and out-of-range values are refused)")
     parser.add_argument("--out", type=out_file, default=None, help="policy file (default: policies/<task>_s<seed>.safetensors)")
     parser.add_argument("--seed", type=nonneg_int, default=0, help="training seed (default 0)")
     parser.add_argument("--episodes", type=nonneg_int, default=10, help="evaluation episodes (default 10; 0 = skip)")
@@ -75,6 +78,8 @@ def _config(args: argparse.Namespace) -> Any:
         overrides["batch_size"] = args.batch_size
     if args.hidden is not None:
         overrides["hidden"] = tuple(args.hidden)
+    # --set last, so it wins over the named flags; TD3Config's declared ranges check every field
+    overrides.update(parse_set(getattr(args, "set", [])))
     return preset(args.preset, **overrides)
 
 
