@@ -4,10 +4,10 @@ parametrisation (epsilon, v or x0 prediction), the DDIM sampler and the probabil
 
 The defaults are tdflow's measured choice (``docs/methods.md``, "Diffusion"): a log-SNR-spaced,
 second-order DDIM (DPM-Solver++(2M)), v-prediction, the cosine noise schedule, and TD²-DD's bootstrap
-level drawn like the one-step term's, reached by the target's own reverse chain. :data:`PAPER_FORMULATION` is the paper's reading
-(epsilon prediction, the linear schedule, 20 uniform first-order DDIM steps, the bootstrap stopped on the
-DDIM sub-grid), kept
-so the ablation can be re-run: ``tdflow.train(..., **PAPER_FORMULATION)``.
+level drawn like the one-step term's, reached by the target's own reverse chain.
+:data:`PAPER_FORMULATION` is the paper's reading (epsilon prediction, the linear schedule, 20 uniform
+first-order DDIM steps, the bootstrap stopped on the DDIM sub-grid), kept so the ablation can be re-run:
+``tdflow.train(..., **PAPER_FORMULATION)``.
 """
 
 from __future__ import annotations
