@@ -60,6 +60,9 @@ def write_random_exorl():
 # last runs alone at the end while the other worker idles; starting with the slowest files leaves only short
 # ones for the end (longest-processing-time-first scheduling). The order changes when tests run, not what runs.
 SLOW_FILES_FIRST = (
+    "tests/learning/test_exact_worlds.py",
+    "tests/learning/test_policy_conditioned_learning.py",
+    "tests/learning/test_exact_worlds_diffusion.py",
     "tests/planning/test_study.py",
     "tests/runs/test_executors.py",
     "tests/runs/test_study_executors.py",
