@@ -16,6 +16,7 @@ from tdflow.policies.td3 import (
     actor_loss,
     critic_loss,
     critic_target,
+    nstep_arrays,
     preset,
     smoothed_action,
     train_td3,
@@ -35,6 +36,32 @@ def test_critic_target_by_hand() -> None:
     # min over critics: [2, 4, -3]; y = r + 0.5 * d * min
     y = critic_target(reward, discount, next_q, gamma=0.5)
     assert torch.allclose(y, torch.tensor([2.0, 0.0, -2.5]))
+
+
+def test_critic_target_soft_clipping() -> None:
+    next_q = torch.tensor([[2.0, 5.0], [4.0, 1.0]])
+    zero = torch.zeros(2)
+    # w min + (1 - w) max with w = 0.75: [0.75 * 2 + 0.25 * 4, 0.75 * 1 + 0.25 * 5]
+    y = critic_target(zero, torch.ones(2), next_q, gamma=1.0, min_weight=0.75)
+    assert torch.allclose(y, torch.tensor([2.5, 2.0]))
+    assert torch.equal(critic_target(zero, torch.ones(2), next_q, 1.0, 1.0), torch.tensor([2.0, 1.0]))
+
+
+def test_nstep_arrays_by_hand() -> None:
+    # Two episodes, states 0 -> 1 -> 2 -> 3 and 10 -> 11 -> 12, rewards 1..5, gamma 0.5, n = 3.
+    obs, nxt = torch.tensor([[0.0], [1.0], [2.0], [10.0], [11.0]]), torch.tensor([[1.0], [2.0], [3.0], [11.0], [12.0]])
+    data = OfflineArrays.from_arrays(obs, torch.zeros(5, 1), torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0]), nxt)
+    out = nstep_arrays(data, 3, 0.5)
+    # row 0: 1 + 0.5 * 2 + 0.25 * 3, bootstrapping from s = 3 with gamma * d = 0.5^3; the chains stop at the
+    # episodes' ends (rows 1, 2, 3 and 4 have fewer steps left).
+    assert torch.allclose(out.reward, torch.tensor([2.75, 3.5, 3.0, 6.5, 5.0]))
+    assert torch.equal(out.next_obs[:, 0], torch.tensor([3.0, 3.0, 3.0, 12.0, 12.0]))
+    assert torch.allclose(out.discount, torch.tensor([0.25, 0.5, 1.0, 0.5, 1.0]))
+    assert nstep_arrays(data, 1, 0.5) is data
+    # A termination (discount 0) ends the chain after its own reward.
+    term = OfflineArrays.from_arrays(obs, torch.zeros(5, 1), data.reward, nxt, torch.tensor([1.0, 0.0, 1.0, 1.0, 1.0]))
+    out = nstep_arrays(term, 3, 0.5)
+    assert torch.allclose(out.reward[:2], torch.tensor([2.0, 2.0])) and torch.equal(out.discount[:2], torch.zeros(2))
 
 
 def test_critic_loss_by_hand() -> None:

@@ -54,6 +54,8 @@ class TD3Config(FrozenConfig):
     noise_clip: float = ranged(0.5, lo=0.0)
     policy_delay: int = ranged(2)  # actor/target update every this many critic steps
     alpha_bc: float = ranged(0.4, lo=0.0)  # weight of the BC term; 0 = plain TD3 (1/alpha of Fujimoto & Gu)
+    min_weight: float = ranged(1.0, lo=0.0, hi=1.0)  # target: w min + (1 - w) max of the twins; 1 = TD3's min
+    nstep: int = ranged(1)  # n-step targets along the data's own episodes (1 = one-step TD3)
     normalize_obs: bool = True
 
 
@@ -135,14 +137,17 @@ class TwinCritic(nn.Module):
 
 
 def critic_target(
-    reward: torch.Tensor, discount: torch.Tensor, next_q: torch.Tensor, gamma: float
+    reward: torch.Tensor, discount: torch.Tensor, next_q: torch.Tensor, gamma: float, min_weight: float = 1.0
 ) -> torch.Tensor:
-    """Clipped double-Q target ``y = r + gamma * d * min(Q_1', Q_2')``.
+    """Clipped double-Q target ``y = r + gamma * d * (w min(Q_1', Q_2') + (1 - w) max(Q_1', Q_2'))``.
 
-    Args: reward ``(B,)``, discount ``(B,)`` (0 at a true termination, else 1), next_q ``(2, B)``.
-    Returns ``(B,)``.
+    ``w = min_weight = 1`` is TD3's clipped double Q; ``w < 1`` is the soft clipping of BCQ (Fujimoto et al.
+    2019, ``w = 0.75`` there), which shrinks the min's downward bias. Args: reward ``(B,)``, discount ``(B,)``
+    (0 at a true termination, else 1), next_q ``(2, B)``. Returns ``(B,)``.
     """
-    return reward + gamma * discount * next_q.min(dim=0).values
+    lo, hi = next_q.min(dim=0).values, next_q.max(dim=0).values
+    nxt = lo if min_weight == 1.0 else min_weight * lo + (1.0 - min_weight) * hi
+    return reward + gamma * discount * nxt
 
 
 def smoothed_action(
@@ -224,11 +229,40 @@ class OfflineArrays:
         return cls(o, a, r, o2, d)
 
 
+def nstep_arrays(data: OfflineArrays, n: int, gamma: float) -> OfflineArrays:
+    """n-step transitions ``(s_t, a_t, R, s_{t+m}, d)`` with ``R = sum_{k<m} gamma^k r_{t+k}``, ``m <= n``.
+
+    Row ``t + 1`` continues row ``t`` when its ``obs`` equals row ``t``'s ``next_obs`` (the rows of an
+    episode are stored in order, as ``tdflow.data.load`` gives them) and row ``t`` is not a termination
+    (``discount > 0``); the chain stops at an episode's end, so ``m < n`` there. The critic target
+    ``r + gamma * d * Q'(s')`` then reads ``R + gamma^m d_{t+m-1} Q'(s_{t+m})``: ``d = gamma^(m-1)`` times the
+    last discount. The actions after ``a_t`` are the data's, not the policy's (the usual uncorrected n-step
+    target: faster propagation of sparse rewards, biased towards the data's behaviour for n > 1).
+    """
+    if n == 1:
+        return data
+    link = (data.obs[1:] == data.next_obs[:-1]).all(dim=1)  # row j+1 continues row j
+    link = torch.cat([link, torch.zeros(1, dtype=torch.bool, device=link.device)])
+    num = data.obs.shape[0]
+    idx = torch.arange(num, device=data.obs.device)
+    reward = data.reward.clone()
+    last = idx.clone()  # the row whose next_obs ends the chain
+    alive = torch.ones(num, dtype=torch.bool, device=data.obs.device)
+    scale = torch.ones(num, device=data.obs.device)  # gamma^(m-1)
+    for _ in range(1, n):
+        alive = alive & link[last] & (data.discount[last] > 0)
+        scale = torch.where(alive, scale * gamma * data.discount[last], scale)
+        last = torch.where(alive, last + 1, last)
+        reward = reward + torch.where(alive, scale * data.reward[last], torch.zeros_like(reward))
+    return OfflineArrays(data.obs, data.action, reward, data.next_obs[last], scale * data.discount[last])
+
+
 class TD3:
     """Offline TD3(+BC) learner. ``update()`` does one critic step (and an actor step every
     ``policy_delay``); all randomness (init, minibatches, smoothing noise) comes from ``seed``."""
 
     def __init__(self, data: OfflineArrays, config: TD3Config, seed: int = 0) -> None:
+        data = nstep_arrays(data, config.nstep, config.gamma)
         self.data, self.config = data, config
         dev = data.obs.device
         ds, da = data.obs.shape[1], data.action.shape[1]
@@ -263,7 +297,7 @@ class TD3:
         s_n, a, r, s2_n, disc = self.obs_n[idx], d.action[idx], d.reward[idx], self.next_obs_n[idx], d.discount[idx]
         with torch.no_grad():
             a2 = smoothed_action(self.actor_target, s2_n, c.policy_noise, c.noise_clip, self.generator)
-            y = critic_target(r, disc, self.critic_target(s2_n, a2), c.gamma)
+            y = critic_target(r, disc, self.critic_target(s2_n, a2), c.gamma, c.min_weight)
         q = self.critic(s_n, a)
         loss_c = critic_loss(q, y)
         self.opt_critic.zero_grad(set_to_none=True)
