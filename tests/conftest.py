@@ -59,6 +59,8 @@ def write_random_exorl():
 # whole files to its 2 pytest-xdist workers in collection order (--dist loadfile), so a slow file collected
 # last runs alone at the end while the other worker idles; starting with the slowest files leaves only short
 # ones for the end (longest-processing-time-first scheduling). The order changes when tests run, not what runs.
+# pytest-xdist re-sorts the files by their number of tests unless told not to (--no-loadscope-reorder, which the
+# Makefile passes): that sort put these files, which hold one or two tests each, last.
 SLOW_FILES_FIRST = (
     "tests/learning/test_exact_worlds.py",
     "tests/learning/test_policy_conditioned_learning.py",

@@ -31,3 +31,10 @@ def test_the_slow_files_listed_first_exist():
 
     missing = [p for p in SLOW_FILES_FIRST if not (ROOT / p).is_file()]
     assert not missing and len(set(SLOW_FILES_FIRST)) == len(SLOW_FILES_FIRST), missing
+
+
+def test_make_test_keeps_the_collection_order():
+    """Without --no-loadscope-reorder pytest-xdist sorts the files by test count and the list above is ignored."""
+    make = (ROOT / "Makefile").read_text()
+    line = next(ln for ln in make.splitlines() if "-m pytest" in ln and "--dist loadfile" in ln)
+    assert "--no-loadscope-reorder" in line, line

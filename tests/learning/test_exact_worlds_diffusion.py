@@ -9,7 +9,8 @@ import pytest
 
 from tdflow.bench.exact import ExactBenchConfig, format_table, run_exact
 
-NET = dict(widths=(64, 64), cond_widths=(64,), time_freq_dim=32, time_widths=(32, 32))
+# The bootstrap's target chain runs in at most 5 DDIM steps instead of the default 10 (CI time; not a threshold).
+NET = dict(widths=(64, 64), cond_widths=(64,), time_freq_dim=32, time_widths=(32, 32), bootstrap_steps=5)
 
 
 @pytest.fixture(scope="module")

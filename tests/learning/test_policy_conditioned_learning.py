@@ -16,7 +16,8 @@ from tdflow.envs.toy import LinearGaussianConfig, LinearGaussianWorld
 from tdflow.eval import exact as ex
 
 GAMMA = 0.95
-NET = dict(widths=(64, 64), cond_widths=(64,), time_freq_dim=32, time_widths=(32, 32))
+# 5 midpoint steps for the bootstrap's target samples, as in test_exact_worlds.py (CI time; not a threshold).
+NET = dict(widths=(64, 64), cond_widths=(64,), time_freq_dim=32, time_widths=(32, 32), train_ode_steps=5)
 WORLDS = [LinearGaussianWorld(LinearGaussianConfig(angle=0.1)), LinearGaussianWorld(LinearGaussianConfig(angle=-0.1))]
 K = torch.stack([torch.as_tensor(w.K, dtype=torch.float32) for w in WORLDS])  # (2, da, ds)
 
