@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml constraints.txt
 	# newer Python (torch ships a 3.12-only test helper) does not compile and is skipped, as pip skips it, so
 	# compileall's exit status is not checked.
 	$(BIN)/python -m pip install -q --no-compile -c constraints.txt torch==2.13.0 -e '.[dev,all]'
-	-$(BIN)/python -m compileall -q -j 0 $$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])') > /dev/null 2>&1
+	$(BIN)/python -m compileall -q -j 0 $$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])') > /dev/null 2>&1 || true
 	touch $(STAMP)
 
 # The tests run in $(WORKERS) pytest-xdist processes (the CI machine has 2 cores; each process runs torch on

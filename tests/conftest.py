@@ -25,6 +25,19 @@ os.environ.setdefault("TDFLOW_AMP_PROBE", "none")
 torch.set_num_threads(1)
 
 
+@pytest.fixture(autouse=True)
+def _denormals_as_at_start():
+    """Each test starts with denormal floats kept, whatever the tests before it in this process ran.
+
+    The long-running commands (rows, demo, data collection, the accuracy and OGBench benches) switch on
+    flush-to-zero for their process (``torch.set_flush_denormal``), and that CPU mode also rounds a Python
+    float such as ``nextafter(0, -inf)`` to zero in comparisons: a config range test then passed or failed by
+    which files its worker had run first.
+    """
+    yield
+    torch.set_flush_denormal(False)
+
+
 @pytest.fixture
 def gen():
     return torch.Generator().manual_seed(0)
