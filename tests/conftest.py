@@ -81,6 +81,7 @@ SLOW_FILES_FIRST = (
     "tests/planning/test_study.py",
     "tests/runs/test_executors.py",
     "tests/runs/test_study_executors.py",
+    "tests/core/test_models.py",  # its torch.compile test fills an empty inductor cache (~40 s on a fresh machine)
     "tests/gradvar/test_theory.py",
     "tests/test_cli_polish.py",
     "tests/core/test_smoke.py",
