@@ -45,6 +45,9 @@ _C = TypeVar("_C", bound="FrozenConfig")
 RANGE_KEY = "tdflow_range"
 """The key of a field's :class:`Range` in its ``dataclasses.field`` metadata."""
 
+ADDED_KEY = "tdflow_added"
+"""The metadata key of a field added after caches were keyed by its config (``ranged(..., added=True)``)."""
+
 
 @dataclasses.dataclass(frozen=True)
 class Range:
@@ -65,13 +68,29 @@ _NO_RANGE = Range()
 
 def ranged(default: Any = dataclasses.MISSING, *, lo: float | None = None, hi: float | None = None,
            lo_open: bool = False, hi_open: bool = False, choices: tuple[Any, ...] | None = None,
-           what: str = "", default_factory: Any = dataclasses.MISSING) -> Any:
+           what: str = "", default_factory: Any = dataclasses.MISSING, added: bool = False) -> Any:
     """A dataclass field with its range declared (``dataclasses.field(default=..., metadata=...)``); the
-    module docstring shows the forms. :func:`check_fields` enforces it."""
+    module docstring shows the forms. :func:`check_fields` enforces it.
+
+    ``added=True``: a field added after files were cached under keys that hash the config (:func:`cache_key_dict`).
+    At its default it is left out of those keys, so the caches made before it existed stay valid; its default
+    must therefore compute exactly what the code computed before the field existed (a test pins such keys).
+    """
     rng = Range(lo, hi, lo_open, hi_open, None if choices is None else tuple(choices), what)
+    meta = {RANGE_KEY: rng, ADDED_KEY: True} if added else {RANGE_KEY: rng}
     if default_factory is not dataclasses.MISSING:
-        return dataclasses.field(default_factory=default_factory, metadata={RANGE_KEY: rng})
-    return dataclasses.field(default=default, metadata={RANGE_KEY: rng})
+        return dataclasses.field(default_factory=default_factory, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def cache_key_dict(cfg: Any) -> dict[str, Any]:
+    """``dataclasses.asdict(cfg)`` without the fields declared ``added=True`` that hold their default: what a
+    cache key hashes, so that adding a field (at a default that changes nothing) keeps every key."""
+    d = dataclasses.asdict(cfg)
+    for f in dataclasses.fields(cfg):
+        if f.metadata.get(ADDED_KEY) and f.default is not dataclasses.MISSING and d[f.name] == f.default:
+            del d[f.name]
+    return d
 
 
 # ---------------------------------------------------------------------------------------------- checkers

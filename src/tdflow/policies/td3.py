@@ -54,8 +54,9 @@ class TD3Config(FrozenConfig):
     noise_clip: float = ranged(0.5, lo=0.0)
     policy_delay: int = ranged(2)  # actor/target update every this many critic steps
     alpha_bc: float = ranged(0.4, lo=0.0)  # weight of the BC term; 0 = plain TD3 (1/alpha of Fujimoto & Gu)
-    min_weight: float = ranged(1.0, lo=0.0, hi=1.0)  # target: w min + (1 - w) max of the twins; 1 = TD3's min
-    nstep: int = ranged(1)  # n-step targets along the data's own episodes (1 = one-step TD3)
+    # Added later: at their defaults (TD3 itself) they stay out of the policy cache's key (configbase.ranged).
+    min_weight: float = ranged(1.0, lo=0.0, hi=1.0, added=True)  # target: w min + (1 - w) max of the twins
+    nstep: int = ranged(1, added=True)  # n-step targets along the data's own episodes (1 = one-step TD3)
     normalize_obs: bool = True
 
 

@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from tdflow import envs
+from tdflow.configbase import cache_key_dict
 from tdflow.data.collect import CollectConfig, collect
 from tdflow.devices import resolve_device
 from tdflow.envs import ogbench as og
@@ -81,7 +82,7 @@ def policy_path(cache: Path, task: str, spec: PolicySpec, data: Path) -> Path:
     """Cache file of a TD3 policy, keyed by task, preset, seed, dataset and a hash of the resolved config
     (so that changing a preset's hyper-parameters never reuses a policy trained with the old ones)."""
     cfg = preset(spec.preset, **({} if spec.steps is None else {"steps": spec.steps}))
-    cfg_tag = hashlib.sha256(json.dumps(dataclasses.asdict(cfg), sort_keys=True).encode()).hexdigest()[:8]
+    cfg_tag = hashlib.sha256(json.dumps(cache_key_dict(cfg), sort_keys=True).encode()).hexdigest()[:8]
     steps = "default" if spec.steps is None else str(spec.steps)
     return cache / "policies" / (f"{task}__{spec.preset}-{steps}-{cfg_tag}__s{spec.seed}__{data_tag(data)}"
                                  ".safetensors")
