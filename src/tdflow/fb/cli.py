@@ -25,9 +25,10 @@ import torch
 from tdflow.cliargs import nonneg_int, out_file, positive_int
 from tdflow.data import load
 from tdflow.devices import resolve_device
-from tdflow.envs import domains, make, task_names
+from tdflow.envs import all_task_names, make
+from tdflow.envs.ogbench import DOMAINS as OGBENCH_DOMAINS
 from tdflow.errors import TdflowError
-from tdflow.fb.config import FBConfig, get_fb_preset
+from tdflow.fb.config import FB_DOMAINS, FBConfig, get_fb_preset
 from tdflow.fb.train import train_fb
 from tdflow.policies.base import RandomPolicy
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
@@ -39,10 +40,11 @@ ORTHO_SAMPLES = 20_000  # dataset states on which the orthonormality error is me
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("domain", help="maze, walker, cheetah or quadruped")
+    parser.add_argument("domain", help=", ".join(FB_DOMAINS))
     parser.add_argument("--data", default=None,
                         help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
-                        "datasets/<domain>/rnd, where `tdflow collect` writes by default)")
+                        "datasets/<domain>/rnd, where `tdflow collect` writes by default; for the ogbench-* "
+                        "domains .../<domain>/oracle-noisy, the local generator's OGBench navigate data)")
     parser.add_argument("--preset", default="cpu", help="FB preset: cpu, paper or tiny (default cpu)")
     parser.add_argument("--steps", type=positive_int, default=None, help="gradient steps (overrides the preset)")
     parser.add_argument("--batch-size", type=positive_int, default=None, help="minibatch size (overrides the preset)")
@@ -97,7 +99,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _tasks(domain: str, subset: str | None) -> list[str]:
-    tasks = [t for t in task_names() if t.startswith(domain + "-")]
+    tasks = [t for t in all_task_names() if t.startswith(domain + "-")]
     if subset is None:
         return tasks
     chosen = [t if t.startswith(domain + "-") else f"{domain}-{t}" for t in subset.split(",")]
@@ -105,6 +107,13 @@ def _tasks(domain: str, subset: str | None) -> list[str]:
     if bad:
         raise TdflowError(f"--tasks: {', '.join(bad)} not tasks of {domain}; choose from {', '.join(tasks)}")
     return chosen
+
+
+def data_default(domain: str) -> tuple[Path, str]:
+    """Where ``--data`` defaults to for ``domain``, and the ``tdflow collect`` algo that makes it (the OGBench
+    mazes have no RND data: their reward-free data is the local generator's ``oracle-noisy``)."""
+    algo = "oracle-noisy" if domain in OGBENCH_DOMAINS else "rnd"
+    return default_data_dir(domain).parent / algo, algo
 
 
 def zero_shot(fb: Any, data_dir: Path, task: str, episodes: int, eval_seed: int, seed: int) -> dict[str, Any]:
@@ -131,18 +140,19 @@ def zero_shot(fb: Any, data_dir: Path, task: str, episodes: int, eval_seed: int,
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.domain not in domains():
-        raise TdflowError(f"unknown domain {args.domain!r}; choose from {', '.join(domains())}")
+    if args.domain not in FB_DOMAINS:
+        raise TdflowError(f"unknown domain {args.domain!r}; choose from {', '.join(FB_DOMAINS)}")
     domain = args.domain
     tasks = _tasks(domain, args.tasks)
     overrides = _overrides(args)
     config = get_fb_preset(domain, args.preset, **({"steps": args.steps} if args.steps else {}), **overrides)
     device = str(resolve_device(args.device, "--device"))
     torch.set_num_threads(max(1, args.threads))
-    data_dir = Path(args.data) if args.data else default_data_dir(domain)
+    default_dir, algo = data_default(domain)
+    data_dir = Path(args.data) if args.data else default_dir
     if not data_dir.exists():
         raise TdflowError(f"{data_dir}: dataset not found; pass --data DIR or set ${DATA_ENV_VAR} "
-                          f"(make one with `tdflow collect {domain} --algo rnd --steps 200000 --out DIR`)")
+                          f"(make one with `tdflow collect {domain} --algo {algo} --steps 200000 --out DIR`)")
     out = Path(args.out) if args.out else Path("policies") / f"fb-{domain}_s{args.seed}.safetensors"
     log_dir = Path(args.log_dir) if args.log_dir else log_dir_beside(out)
     logger = Logger(log_dir, wandb=args.wandb, name=f"fb-{domain}-s{args.seed}", config=config.to_dict())

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from tdflow.configbase import FrozenConfig, ranged
+from tdflow.envs.ogbench import DOMAINS as OGBENCH_DOMAINS
 from tdflow.errors import TdflowError
 
 REDUCTIONS = ("min", "mean")
@@ -70,6 +71,13 @@ _PAPER: dict[str, FBConfig] = {
     "maze": FBConfig(z_dim=100, batch_size=1024, steps=5_000_000, gamma=0.99, lr_b=1e-6, lr_actor=1e-6,
                      goal_prob=0.5),
 }
+# OGBench's point mazes have no Table 8 entry. They are 2-D point masses in a maze, like the built-in maze, so
+# they start from the maze's values (d 100, batch 1024, 5M steps, gamma 0.99, half of the training z goal
+# embeddings) with two changes: every net at the other domains' LR 1e-4 (the maze's B / pi 1e-6 look like an
+# extraction slip and have no reason to carry over), and nothing else re-tuned. cpu and tiny scale them as
+# every domain's (below).
+for _og in OGBENCH_DOMAINS:
+    _PAPER[_og] = _PAPER["maze"].replace(lr_b=1e-4, lr_actor=1e-4)
 
 # cpu: the same losses, z prior, noise, EMA, ortho coefficient, gamma and d per domain; smaller nets and
 # batch, 24k steps and LR 1e-3 for every net (the maze's 1e-6 cannot move B or pi in 1e4 steps). Sized
@@ -87,10 +95,12 @@ _TINY_SCALE: dict[str, Any] = dict(z_dim=16, steps=200, batch_size=64, forward_h
 _TINY: dict[str, FBConfig] = {d: c.replace(**_TINY_SCALE) for d, c in _PAPER.items()}
 
 PRESETS: dict[str, dict[str, FBConfig]] = {"paper": _PAPER, "cpu": _CPU, "tiny": _TINY}
+FB_DOMAINS: tuple[str, ...] = tuple(_PAPER)  # the domains FB trains on: every preset has each of them
 
 
 def get_fb_preset(domain: str, name: str = "cpu", **overrides: Any) -> FBConfig:
-    """The named preset of ``domain`` (maze, walker, cheetah, quadruped) with ``overrides`` applied."""
+    """The named preset of ``domain`` (maze, walker, cheetah, quadruped, ogbench-pointmaze-medium,
+    ogbench-pointmaze-large) with ``overrides`` applied."""
     if name not in PRESETS:
         raise TdflowError(f"unknown FB preset {name!r}; choose from {', '.join(PRESETS)}")
     if domain not in PRESETS[name]:

@@ -23,9 +23,9 @@ from typing import Any
 import torch
 
 from tdflow.devices import resolve_device
-from tdflow.envs import domains, make, task_names
+from tdflow.envs import all_task_names, make
 from tdflow.errors import TdflowError
-from tdflow.fb.config import FBConfig, get_fb_preset
+from tdflow.fb.config import FB_DOMAINS, FBConfig, get_fb_preset
 from tdflow.fb.losses import (
     actor_loss,
     fb_loss,
@@ -137,9 +137,11 @@ class FBLearner:
 def _check_data(data: Any, domain: str) -> None:
     if not isinstance(data, Transitions):
         raise TdflowError(f"train_fb: data must be tdflow.Transitions, got {type(data).__name__}")
-    if domain not in domains():
-        raise TdflowError(f"train_fb: unknown domain {domain!r}; choose from {', '.join(domains())}")
-    spec = make(next(t for t in task_names() if t.startswith(domain + "-"))).spec
+    if domain not in FB_DOMAINS:
+        raise TdflowError(f"train_fb: unknown domain {domain!r}; choose from {', '.join(FB_DOMAINS)}")
+    env = make(next(t for t in all_task_names() if t.startswith(domain + "-")))
+    spec = env.spec
+    env.close()  # only its dims were needed
     if (data.state_dim, data.action_dim) != (spec.obs_dim, spec.action_dim):
         raise TdflowError(f"train_fb: data has obs_dim {data.state_dim}, action_dim {data.action_dim}; the "
                           f"{domain} env has {spec.obs_dim}, {spec.action_dim} "
@@ -166,7 +168,8 @@ def train_fb(
 
     Args:
         data: ``Transitions(obs (N, obs_dim), action (N, action_dim), next_obs (N, obs_dim))``.
-        domain: maze, walker, cheetah or quadruped (the dims are checked against its env).
+        domain: maze, walker, cheetah, quadruped or an OGBench point maze (``ogbench-pointmaze-medium``,
+            ``-large``); the dims are checked against its env.
         preset: ``"paper"``, ``"cpu"`` or ``"tiny"`` (per domain, :func:`get_fb_preset`), or an FBConfig.
         steps: overrides ``config.steps``; ``overrides``: any other :class:`FBConfig` field.
         log_dir, logger: where the curves go, every ``log_every`` steps: the FB, orthonormality and actor
