@@ -23,7 +23,7 @@ def test_presets_follow_table_8() -> None:
     # cpu / tiny keep the algorithm: same d (cpu), gamma, goal prob, noise, EMA and ortho coefficient
     for name in ("cpu", "tiny"):
         for d, c in PRESETS[name].items():
-            ref = p[d]
+            ref = get_fb_preset(d, "paper")  # every domain's, the OGBench mazes' (not in Table 8) too
             assert (c.gamma, c.goal_prob, c.tau, c.ortho_coef, c.policy_noise, c.noise_clip) == \
                 (ref.gamma, ref.goal_prob, ref.tau, ref.ortho_coef, ref.policy_noise, ref.noise_clip)
             assert name != "cpu" or c.z_dim == ref.z_dim
