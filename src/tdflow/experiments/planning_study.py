@@ -44,6 +44,8 @@ from tdflow.api import HOW_FIELDS, config_difference, expected_configs
 from tdflow.cliargs import out_dir, parse_set, positive_int, seed_list
 from tdflow.data import load
 from tdflow.devices import resolve_device
+from tdflow.envs.ogbench import DOMAINS as OGBENCH_DOMAINS
+from tdflow.envs.ogbench import TASKS as OGBENCH_TASKS
 from tdflow.errors import TdflowError
 from tdflow.experiments.cli import add_executor_arguments, add_set_argument, executor_from
 from tdflow.experiments.presets import DataSpec
@@ -159,10 +161,40 @@ def _presets() -> dict[tuple[str, str], StudyPreset]:
             dynamics_preset="tiny", planner_preset="tiny", planner_overrides=(("replan_every", 25),),
             mppi_preset="tiny", episodes=1,
             note="tiny test scale: numbers are meaningless")
+    out.update(_ogbench_presets(out))
+    return out
+
+
+# OGBench's point mazes: the study of the maze (the built-in 2-D point mass, so its FB, GHM and planner settings)
+# on the maze's reward-free data, the local generator's oracle-noisy (OGBench's navigate recipe), collected into
+# the cache folder `tdflow bench ogbench` and `tdflow run ogbench` use at the same preset, so one collection
+# serves all three. Tasks: OGBench's five evaluation tasks.
+OGBENCH_GPI_TASKS = {d: tuple(f"{d}-{t}" for t in OGBENCH_TASKS) for d in OGBENCH_DOMAINS}
+# cpu data: the benchmark's cpu sizes (medium 100k, large 200k: about 4k steps per free cell of either maze)
+_OGBENCH_CPU_DATA = {"ogbench-pointmaze-medium": 100_000, "ogbench-pointmaze-large": 200_000}
+
+
+def _ogbench_presets(base: dict[tuple[str, str], StudyPreset]) -> dict[tuple[str, str], StudyPreset]:
+    out = {}
+    for domain, tasks in OGBENCH_GPI_TASKS.items():
+        steps = _OGBENCH_CPU_DATA[domain]
+        out[(domain, "cpu")] = dataclasses.replace(
+            base[("maze", "cpu")], domain=domain, tasks=tasks, seeds=1,
+            data=DataSpec(algo="oracle-noisy", steps=steps, preset="cpu"),
+            note=f"cpu scale on OGBench {domain.removeprefix('ogbench-')}: the maze's cpu study (FB cpu preset, "
+                 "24k steps, 128 wide; one TD²-CFM GHM of 24k steps, batch 128, 128 wide + a 4k-step γ = 0.95 GHM "
+                 "for switching; the planners' cpu presets, GPI and switching re-plan every 10 steps; Train "
+                 f"candidates only; 2 episodes per task) on OGBench's 5 tasks, 1 seed, {steps // 1000}k oracle-noisy "
+                 "steps (OGBench's navigate recipe, the local generator)")
+        # tiny: task1, whose goal the first 2000 generated steps (seed 0) pass, so w_r has rewards to infer from
+        out[(domain, "tiny")] = dataclasses.replace(
+            base[("maze", "tiny")], domain=domain, tasks=tasks[:1],
+            data=DataSpec(algo="oracle-noisy", steps=2000, preset="tiny"))
     return out
 
 
 PRESETS = _presets()
+STUDY_DOMAINS: tuple[str, ...] = tuple(dict.fromkeys(d for d, _ in PRESETS))
 
 # --set fields the study fixes itself, with what sets them instead
 _NOT_SETTINGS = {"seed": "use --seeds", "gamma": "the study's discounts are its preset's",
@@ -219,7 +251,7 @@ def get_study_preset(domain: str, scale: str) -> StudyPreset:
     if (domain, scale) not in PRESETS:
         scales = sorted({s for _, s in PRESETS})
         raise TdflowError(f"no planning-study preset for domain {domain!r} at scale {scale!r}; domains "
-                          f"{', '.join(GPI_TASKS)}, scales {', '.join(scales)}")
+                          f"{', '.join(STUDY_DOMAINS)}, scales {', '.join(scales)}")
     return PRESETS[(domain, scale)]
 
 
@@ -751,7 +783,7 @@ def write_report(out: Path) -> Path:
 
 # ------------------------------------------------------------------------------------------- CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("domain", help=f"one of {', '.join(GPI_TASKS)}")
+    parser.add_argument("domain", help=f"one of {', '.join(STUDY_DOMAINS)}")
     parser.add_argument("--preset", default="cpu", help="paper, cpu or tiny (default cpu)")
     parser.add_argument("--seeds", type=seed_list, default=None, metavar="N|a,b|a-b",
                         help="N: seeds 0..N-1; or the seeds themselves, e.g. 3,4 or 0-2 or 0-2,7 (default: the "

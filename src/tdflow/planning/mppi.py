@@ -42,7 +42,9 @@ from tdflow.planning.latency import latency_summary
 from tdflow.policies.base import Policy
 from tdflow.policies.evaluate import evaluate_return
 
-DEFAULT_HORIZON = {"maze": 128}  # paper §6.4: 128 for the maze, 32 for locomotion
+# paper §6.4: 128 for the maze, 32 for locomotion. OGBench's point mazes (no paper value) take the maze's: they are
+# 2-D point masses too, with goals ~80-150 steps from their starts, beyond a 32-step horizon.
+DEFAULT_HORIZON = {"maze": 128, "ogbench-pointmaze-medium": 128, "ogbench-pointmaze-large": 128}
 LOCOMOTION_HORIZON = 32
 
 
@@ -51,7 +53,8 @@ class MPPIConfig(FrozenConfig):
     """MPPI settings (defaults = the ``paper`` preset)."""
 
     horizon: int | None = ranged(None)
-    """Planning horizon H; None: 128 for the maze, 32 for the other domains (paper §6.4)."""
+    """Planning horizon H; None: 128 for the maze and OGBench's point mazes, 32 for the other domains
+    (paper §6.4)."""
     num_candidates: int = ranged(256)
     num_rounds: int = ranged(10)
     num_elites: int = ranged(64)
