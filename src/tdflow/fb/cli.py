@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,9 +25,12 @@ import torch
 
 from tdflow.cliargs import nonneg_int, out_file, positive_int
 from tdflow.data import load
+from tdflow.data.formats import detect_format
+from tdflow.data.ogbench import read_ogbench_arrays
 from tdflow.devices import resolve_device
-from tdflow.envs import all_task_names, make
+from tdflow.envs import all_task_names, ghm_state, make, reward_fn
 from tdflow.envs.ogbench import DOMAINS as OGBENCH_DOMAINS
+from tdflow.envs.ogbench import MAZES as OGBENCH_MAZES
 from tdflow.errors import TdflowError
 from tdflow.fb.config import FB_DOMAINS, FBConfig, get_fb_preset
 from tdflow.fb.train import train_fb
@@ -44,7 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default=None,
                         help=f"offline dataset folder (default: ${DATA_ENV_VAR}/<domain>/rnd if set, else "
                         "datasets/<domain>/rnd, where `tdflow collect` writes by default; for the ogbench-* "
-                        "domains .../<domain>/oracle-noisy, the local generator's OGBench navigate data)")
+                        "domains .../<domain>/oracle-noisy, the local generator's OGBench navigate data, or one of "
+                        "OGBench's own dataset files, e.g. pointmaze-medium-navigate-v0.npz)")
     parser.add_argument("--preset", default="cpu", help="FB preset: cpu, paper or tiny (default cpu)")
     parser.add_argument("--steps", type=positive_int, default=None, help="gradient steps (overrides the preset)")
     parser.add_argument("--batch-size", type=positive_int, default=None, help="minibatch size (overrides the preset)")
@@ -116,22 +121,68 @@ def data_default(domain: str) -> tuple[Path, str]:
     return default_data_dir(domain).parent / algo, algo
 
 
-def zero_shot(fb: Any, data_dir: Path, task: str, episodes: int, eval_seed: int, seed: int) -> dict[str, Any]:
+@dataclass(frozen=True, eq=False)  # arrays: no element-wise __eq__
+class FBData:
+    """The reward-free data FB trains on, and its rewards for a task.
+
+    Either a folder of episodes (``tdflow.data.load``: the built-in domains' ExORL data, or an OGBench maze's from
+    the local generator), relabelled from the stored physics; or, for an OGBench maze, one of OGBench's own
+    dataset files (``.npz``, ``tdflow.data.ogbench.read_ogbench_arrays``), whose rewards are the task's
+    ``reward_fn`` on the GHM states of ``next_obs`` (the position, which is the observation).
+    ``obs``, ``next_obs``: ``(N, obs_dim)``; ``action``: ``(N, action_dim)``.
+    """
+
+    path: Path
+    domain: str
+    obs: np.ndarray
+    action: np.ndarray
+    next_obs: np.ndarray
+
+    @classmethod
+    def read(cls, path: Path, domain: str) -> FBData:
+        if path.is_file() and domain in OGBENCH_DOMAINS:
+            if detect_format(path) != "ogbench":
+                raise TdflowError(f"{path}: not an OGBench dataset file (observations, actions, terminals); "
+                                  "pass it or a folder of episodes")
+            # the arrays do not say which maze a file is of (both are 2-D); the name of OGBench's files does
+            other = [m for d, m in OGBENCH_MAZES.items() if d != domain and m in path.name]
+            if other:
+                raise TdflowError(f"{path}: an OGBench {other[0]} file, not {domain}'s")
+            a = read_ogbench_arrays(path)
+            return cls(path, domain, a["obs"], a["action"], a["next_obs"])
+        if path.is_file():
+            raise TdflowError(f"{path}: --data is a folder of episodes (a dataset file is for the OGBench mazes)")
+        ds = load(path, domain=domain)
+        return cls(path, domain, ds.obs, ds.action, ds.next_obs)
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+    def rewards(self, task: str) -> np.ndarray:
+        """``(N,)`` float32: the reward of each transition's ``s'`` for ``task``."""
+        if self.path.is_file():
+            return np.asarray(reward_fn(task)(ghm_state(self.domain, self.next_obs)), np.float32)
+        return np.asarray(load(self.path, task=task, progress=False).reward, np.float32)
+
+
+def zero_shot(fb: Any, data: FBData, task: str, episodes: int, eval_seed: int, seed: int) -> dict[str, Any]:
     """Infer ``w_r`` for ``task`` from the relabelled dataset; evaluate ``pi_{w_r}`` and a random policy."""
-    ds = load(data_dir, task=task, progress=False)
-    n = min(fb.config.reward_samples, len(ds))
+    all_rewards = data.rewards(task)
+    n = min(fb.config.reward_samples, len(data))
     rng = np.random.default_rng(seed)
-    idx = np.sort(rng.choice(len(ds), size=n, replace=False)) if n < len(ds) else np.arange(len(ds))
-    rewards = np.asarray(ds.reward[idx], np.float32)
+    idx = np.sort(rng.choice(len(data), size=n, replace=False)) if n < len(data) else np.arange(len(data))
+    rewards = all_rewards[idx]
     row: dict[str, Any] = {"task": task, "reward_samples": int(n), "reward_mean": float(rewards.mean())}
     try:
-        w = fb.infer_z(np.asarray(ds.next_obs[idx]), rewards)
+        w = fb.infer_z(np.asarray(data.next_obs[idx]), rewards)
     except TdflowError as e:  # no reward in the data: nothing to infer, said so in the table
         row["error"] = str(e)
         return row
     row["w_r"] = w.tolist()
     if episodes > 0:
-        spec = make(task).spec
+        env = make(task)
+        spec = env.spec
+        env.close()  # only its action size was needed
         r_fb = evaluate_return(fb.policy(w), task, episodes, seed=eval_seed)
         r_rand = evaluate_return(RandomPolicy(spec.action_dim, seed=seed), task, episodes, seed=eval_seed)
         row.update(fb_returns=r_fb.tolist(), random_returns=r_rand.tolist(), fb_mean=float(r_fb.mean()),
@@ -157,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
     log_dir = Path(args.log_dir) if args.log_dir else log_dir_beside(out)
     logger = Logger(log_dir, wandb=args.wandb, name=f"fb-{domain}-s{args.seed}", config=config.to_dict())
     t_start, c_start = time.perf_counter(), time.process_time()
-    ds = load(data_dir, domain=domain)
+    ds = FBData.read(data_dir, domain)
     data = Transitions(*(torch.from_numpy(np.array(x)) for x in (ds.obs, ds.action, ds.next_obs)))
     print(f"{domain}: {len(data)} transitions from {data_dir}; preset {args.preset}: {config.steps} steps, "
           f"batch {config.batch_size}, d {config.z_dim}, gamma {config.gamma}, goal_prob {config.goal_prob}")
@@ -178,7 +229,7 @@ def run(args: argparse.Namespace) -> int:
                               "ortho_samples": int(len(sample)), "eval_seed": args.eval_seed, "tasks": []}
     t0 = time.perf_counter()
     for task in tasks:
-        row = zero_shot(fb, data_dir, task, args.episodes, args.eval_seed, args.seed)
+        row = zero_shot(fb, ds, task, args.episodes, args.eval_seed, args.seed)
         result["tasks"].append(row)
         if "error" in row:
             print(f"  {task:32s} no w_r: {row['error']}")
