@@ -165,8 +165,8 @@ def _presets() -> dict[tuple[str, str], StudyPreset]:
     return out
 
 
-# OGBench's point mazes: the study of the maze (the built-in 2-D point mass, so its FB, GHM and planner settings)
-# on the maze's reward-free data, the local generator's oracle-noisy (OGBench's navigate recipe), collected into
+# OGBench's point mazes: the built-in maze's study (a 2-D point mass too, so its FB, GHM and planner settings) on
+# each point maze's own reward-free data, the local generator's oracle-noisy (OGBench's navigate recipe), collected into
 # the cache folder `tdflow bench ogbench` and `tdflow run ogbench` use at the same preset, so one collection
 # serves all three. Tasks: OGBench's five evaluation tasks.
 OGBENCH_GPI_TASKS = {d: tuple(f"{d}-{t}" for t in OGBENCH_TASKS) for d in OGBENCH_DOMAINS}

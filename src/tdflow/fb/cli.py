@@ -143,7 +143,7 @@ class FBData:
         if path.is_file() and domain in OGBENCH_DOMAINS:
             if detect_format(path) != "ogbench":
                 raise TdflowError(f"{path}: not an OGBench dataset file (observations, actions, terminals); "
-                                  "pass it or a folder of episodes")
+                                  "pass one, or a folder of episodes")
             # the arrays do not say which maze a file is of (both are 2-D); the name of OGBench's files does
             other = [m for d, m in OGBENCH_MAZES.items() if d != domain and m in path.name]
             if other:

@@ -73,11 +73,10 @@ _PAPER: dict[str, FBConfig] = {
 }
 # OGBench's point mazes have no Table 8 entry. They are 2-D point masses in a maze, like the built-in maze, so
 # they start from the maze's values (d 100, batch 1024, 5M steps, gamma 0.99, half of the training z goal
-# embeddings) with two changes: every net at the other domains' LR 1e-4 (the maze's B / pi 1e-6 look like an
-# extraction slip and have no reason to carry over), and nothing else re-tuned. cpu and tiny scale them as
+# embeddings) with one change: every net at the other domains' LR 1e-4 (the maze's B / pi 1e-6 look like an
+# extraction slip and have no reason to carry over). Nothing was tuned on OGBench. cpu and tiny scale them as
 # every domain's (below).
-for _og in OGBENCH_DOMAINS:
-    _PAPER[_og] = _PAPER["maze"].replace(lr_b=1e-4, lr_actor=1e-4)
+_PAPER.update({d: _PAPER["maze"].replace(lr_b=1e-4, lr_actor=1e-4) for d in OGBENCH_DOMAINS})
 
 # cpu: the same losses, z prior, noise, EMA, ortho coefficient, gamma and d per domain; smaller nets and
 # batch, 24k steps and LR 1e-3 for every net (the maze's 1e-6 cannot move B or pi in 1e4 steps). Sized
