@@ -42,7 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "datasets/<domain>/rnd, where `tdflow collect` writes by default)")
     parser.add_argument("--reward", default="online", choices=("online", "exorl"),
                         help="online: r(s', a) with the recorded action (default); exorl: ctrl = 0 relabelling")
-    parser.add_argument("--preset", default="cpu", help="TD3 preset: cpu or paper (default cpu)")
+    parser.add_argument("--preset", default="cpu",
+                        help="TD3 preset: cpu, cpu-n5 (5-step targets, docs/policies.md) or paper (default cpu)")
     parser.add_argument("--steps", type=positive_int, default=None, help="gradient steps (overrides the preset)")
     parser.add_argument("--bc", type=nonneg_float, default=None, help="alpha_bc, the BC weight (0 = plain TD3)")
     parser.add_argument("--batch-size", type=positive_int, default=None, help="minibatch size (overrides the preset)")
