@@ -67,9 +67,9 @@ class TD3Config(FrozenConfig):
 PRESETS: dict[str, TD3Config] = {
     "paper": TD3Config(),
     "cpu": TD3Config(steps=15_000, batch_size=256, hidden=(128, 128), alpha_bc=0.4),
-    # The cpu sizes with faster targets (tau 0.04, both LRs 1e-3) and 5-step targets: chosen on the maze's reach
-    # tasks with validation env seeds, better than "cpu" on all 8 maze tasks on the reporting seeds
-    # (docs/policies.md). Not the default: the experiments' cached policies and rows were made with "cpu".
+    # The cpu sizes with faster targets (tau 0.04, both LRs 1e-3) and 5-step targets: chosen on two maze reach
+    # tasks with validation env seeds, reported on all 8 maze tasks (docs/policies.md). Not the default: the
+    # experiments' cached policies and rows were made with "cpu".
     "cpu-n5": TD3Config(steps=15_000, batch_size=256, hidden=(128, 128), alpha_bc=0.4, tau=0.04, lr_actor=1e-3,
                         lr_critic=1e-3, nstep=5),
 }
