@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tdflow.envs import domain_of, domains, ghm_state, make, task_names
+from tdflow.envs import domain_of, domains, ghm_state, make, task_names, task_spec
 from tdflow.errors import TdflowError
 
 DIMS = {  # domain -> (obs_dim, action_dim, physics_dim, state_dim)
@@ -45,6 +45,30 @@ def test_dims_of_every_task(name):
     state = env.get_state()
     assert state.dtype == np.float64 and state.shape == (physics_dim,)
     assert env.ghm_state().shape == (state_dim,)
+
+
+@pytest.mark.parametrize("name", ["maze-reach_top_left", "walker-run", "quadruped-walk"])
+def test_task_spec_is_the_built_envs_spec_and_closes_it(name, monkeypatch):
+    """``task_spec`` reads the spec of a built env, closes that env, and builds each name once."""
+    from tdflow.envs import registry
+    built, closed = [], []
+    real_make = registry.make
+
+    def make_and_watch(n, *a, **k):
+        env = real_make(n, *a, **k)
+        built.append(n)
+        real_close = env.close
+        env.close = lambda: (closed.append(n), real_close())[-1]
+        return env
+
+    task_spec.cache_clear()
+    monkeypatch.setattr(registry, "make", make_and_watch)
+    spec = task_spec(name)
+    assert spec == real_make(name, seed=3).spec and built == [name] and closed == [name]
+    assert task_spec(name) is spec and built == [name]  # cached: no second env
+    task_spec.cache_clear()
+    with pytest.raises(TdflowError, match="walker-run"):
+        task_spec("walker-runn")
 
 
 def test_unknown_name_is_a_one_line_error_with_close_matches():

@@ -170,7 +170,7 @@ def monte_carlo_data(task: str, policy: Any, gamma: float, num_episodes: int, co
     states do (on the way to the policy's path, not only on it). Each episode runs ``conditions + 5/(1-gamma)``
     steps (at most the episode length), so a geometric future is cut by the end with probability at most
     ``gamma^(5/(1-gamma))`` (0.7 % at gamma 0.99), and is then re-drawn within the episode."""
-    spec = envs.make(task).spec
+    spec = envs.task_spec(task)
     horizon = min(spec.episode_len, conditions + math.ceil(5.0 / (1.0 - gamma)))
     if conditions < 1 or conditions >= horizon:
         raise TdflowError(f"conditions per episode must be in [1, {horizon}), got {conditions}")
@@ -216,7 +216,7 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
     key = runner.RowKey(preset.experiment, preset.scale, task, method, seed, variant.name)
     prepared, _ = runner.prepare([(key, variant)], preset, Path(cache), {envs.domain_of(task): data} if data else None)
     prep = prepared[(task, variant.gamma)]
-    spec = envs.make(task).spec
+    spec = envs.task_spec(task)
     policy = load_policy(prep.policy_path, task=task, obs_dim=spec.obs_dim, action_dim=spec.action_dim)
     gt = GroundTruth.load(prep.gt_path)
     transitions = load(prep.data_path, task=task).transitions()

@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError(f"--model {args.model}: no task recorded with it; pass --task (a tdflow task: "
                           f"`tdflow tasks`)")
     envs.domain_of(task)  # an unknown task (not a tdflow world) is one line naming the closest ones
-    spec = envs.make(task).spec
+    spec = envs.task_spec(task)
     ghm = tdflow.load(path, device=args.device)
     if (ghm.state_dim, ghm.action_dim) != (spec.state_dim, spec.action_dim):
         raise TdflowError(f"{path}: the GHM's states have {ghm.state_dim} dims and its actions {ghm.action_dim}; "

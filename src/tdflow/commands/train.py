@@ -95,7 +95,7 @@ def _policy_obs_dim(loaded: Any) -> int:
 
 
 def _check_task(task: str, loaded: Any) -> None:
-    spec = envs.make(task).spec
+    spec = envs.task_spec(task)
     t = loaded.transitions
     if (t.state_dim, t.action_dim) != (spec.state_dim, spec.action_dim):
         raise TdflowError(f"--task {task}: its states have {spec.state_dim} dims and its actions {spec.action_dim}, "

@@ -19,11 +19,11 @@ import os
 os.environ.setdefault("MUJOCO_GL", "disable")  # before dm_control is imported anywhere below
 
 from tdflow.envs.names import all_task_names, domain_of, task_names  # noqa: E402
-from tdflow.envs.registry import DOMAINS, Env, EnvSpec, domains, ghm_state, make, throughput, walls  # noqa: E402
+from tdflow.envs.registry import DOMAINS, Env, EnvSpec, domains, ghm_state, make, task_spec, throughput, walls  # noqa: E402
 from tdflow.envs.rewards import reward_fn  # noqa: E402
 from tdflow.envs.tolerance import tolerance  # noqa: E402
 
 __all__ = [
     "DOMAINS", "Env", "EnvSpec", "all_task_names", "domain_of", "domains", "ghm_state", "make", "reward_fn", "task_names",
-    "throughput", "tolerance", "walls",
+    "task_spec", "throughput", "tolerance", "walls",
 ]

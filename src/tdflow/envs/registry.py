@@ -8,6 +8,7 @@ episode from any stored physics state (:meth:`Env.reset_to`), which the dm_contr
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from typing import Any
@@ -142,6 +143,18 @@ def make(name: str, seed: int = 0, reward_variant: str | None = None) -> Env:
     if reward_variant not in (None, "default"):
         raise TdflowError(f"reward_variant {reward_variant!r} is only defined for the maze reach tasks")
     return Env(name, dmc.DMC_BUILDERS[name](seed))
+
+
+@functools.cache
+def task_spec(name: str) -> EnvSpec:
+    """The :class:`EnvSpec` of task ``name`` without keeping an environment: it is built once, read and closed
+    (an OGBench task holds the package's environment, a DMC one a MuJoCo physics). The spec depends on neither
+    the seed nor the reward variant, so it is cached per name."""
+    env = make(name)
+    try:
+        return env.spec
+    finally:
+        env.close()
 
 
 def ghm_state(domain: str, obs: Any, physics: Any = None) -> np.ndarray:

@@ -42,7 +42,7 @@ class UniformRandomPolicy:
 
 def resolve_policy(spec: str, task: str, seed: int) -> tuple[Callable[[Any], Any], str]:
     """``zero`` | ``random`` | ``const:a1,a2,...`` | a policy file path -> ``(policy, policy_id)``."""
-    action_dim = envs.make(task, seed=seed).spec.action_dim
+    action_dim = envs.task_spec(task).action_dim
     if spec == "zero":
         return ConstantPolicy(np.zeros(action_dim)), "zero"
     if spec == "random":

@@ -23,7 +23,7 @@ from tdflow.api import expected_configs
 from tdflow.config import get_preset
 from tdflow.data import load
 from tdflow.devices import resolve_device
-from tdflow.envs import domain_of, make
+from tdflow.envs import domain_of, task_spec
 from tdflow.errors import TdflowError
 from tdflow.eval import GroundTruth, evaluate
 from tdflow.experiments.presets import ExperimentPreset, Variant
@@ -109,7 +109,7 @@ def run_row(job: RowJob, where: dict[str, Any] | None = None) -> dict[str, Any]:
 
 def load_inputs(job: RowJob) -> tuple[Any, Any, Any]:
     """The env spec, the checked policy and the checked ground truth of a row."""
-    spec = make(job.key.task).spec
+    spec = task_spec(job.key.task)
     policy = load_policy(job.prep.policy_path, task=job.key.task, obs_dim=spec.obs_dim, action_dim=spec.action_dim)
     gt = GroundTruth.load(job.prep.gt_path)  # a missing/corrupt cache file -> one-line TdflowError
     if gt.task != job.key.task or abs(gt.gamma - job.variant.gamma) > 1e-12 or gt.state_dim != spec.state_dim:

@@ -28,7 +28,7 @@ from tdflow.data import load
 from tdflow.data.formats import detect_format
 from tdflow.data.ogbench import read_ogbench_arrays
 from tdflow.devices import resolve_device
-from tdflow.envs import all_task_names, ghm_state, make, reward_fn
+from tdflow.envs import all_task_names, ghm_state, reward_fn, task_spec
 from tdflow.envs.ogbench import DOMAINS as OGBENCH_DOMAINS
 from tdflow.envs.ogbench import MAZES as OGBENCH_MAZES
 from tdflow.errors import TdflowError
@@ -180,9 +180,7 @@ def zero_shot(fb: Any, data: FBData, task: str, episodes: int, eval_seed: int, s
         return row
     row["w_r"] = w.tolist()
     if episodes > 0:
-        env = make(task)
-        spec = env.spec
-        env.close()  # only its action size was needed
+        spec = task_spec(task)
         r_fb = evaluate_return(fb.policy(w), task, episodes, seed=eval_seed)
         r_rand = evaluate_return(RandomPolicy(spec.action_dim, seed=seed), task, episodes, seed=eval_seed)
         row.update(fb_returns=r_fb.tolist(), random_returns=r_rand.tolist(), fb_mean=float(r_fb.mean()),

@@ -23,7 +23,7 @@ from typing import Any
 import torch
 
 from tdflow.devices import resolve_device
-from tdflow.envs import all_task_names, make
+from tdflow.envs import all_task_names, task_spec
 from tdflow.errors import TdflowError
 from tdflow.fb.config import FB_DOMAINS, FBConfig, get_fb_preset
 from tdflow.fb.losses import (
@@ -139,9 +139,7 @@ def _check_data(data: Any, domain: str) -> None:
         raise TdflowError(f"train_fb: data must be tdflow.Transitions, got {type(data).__name__}")
     if domain not in FB_DOMAINS:
         raise TdflowError(f"train_fb: unknown domain {domain!r}; choose from {', '.join(FB_DOMAINS)}")
-    env = make(next(t for t in all_task_names() if t.startswith(domain + "-")))
-    spec = env.spec
-    env.close()  # only its dims were needed
+    spec = task_spec(next(t for t in all_task_names() if t.startswith(domain + "-")))
     if (data.state_dim, data.action_dim) != (spec.obs_dim, spec.action_dim):
         raise TdflowError(f"train_fb: data has obs_dim {data.state_dim}, action_dim {data.action_dim}; the "
                           f"{domain} env has {spec.obs_dim}, {spec.action_dim} "

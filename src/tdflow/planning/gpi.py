@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from tdflow.configbase import FrozenConfig, pick_preset, ranged
-from tdflow.envs import domain_of, make, reward_fn
+from tdflow.envs import domain_of, reward_fn, task_spec
 from tdflow.errors import TdflowError
 from tdflow.planning.base import FBLike, GHMLike
 from tdflow.planning.candidates import CANDIDATE_KINDS, draw_candidates, project_w_r
@@ -180,7 +180,7 @@ def task_domain(task: str) -> str:
 def _check_fb(fb: FBLike, task: str) -> tuple[str, Any]:
     """The task's domain and env spec, after checking FB's domain and dims against them."""
     domain = task_domain(task)
-    spec = make(task).spec
+    spec = task_spec(task)
     fb_domain = getattr(fb, "domain", domain)  # a stand-in without a domain is taken to be the task's
     if fb_domain != domain:
         raise TdflowError(f"the FB model is for domain {fb_domain!r}, but task {task!r} is in {domain!r}")

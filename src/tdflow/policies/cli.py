@@ -23,7 +23,7 @@ import torch
 
 from tdflow.cliargs import int_list, nonneg_float, nonneg_int, out_file, parse_set, positive_int
 from tdflow.devices import resolve_device
-from tdflow.envs import domain_of, make
+from tdflow.envs import domain_of, task_spec
 from tdflow.errors import TdflowError
 from tdflow.policies.base import RandomPolicy
 from tdflow.policies.evaluate import evaluate_return, format_returns
@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
           f"curves in {log_dir / 'metrics.csv'}")
     result: dict[str, Any] = {"task": args.task, "policy": str(out), "config": config.to_dict(), **summary}
     if args.episodes > 0:
-        spec = make(args.task).spec
+        spec = task_spec(args.task)
         t0 = time.perf_counter()
         r_td3 = evaluate_return(policy, args.task, args.episodes, seed=args.eval_seed)
         r_rand = evaluate_return(RandomPolicy(spec.action_dim, seed=args.seed), args.task, args.episodes,

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from tdflow.data import load
-from tdflow.envs import domain_of, make, reward_fn
+from tdflow.envs import domain_of, reward_fn, task_spec
 from tdflow.errors import TdflowError
 from tdflow.policies.io import TD3Policy
 from tdflow.policies.td3 import OfflineArrays, TD3Config, train_td3
@@ -49,7 +49,7 @@ def train_policy(
     """Train TD3(+BC) on ``data`` and wrap the actor as a frozen CPU :class:`TD3Policy` for ``task``.
 
     ``log_dir`` / ``logger``: where the training curves go (:func:`~tdflow.policies.td3.train_td3`)."""
-    spec = make(task).spec
+    spec = task_spec(task)
     if data.obs.shape[1] != spec.obs_dim or data.action.shape[1] != spec.action_dim:
         raise TdflowError(
             f"{task}: dataset has obs_dim {data.obs.shape[1]}, action_dim {data.action.shape[1]}; "

@@ -122,7 +122,7 @@ def ensure_policy(task: str, spec: PolicySpec, data: Path, cache: Path, episodes
     pol.save(path)
     train_s = time.perf_counter() - t0
     ret = evaluate_return(pol, task, episodes=episodes, seed=1000)
-    rnd = evaluate_return(RandomPolicy(envs.make(task).spec.action_dim, seed=0), task, episodes=episodes, seed=1000)
+    rnd = evaluate_return(RandomPolicy(envs.task_spec(task).action_dim, seed=0), task, episodes=episodes, seed=1000)
     info = {"task": task, "preset": spec.preset, "steps": cfg.steps, "seed": spec.seed, "train_s": train_s,
             "return_mean": float(np.mean(ret)), "return_std": float(np.std(ret)),
             "random_return_mean": float(np.mean(rnd)), "random_return_std": float(np.std(rnd)),
