@@ -29,10 +29,10 @@ torch.set_num_threads(1)
 def _denormals_as_at_start():
     """Each test starts with denormal floats kept, whatever the tests before it in this process ran.
 
-    The long-running commands (rows, demo, data collection, the accuracy and OGBench benches) switch on
-    flush-to-zero for their process (``torch.set_flush_denormal``), and that CPU mode also rounds a Python
-    float such as ``nextafter(0, -inf)`` to zero in comparisons: a config range test then passed or failed by
-    which files its worker had run first.
+    The long-running commands (rows, demo, data collection, the accuracy and OGBench benches) train with
+    flush-to-zero on (``tdflow.training.precision.flush_denormals``, which puts the previous mode back), and
+    that CPU mode also rounds a Python float such as ``nextafter(0, -inf)`` to zero in comparisons: a test
+    that leaves it on would make a config range test pass or fail by which files its worker had run first.
     """
     yield
     torch.set_flush_denormal(False)

@@ -42,6 +42,7 @@ from tdflow.experiments.presets import get_preset
 from tdflow.experiments.presets import get_preset as get_experiment_preset
 from tdflow.methods.mc_cfm import geometric_future_pairs
 from tdflow.policies import load_policy
+from tdflow.training.precision import with_flushed_denormals
 from tdflow.training.settings import check_settings
 from tdflow.types import Transitions
 
@@ -199,6 +200,7 @@ def write_json(path: Path, obj: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
+@with_flushed_denormals
 def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str = "quality", scale: str = "cpu",
                task: str = "maze-loop", method: str = "td2-cfm", evals: str = "log:5", gt_seed: int = 1,
                num_starts: int = 32, num_samples: int = 1024, cache: Path = Path("runs/cache"),
@@ -208,7 +210,6 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
     """Train one GHM of ``task``'s policy with the preset's GHM settings plus ``overrides`` and evaluate it
     at the milestones; returns (and writes to ``out_dir/<name>__s<seed>.json``) the record."""
     torch.set_num_threads(threads)
-    torch.set_flush_denormal(True)
     preset = get_preset(experiment, scale)
     variant = preset.variants[0]
     preset = dataclasses.replace(preset, eval=dataclasses.replace(preset.eval, num_starts=num_starts,

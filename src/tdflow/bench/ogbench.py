@@ -48,6 +48,7 @@ from tdflow.policies import load_policy
 from tdflow.runs.cache import default_cache, ensure_data, ensure_ground_truth, ensure_policy, policy_summary
 from tdflow.runs.jsonio import atomic_write_json, read_json
 from tdflow.runs.store import check_out_dir
+from tdflow.training.precision import with_flushed_denormals
 
 METHODS = ("td2-cfm", "td-cfm")
 SCALES = ("cpu", "paper", "tiny")
@@ -216,9 +217,9 @@ def report_lines(out: Path, preset: ExperimentPreset) -> tuple[list[str], list[d
     return lines, recs
 
 
+@with_flushed_denormals
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
-    torch.set_flush_denormal(True)
     preset = preset_from(args)  # a bad --set: one line, before any work
     domain = domain_of_preset(preset)
     default_out = "ogbench" if args.maze == "medium" else f"ogbench-{args.maze}"  # medium: the folder it always had

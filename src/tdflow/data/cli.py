@@ -18,6 +18,7 @@ from tdflow.data.coverage import dataset_coverage, format_fractions
 from tdflow.data.rnd import PRESETS, RNDConfig
 from tdflow.errors import TdflowError
 from tdflow.training.logging import Logger, add_logging_arguments
+from tdflow.training.precision import with_flushed_denormals
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,9 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_logging_arguments(parser, "OUT/logs")
 
 
+@with_flushed_denormals  # denormals in tiny gradients can slow CPU matmuls many-fold
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
-    torch.set_flush_denormal(True)  # denormals in tiny gradients can slow CPU matmuls many-fold
     ogb = args.domain in ea.OGBENCH_DOMAINS
     if args.algo is None:
         args.algo = "oracle-noisy" if ogb else "rnd"

@@ -17,10 +17,13 @@ The answer is cached per device for the process, so repeated trainings probe onc
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import os
 import sys
 import time
-from typing import Any
+from collections.abc import Callable, Iterator
+from typing import Any, ParamSpec, TypeVar
 
 import torch
 
@@ -157,3 +160,39 @@ def trained_config(meta: dict[str, Any]) -> dict[str, Any]:
     """A saved model's ``train_config`` with ``amp`` as it ran (:func:`trained_amp`), for comparisons of what
     was trained (the training fingerprint): ``"auto"`` means different precisions on different machines."""
     return {**meta["train_config"], "amp": trained_amp(meta)}
+
+
+def flush_denormal_enabled() -> bool:
+    """Whether this thread flushes denormals to zero (``torch.set_flush_denormal`` has no getter). The mode sets
+    the CPU's FTZ/DAZ flags, which Python's own float arithmetic obeys too: under it half the smallest normal
+    float, a denormal, comes out as 0."""
+    return not sys.float_info.min * 0.5 > 0.0
+
+
+@contextlib.contextmanager
+def flush_denormals() -> Iterator[None]:
+    """Flush denormals to zero inside the block, then put this thread's previous mode back.
+
+    Denormal values in tiny gradients can slow CPU matmuls many-fold, so the long-running commands train in this
+    mode. Restoring it matters to a library caller: the mode also changes Python float arithmetic
+    (``math.nextafter(0.0, -1.0) < 0.0`` reads False under it), and it would otherwise outlive the call.
+    """
+    before = flush_denormal_enabled()
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(before)
+
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+
+
+def with_flushed_denormals(fn: Callable[_P, _R]) -> Callable[_P, _R]:
+    """Decorator: run ``fn`` inside :func:`flush_denormals`."""
+    @functools.wraps(fn)
+    def wrapper(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+        with flush_denormals():
+            return fn(*args, **kwargs)
+    return wrapper
