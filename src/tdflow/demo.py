@@ -39,7 +39,7 @@ from tdflow.experiments.runner import run_experiment
 from tdflow.experiments.tables import ratio_lines
 from tdflow.policies import load_policy
 from tdflow.runs.cache import ensure_ground_truth, ensure_policy
-from tdflow.training.precision import with_flushed_denormals
+from tdflow.training.precision import flush_denormals
 
 # 150k maze steps: ~4 min on an idle core. Measured on one RND run (seed 0): at 30k steps the bottom-right
 # room is 1% covered and TD3 cannot learn loops; at 150k every room is >= 94% covered (200k: >= 95%).
@@ -188,7 +188,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=positive_int, default=2, help="GHMs trained in parallel (default 2)")
 
 
-@with_flushed_denormals
+@flush_denormals()
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     st = DemoState(Path(args.out), args.steps, args.seed, args.fresh, args.preset, args.jobs)

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from tdflow.training.precision import flush_denormal_enabled, flush_denormals, with_flushed_denormals
+from tdflow.training.precision import flush_denormal_enabled, flush_denormals
 
 
 def _denormal_reads_as_zero() -> bool:
@@ -39,7 +39,7 @@ def test_the_commands_leave_the_mode_as_they_found_it():
 
     seen = []
 
-    @with_flushed_denormals
+    @flush_denormals()
     def probe(x):
         seen.append(flush_denormal_enabled())
         return x + 1

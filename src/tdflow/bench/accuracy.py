@@ -42,7 +42,7 @@ from tdflow.experiments.presets import get_preset
 from tdflow.experiments.presets import get_preset as get_experiment_preset
 from tdflow.methods.mc_cfm import geometric_future_pairs
 from tdflow.policies import load_policy
-from tdflow.training.precision import with_flushed_denormals
+from tdflow.training.precision import flush_denormals
 from tdflow.training.settings import check_settings
 from tdflow.types import Transitions
 
@@ -200,7 +200,7 @@ def write_json(path: Path, obj: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-@with_flushed_denormals
+@flush_denormals()
 def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str = "quality", scale: str = "cpu",
                task: str = "maze-loop", method: str = "td2-cfm", evals: str = "log:5", gt_seed: int = 1,
                num_starts: int = 32, num_samples: int = 1024, cache: Path = Path("runs/cache"),

@@ -48,7 +48,7 @@ from tdflow.policies import load_policy
 from tdflow.runs.cache import default_cache, ensure_data, ensure_ground_truth, ensure_policy, policy_summary
 from tdflow.runs.jsonio import atomic_write_json, read_json
 from tdflow.runs.store import check_out_dir
-from tdflow.training.precision import with_flushed_denormals
+from tdflow.training.precision import flush_denormals
 
 METHODS = ("td2-cfm", "td-cfm")
 SCALES = ("cpu", "paper", "tiny")
@@ -217,7 +217,7 @@ def report_lines(out: Path, preset: ExperimentPreset) -> tuple[list[str], list[d
     return lines, recs
 
 
-@with_flushed_denormals
+@flush_denormals()
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     preset = preset_from(args)  # a bad --set: one line, before any work

@@ -18,7 +18,7 @@ from tdflow.data.coverage import dataset_coverage, format_fractions
 from tdflow.data.rnd import PRESETS, RNDConfig
 from tdflow.errors import TdflowError
 from tdflow.training.logging import Logger, add_logging_arguments
-from tdflow.training.precision import with_flushed_denormals
+from tdflow.training.precision import flush_denormals
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_logging_arguments(parser, "OUT/logs")
 
 
-@with_flushed_denormals  # denormals in tiny gradients can slow CPU matmuls many-fold
+@flush_denormals()  # denormals in tiny gradients can slow CPU matmuls many-fold
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, args.threads))
     ogb = args.domain in ea.OGBENCH_DOMAINS

@@ -69,7 +69,7 @@ def domain_dims(domain: str) -> tuple[int, int, int]:
     without building one, so that a dataset's domain is inferred without the optional package)."""
     if domain in OGBENCH_DOMAINS:
         return 2, 2, 4
-    spec = make_env(domain, 0).spec
+    spec = _envs().task_spec(collect_task(domain))
     return int(spec.obs_dim), int(spec.action_dim), int(spec.physics_dim)
 
 

@@ -44,7 +44,7 @@ from tdflow.runs.store import (
     write_row,
 )
 from tdflow.training.checkpoint import checkpoint_step, resume_cadence
-from tdflow.training.precision import resolve_amp, trained_config, with_flushed_denormals
+from tdflow.training.precision import flush_denormals, resolve_amp, trained_config
 
 # read_row: its old import path (tests/reliability read rows through this module)
 __all__ = ["RowJob", "Prepared", "ObsPolicy", "run_row", "compute_row", "read_row", "job_fingerprint"]
@@ -90,7 +90,7 @@ class RowJob:
     reuse_models: tuple[str, ...] = ()  # other run folders whose identically trained GHMs this row may reuse
 
 
-@with_flushed_denormals
+@flush_denormals()
 def run_row(job: RowJob, where: dict[str, Any] | None = None) -> dict[str, Any]:
     """Worker entry point (an executor's row function): never raises; returns
     ``{"row_id", "status": "done"|"error", ...}``. ``where``: the executor, node and attempt, kept in the row;

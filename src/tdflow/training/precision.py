@@ -18,12 +18,11 @@ The answer is cached per device for the process, so repeated trainings probe onc
 from __future__ import annotations
 
 import contextlib
-import functools
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
-from typing import Any, ParamSpec, TypeVar
+from collections.abc import Iterator
+from typing import Any
 
 import torch
 
@@ -176,6 +175,7 @@ def flush_denormals() -> Iterator[None]:
     Denormal values in tiny gradients can slow CPU matmuls many-fold, so the long-running commands train in this
     mode. Restoring it matters to a library caller: the mode also changes Python float arithmetic
     (``math.nextafter(0.0, -1.0) < 0.0`` reads False under it), and it would otherwise outlive the call.
+    Also a decorator (``@flush_denormals()``, contextlib's generator managers are), entered anew on each call.
     """
     before = flush_denormal_enabled()
     torch.set_flush_denormal(True)
@@ -184,15 +184,3 @@ def flush_denormals() -> Iterator[None]:
     finally:
         torch.set_flush_denormal(before)
 
-
-_P = ParamSpec("_P")
-_R = TypeVar("_R")
-
-
-def with_flushed_denormals(fn: Callable[_P, _R]) -> Callable[_P, _R]:
-    """Decorator: run ``fn`` inside :func:`flush_denormals`."""
-    @functools.wraps(fn)
-    def wrapper(*args: _P.args, **kwargs: _P.kwargs) -> _R:
-        with flush_denormals():
-            return fn(*args, **kwargs)
-    return wrapper
