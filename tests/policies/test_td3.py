@@ -13,6 +13,7 @@ from tdflow.policies.td3 import (
     Actor,
     OfflineArrays,
     TD3Config,
+    TwinCritic,
     actor_loss,
     critic_loss,
     critic_target,
@@ -155,6 +156,45 @@ def test_delayed_actor_and_target_updates() -> None:
     # theta' = (1 - tau) theta'_0 + tau theta: check one tensor exactly
     t, p = next(agent.critic_target.parameters()), next(agent.critic.parameters())
     assert torch.allclose(t, 0.995 * target0[0] + 0.005 * p, atol=1e-7)
+
+
+def test_layer_norm_critic_by_hand() -> None:
+    """Each critic normalises every hidden layer over its width (mean 0, variance 1), then scales and shifts
+    with its own parameters, before the ReLU; recomputed here layer by layer for both critics."""
+    torch.manual_seed(0)
+    net = TwinCritic(3, 2, (8, 5), layer_norm=True)
+    with torch.no_grad():
+        for p in net.norms:  # non-trivial affine parameters
+            p.copy_(torch.randn_like(p))
+    obs, act = torch.randn(7, 3), torch.rand(7, 2) * 2 - 1
+    out = net(obs, act)
+    assert out.shape == (2, 7)
+    for k in range(2):
+        x = torch.cat([obs, act], dim=1)
+        for i, layer in enumerate(net.layers):
+            x = x @ layer.weight[k] + layer.bias[k]
+            if i < len(net.layers) - 1:
+                mu, var = x.mean(-1, keepdim=True), x.var(-1, unbiased=False, keepdim=True)
+                x = (x - mu) / torch.sqrt(var + 1e-5) * net.norms[2 * i][k, 0] + net.norms[2 * i + 1][k, 0]
+                x = torch.relu(x)
+        assert torch.allclose(out[k], x[:, 0], atol=1e-5)
+
+
+def test_layer_norm_is_off_by_default_and_keeps_the_critic() -> None:
+    """At its default the critic has no norm parameters, so policies trained before the option existed, and
+    their cache keys, are unchanged; switched on, training runs and stays deterministic."""
+    assert not TD3Config().critic_layer_norm and not PRESETS["cpu"].critic_layer_norm
+    data = _random_data()
+    plain = TD3(data, preset("cpu", hidden=(16, 16), batch_size=32), seed=0)
+    assert len(plain.critic.norms) == 0
+    cfg = preset("cpu", hidden=(16, 16), batch_size=32, steps=20, critic_layer_norm=True)
+    a1, s1 = train_td3(data, cfg, seed=1, progress=False)
+    a2, _ = train_td3(data, cfg, seed=1, progress=False)
+    assert len(a1.critic.norms) == 4 and np.isfinite(s1["critic_loss"])
+    for p1, p2 in zip(a1.critic.parameters(), a2.critic.parameters()):
+        assert torch.equal(p1, p2)
+    with pytest.raises(TdflowError):
+        preset("cpu", critic_layer_norm=1)
 
 
 def test_normalisation_from_dataset() -> None:

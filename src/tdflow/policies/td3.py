@@ -57,6 +57,9 @@ class TD3Config(FrozenConfig):
     # Added later: at their defaults (TD3 itself) they stay out of the policy cache's key (configbase.ranged).
     min_weight: float = ranged(1.0, lo=0.0, hi=1.0, added=True)  # target: w min + (1 - w) max of the twins
     nstep: int = ranged(1, added=True)  # n-step targets along the data's own episodes (1 = one-step TD3)
+    # LayerNorm after each hidden layer of the critics (ReBRAC, Tarasov et al. 2023): bounds how far Q can
+    # extrapolate to actions the data lacks, which lets a sparse reward propagate without blowing up.
+    critic_layer_norm: bool = ranged(False, choices=(False, True), added=True)
     normalize_obs: bool = True
 
 
@@ -123,10 +126,16 @@ class TwinCritic(nn.Module):
     ``forward(obs_n (B, ds), action (B, da)) -> (2, B)``.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...]) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, hidden: tuple[int, ...], layer_norm: bool = False) -> None:
         super().__init__()
         sizes = [obs_dim + action_dim, *hidden, 1]
         self.layers = nn.ModuleList(EnsembleLinear(2, sizes[i], sizes[i + 1]) for i in range(len(sizes) - 1))
+        # One LayerNorm per hidden layer and critic: (2, width) affine parameters, normalised over the width.
+        self.norms = nn.ParameterList()
+        if layer_norm:
+            for w in hidden:
+                self.norms.append(nn.Parameter(torch.ones(2, 1, w)))
+                self.norms.append(nn.Parameter(torch.zeros(2, 1, w)))
 
     def forward(self, obs_n: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         x = torch.cat([obs_n, action], dim=-1).unsqueeze(0).expand(2, -1, -1)
@@ -134,6 +143,8 @@ class TwinCritic(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < n - 1:
+                if len(self.norms):
+                    x = nn.functional.layer_norm(x, x.shape[-1:]) * self.norms[2 * i] + self.norms[2 * i + 1]
                 x = torch.relu(x)
         return x.squeeze(-1)
 
@@ -277,7 +288,7 @@ class TD3:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.actor = Actor(ds, da, config.hidden).to(dev)
-            self.critic = TwinCritic(ds, da, config.hidden).to(dev)
+            self.critic = TwinCritic(ds, da, config.hidden, config.critic_layer_norm).to(dev)
         if config.normalize_obs:
             mean = data.obs.mean(0)
             # A floor on std keeps (near-)constant features from being blown up.
