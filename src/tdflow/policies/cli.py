@@ -43,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reward", default="online", choices=("online", "exorl"),
                         help="online: r(s', a) with the recorded action (default); exorl: ctrl = 0 relabelling")
     parser.add_argument("--preset", default="cpu",
-                        help="TD3 preset: cpu, cpu-n5 (5-step targets, docs/policies.md) or paper (default cpu)")
+                        help="TD3 preset: cpu, cpu-n5 (5-step targets), cpu-ln (cpu-n5 with LayerNorm critics, gamma "
+                             "0.995, alpha_bc 0.2; docs/policies.md) or paper (default cpu)")
     parser.add_argument("--steps", type=positive_int, default=None, help="gradient steps (overrides the preset)")
     parser.add_argument("--bc", type=nonneg_float, default=None, help="alpha_bc, the BC weight (0 = plain TD3)")
     parser.add_argument("--batch-size", type=positive_int, default=None, help="minibatch size (overrides the preset)")

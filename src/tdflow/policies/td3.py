@@ -75,6 +75,10 @@ PRESETS: dict[str, TD3Config] = {
     # experiments' cached policies and rows were made with "cpu".
     "cpu-n5": TD3Config(steps=15_000, batch_size=256, hidden=(128, 128), alpha_bc=0.4, tau=0.04, lr_actor=1e-3,
                         lr_critic=1e-3, nstep=5),
+    # cpu-n5 with a LayerNorm in each critic's hidden layers, gamma 0.995 and half the BC weight: chosen on the 8 maze
+    # tasks with validation env seeds (docs/policies.md, "The cpu-ln preset").
+    "cpu-ln": TD3Config(steps=15_000, batch_size=256, hidden=(128, 128), alpha_bc=0.2, tau=0.04, lr_actor=1e-3,
+                        lr_critic=1e-3, nstep=5, gamma=0.995, critic_layer_norm=True),
 }
 
 
