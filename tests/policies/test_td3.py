@@ -213,9 +213,10 @@ def test_config_validation() -> None:
         preset("gpu")
     with pytest.raises(TdflowError, match="steps"):
         preset("cpu", steps=0)
-    assert set(PRESETS) == {"paper", "cpu", "cpu-n5"}
+    assert set(PRESETS) == {"paper", "cpu", "cpu-n5", "cpu-ln"}
     n5 = PRESETS["cpu-n5"]
     assert n5.replace(tau=0.005, lr_actor=3e-4, lr_critic=3e-4, nstep=1) == PRESETS["cpu"]  # only those differ
+    assert PRESETS["cpu-ln"].replace(critic_layer_norm=False, gamma=0.99, alpha_bc=0.4) == n5
     assert PRESETS["paper"].tau == 0.005 and PRESETS["paper"].policy_delay == 2
     assert TD3Config.from_dict(PRESETS["cpu"].to_dict()) == PRESETS["cpu"]
 
