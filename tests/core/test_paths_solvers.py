@@ -202,3 +202,20 @@ def test_second_order_log_snr_ddim_keeps_the_variance(gen, sigma):
     paper = ddim_sample(_gaussian_eps(s, mu, sigma), x_T, s, 20, spacing="uniform", order=1)
     if sigma <= 0.3:
         assert float(paper.var()) / sigma**2 < 0.85
+
+
+@pytest.mark.parametrize("kind", ["cosine", "linear"])
+def test_twenty_second_order_steps_inflate_the_variance_past_one_over_gamma(kind):
+    """Why TD-DD samples in 40 steps: its bootstrap feeds the target's own DDIM samples back as data, so a
+    sampler that multiplies a law's variance by k > 1/gamma makes the learned spread grow with the horizon.
+    With the exact noise predictor of N(1.5, 0.3^2) and x_T at the normal quantiles (no sampling noise: the
+    sampler is a deterministic monotone map), 20 second-order log-SNR steps give k > 1/0.99 (1.019-1.023); 40
+    give 0.99 k < 1 (1.003-1.005)."""
+    s, mu, sigma = VPSchedule(kind=kind), 1.5, 0.3
+    n = 100_000
+    x_T = torch.special.ndtri((torch.arange(n, dtype=torch.float64) + 0.5) / n)[:, None]
+    x_T = x_T / x_T.std()  # exactly unit variance in, so the ratio is the sampler's alone
+    k20 = float(ddim_sample(_gaussian_eps(s, mu, sigma), x_T, s, 20, spacing="log-snr", order=2).var()) / sigma**2
+    k40 = float(ddim_sample(_gaussian_eps(s, mu, sigma), x_T, s, 40, spacing="log-snr", order=2).var()) / sigma**2
+    assert k20 > 1 / 0.99
+    assert 0.99 < k40 < 1 / 0.99

@@ -140,7 +140,14 @@ def _precision_variants() -> tuple[Variant, ...]:
     # so it names both precisions (never "auto", which would make both rows fp32 on some machines).
     return (Variant("fp32", 0.99, (("amp", "none"),)), Variant("bf16", 0.99, (("amp", "bf16"),)))
 
+# TD-DD bootstraps on its target's full DDIM samples, so the sampler's own variance error compounds over the
+# horizon: with the exact noise predictor, 20 second-order log-SNR steps give 1.015-1.023x the true variance,
+# and 0.99 x 1.02 > 1; 40 steps give 1.000-1.005x. Measured on maze loop (docs/methods.md "TD-DD: the
+# sampler's variance compounds"): W1 0.43 -> 0.22 on seed 0. A sampler property, so the paper preset takes it too.
+TD_DD_STEPS: tuple[tuple[str, Any], ...] = (("ddim_steps", 40),)
+
 _PAPER = dict(ghm_preset="paper", data=DataSpec(), policy=PolicySpec("paper"), eval=EvalSpec(), seeds=3,
+              method_overrides=(("td-dd", TD_DD_STEPS),),
               note="the paper's settings: Table 5 (3M steps, batch 1024, width 512, EMA 1e-3), "
                    "64 starts x 2048 samples, horizon 1000, 3 seeds; 10M-step RND data per domain")
 
@@ -158,10 +165,10 @@ _CPU_NET = (("batch_size", 128), ("widths", (128, 128, 128)), ("cond_widths", (1
 # (Table 10 loses accuracy at 2 steps after 3M steps); the other methods keep 10 until measured.
 TD2_CFM_CPU: tuple[tuple[str, Any], ...] = (("train_ode_steps", 2),)
 _CPU = dict(ghm_preset="cpu", ghm_overrides=(("steps", 10_000), *_CPU_NET),
-            method_overrides=(("td2-cfm", TD2_CFM_CPU),),
+            method_overrides=(("td2-cfm", TD2_CFM_CPU), ("td-dd", TD_DD_STEPS)),
             data=DataSpec(steps=200_000, preset="cpu"), policy=PolicySpec("cpu"), eval=_CPU_EVAL, seeds=3,
             note="cpu scale: 10k GHM steps (batch 128, width 128, auto target rate 0.05; TD²-CFM's bootstrap in 2 "
-                 "midpoint steps), TD3 cpu preset, "
+                 "midpoint steps; TD-DD's DDIM in 40 steps), TD3 cpu preset, "
                  "200k RND steps, 32 starts x 1024 samples (the paper: 64 x 2048)")
 
 # tiny: for tests only; runs in seconds and means nothing.
@@ -257,7 +264,7 @@ def _ogbench_build() -> dict[tuple[str, str], ExperimentPreset]:
         out[(exp, "cpu")] = ExperimentPreset(
             exp, "cpu", tasks=(tasks[2],), methods=("td2-cfm", "td-cfm"), seeds=3, variants=_default_variant(),
             ghm_preset="cpu", ghm_overrides=(("steps", 1000), *_OG_NET, ("horizon_warmup", 0.5), ("gamma_start", 0.9)),
-            method_overrides=(("td2-cfm", TD2_CFM_CPU),),
+            method_overrides=(("td2-cfm", TD2_CFM_CPU), ("td-dd", TD_DD_STEPS)),
             data=DataSpec(algo="oracle-noisy", steps=cpu_data[exp], preset="cpu"), policy=_OG_WAYPOINT,
             eval=EvalSpec(num_starts=32, num_samples=256, horizon=1000, keep_samples=0),
             note=f"ogbench cpu: {maze} task3, 1000 GHM steps (batch 128, 128 wide, horizon curriculum "
