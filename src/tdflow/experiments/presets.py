@@ -143,7 +143,8 @@ def _precision_variants() -> tuple[Variant, ...]:
 # TD-DD bootstraps on its target's full DDIM samples, so the sampler's own variance error compounds over the
 # horizon: with the exact noise predictor, 20 second-order log-SNR steps give 1.015-1.023x the true variance,
 # and 0.99 x 1.02 > 1; 40 steps give 1.000-1.005x. Measured on maze loop (docs/methods.md "TD-DD: the
-# sampler's variance compounds"): W1 0.41 -> 0.22 over 3 seeds. A sampler property, so the paper preset takes it too.
+# sampler's variance compounds"): W1 0.41 -> 0.22 over 3 seeds. A sampler property, so the paper and OGBench
+# presets take it too.
 TD_DD_STEPS: tuple[tuple[str, Any], ...] = (("ddim_steps", 40),)
 
 _PAPER = dict(ghm_preset="paper", data=DataSpec(), policy=PolicySpec("paper"), eval=EvalSpec(), seeds=3,
