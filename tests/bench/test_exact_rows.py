@@ -71,3 +71,19 @@ def test_a_rerun_skips_finished_rows_and_other_settings_are_other_rows(tmp_path:
     monkeypatch.undo()
     assert main([*argv[:5], "3", *argv[6:]]) == 0  # --steps 3: a new row beside the first
     assert len(list((run_dir / "rows").glob("*.json"))) == 2 and json.loads(row_file.read_text()) == row
+
+
+def test_the_table_prints_the_uniform_mixing_and_reads_rows_without_it() -> None:
+    """A ring row's table line carries the uniform component's share and the TV left; a row written before the
+    diagnosis existed prints dashes there instead of failing."""
+    modes = {"tv": 0.101, "off_ring": 0.13, "modes_hit": 1.0, "frac_p_below_0.01": 1.0, "median_p": 3e-8}
+    row = {"method": "td2-dd", "emd": 0.095, "emd_ratio_one_step": 0.2, "ema": 0.012, "train_seconds": 1.0,
+           "train_cpu_seconds": 1.0}
+    result = {"config": asdict(tiny("ring")), "baselines": {"one_step": 0.47, "constant_gaussian": 0.6, "floor": 0.03},
+              "rows": [{**row, "modes": {**modes, "uniform_mix": 0.157, "tv_unmixed": 0.038}},
+                       {**row, "method": "td2-cfm", "modes": modes}]}
+    lines = exact.format_table(result).splitlines()
+    new = next(ln for ln in lines if ln.strip().startswith("td2-dd") and "0.157" in ln)
+    assert new.split()[-2:] == ["0.157", "0.038"]
+    old = [ln for ln in lines if ln.strip().startswith("td2-cfm") and "1.00" in ln]
+    assert len(old) == 1 and old[0].split()[-2:] == ["—", "—"]

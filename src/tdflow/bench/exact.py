@@ -234,12 +234,15 @@ def format_table(result: dict) -> str:
                      f"{r['ema']:7.4f} {r['train_seconds']:8.1f} {r['train_cpu_seconds']:7.1f}")
     if any("modes" in r for r in result["rows"]):
         lines.append(f"ring modes: {'method':10s} {'TV':>6s} {'off ring':>8s} {'modes hit':>9s} {'p<0.01':>7s} "
-                     f"{'median p':>9s}  (chi-square per condition against the exact blob weights)")
+                     f"{'median p':>9s} {'unif mix':>8s} {'TV left':>7s}  (chi-square per condition against the "
+                     "exact blob weights; the uniform component's share and the TV once it is allowed for)")
         for r in result["rows"]:
             if "modes" in r:
                 m = r["modes"]
+                mix = (f"{m['uniform_mix']:8.3f} {m['tv_unmixed']:7.3f}" if "uniform_mix" in m  # rows of before
+                       else f"{'—':>8s} {'—':>7s}")
                 lines.append(f"            {r['method']:10s} {m['tv']:6.3f} {m['off_ring']:8.3f} {m['modes_hit']:9.2f} "
-                             f"{m['frac_p_below_0.01']:7.2f} {m['median_p']:9.2g}")
+                             f"{m['frac_p_below_0.01']:7.2f} {m['median_p']:9.2g} {mix}")
     return "\n".join(lines)
 
 

@@ -246,8 +246,9 @@ def ring_mode_test(world: RingWorld, samples: torch.Tensor, s: torch.Tensor, a: 
     Returns:
         ``chi2`` and ``p_value`` per condition (lists), ``median_p``, ``frac_p_below_0.01``, the mean total
         variation distance ``tv`` between the observed and exact proportions, ``off_ring`` (fraction of
-        samples off every disc), and ``modes_hit`` (fraction of the blobs of weight >= 0.05 that received
-        at least one sample).
+        samples off every disc), ``modes_hit`` (fraction of the blobs of weight >= 0.05 that received
+        at least one sample), and the diagnosis of :func:`uniform_mixing` fitted to the proportions:
+        ``uniform_mix`` (its ``lambda``) and ``tv_unmixed`` (the mean TV left once that mixing is allowed for).
     """
     x = samples.detach().to(torch.float64)
     n, b = x.shape[:2]
@@ -279,7 +280,32 @@ def ring_mode_test(world: RingWorld, samples: torch.Tensor, s: torch.Tensor, a: 
     props = counts / counts.sum(1, keepdim=True).clamp_min(1)
     heavy = w >= 0.05
     p_t = torch.tensor(p)
+    has = counts.sum(1) > 0  # conditions with at least one sample on the ring
+    lam = uniform_mixing(props[has], w[has]) if bool(has.any()) else float("nan")
+    mixed = (1 - lam) * w + lam / w.shape[1]
     return {"chi2": chi2, "p_value": p, "median_p": float(p_t.median()),
             "frac_p_below_0.01": float((p_t < 0.01).double().mean()),
             "tv": float(0.5 * (props - w).abs().sum(1).mean()), "off_ring": float(1 - on.double().mean()),
-            "modes_hit": float(((counts > 0) & heavy).sum() / heavy.sum())}
+            "modes_hit": float(((counts > 0) & heavy).sum() / heavy.sum()),
+            "uniform_mix": lam, "tv_unmixed": float(0.5 * (props[has] - mixed[has]).abs().sum(1).mean())}
+
+
+def uniform_mixing(props: torch.Tensor, w: torch.Tensor) -> float:
+    """How much of a uniform component a model's mode proportions hold: the least-squares ``lambda`` in [0, 1] of
+    ``props ≈ (1 − lambda) w + lambda / N`` over all conditions.
+
+    Why this diagnosis: a TD-trained model whose conditioning on ``(s, a)`` is blurred by a fraction ``eps`` per
+    Bellman step mixes in the data's marginal (near uniform on the ring) at its fixed point, amplified by the
+    horizon: the fixed point of ``M = (1 − gamma) P + gamma P ((1 − eps) M + eps U)`` is
+    ``(1 − lambda) W_{gamma (1 − eps)} + lambda U`` with ``lambda = gamma eps / (1 − gamma + gamma eps)``, so
+    ``eps = 0.01`` gives ``lambda ≈ 0.16`` at ``gamma = 0.95`` (docs/methods.md). ``lambda = 0`` for a model in
+    the exact proportions.
+
+    Args:
+        props: ``(B, N)`` observed proportions per condition (rows sum to 1). w: ``(B, N)`` exact weights.
+    """
+    d = torch.full_like(w, 1.0 / w.shape[1]) - w
+    den = float((d * d).sum())
+    if den == 0.0:  # every condition's exact weights are uniform already: nothing to tell apart
+        return 0.0
+    return min(1.0, max(0.0, float(((props - w) * d).sum()) / den))
