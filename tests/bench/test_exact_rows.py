@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import torch
 
 from tdflow.bench import exact
 from tdflow.bench.exact import ExactBenchConfig, run_exact
@@ -87,3 +88,48 @@ def test_the_table_prints_the_uniform_mixing_and_reads_rows_without_it() -> None
     assert new.split()[-2:] == ["0.157", "0.038"]
     old = [ln for ln in lines if ln.strip().startswith("td2-cfm") and "1.00" in ln]
     assert len(old) == 1 and old[0].split()[-2:] == ["—", "—"]
+
+
+def test_the_oracle_data_are_exact_successor_samples_at_the_dataset_conditions() -> None:
+    """exact_future_data keeps (s, a) and draws X ~ m^π(·|s, a): on the linear-Gaussian world the residuals
+    against the closed-form moments, whitened, have mean 0 and identity covariance; a one-step next state
+    does not pass (it is the gamma = 0 measure)."""
+    from tdflow.envs.toy import make_world
+
+    world = make_world("linear-gaussian")
+    data = world.dataset(20_000, seed=0)
+    oracle = exact.exact_future_data(world, data, 0.95, seed=0)
+    assert torch.equal(oracle.obs, data.obs) and torch.equal(oracle.action, data.action)
+
+    def whitened(x: torch.Tensor) -> torch.Tensor:
+        mean, cov = world.successor_moments(data.obs, data.action, 0.95)
+        chol = torch.linalg.cholesky(cov)
+        r = (x.to(torch.float64) - mean).unsqueeze(-1)
+        return torch.linalg.solve_triangular(chol, r, upper=False).squeeze(-1)
+
+    z = whitened(oracle.next_obs)
+    d = z.shape[1]
+    assert z.mean(0).abs().max() < 0.05  # 4.5 SE at n = 20k
+    assert (torch.cov(z.T) - torch.eye(d, dtype=torch.float64)).abs().max() < 0.06
+    assert (torch.cov(whitened(data.next_obs).T) - torch.eye(d, dtype=torch.float64)).abs().max() > 0.15
+
+
+def test_the_bench_trains_mc_cfm_on_the_oracle_data(monkeypatch) -> None:
+    """run_one hands mc-cfm the exact futures (and every other method the one-step transitions)."""
+    seen: dict[str, Any] = {}
+    real_train = exact.tdflow.train
+
+    def spy(data, *args, **kwargs):
+        seen[kwargs["method"]] = data
+        return real_train(data, *args, **kwargs)
+
+    monkeypatch.setattr(exact.tdflow, "train", spy)
+    cfg = tiny("ring")
+    for m in ("mc-cfm", "td2-cfm"):
+        exact.run_one(cfg, m, progress=False, amp="none")
+    world = exact.make_world("ring")
+    plain = world.dataset(cfg.dataset_size, seed=cfg.seed)
+    assert torch.equal(seen["td2-cfm"].next_obs, plain.next_obs)
+    want = exact.exact_future_data(world, plain, cfg.gamma, cfg.seed)
+    assert torch.equal(seen["mc-cfm"].next_obs, want.next_obs)
+    assert not torch.equal(want.next_obs, plain.next_obs)

@@ -48,6 +48,7 @@ from tdflow.runs.store import (
 )
 from tdflow.training.checkpoint import resume_cadence
 from tdflow.training.settings import check_settings
+from tdflow.types import Transitions
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,18 @@ def evaluate_ghm(ghm: tdflow.GHM, world: ExactWorld, s: torch.Tensor, a: torch.T
     return out
 
 
+def exact_future_data(world: ExactWorld, data: Transitions, gamma: float, seed: int) -> Transitions:
+    """MC-CFM's training pairs on an exact world: the dataset's ``(s, a)`` with ``next_obs`` replaced by one exact
+    sample ``X ~ m^π(·|s, a)`` each (``world.successor_sample``), the data convention of ``tdflow.methods.mc_cfm``.
+
+    This is the *oracle* of the bench: the same conditions, network and budget as the TD methods, but regression
+    on exact targets, so no bootstrap and no compounding of the model's own errors. Only an exact world can give
+    it for off-policy ``(s, a)`` (a simulator's Monte-Carlo futures need on-policy rollouts from each state)."""
+    g = torch.Generator().manual_seed(20_000 + seed)
+    future = world.successor_sample(data.obs, data.action, gamma, 1, g)[0]
+    return Transitions(obs=data.obs, action=data.action, next_obs=future.to(data.obs.dtype))
+
+
 def _setup(cfg: ExactBenchConfig):
     world = make_world(cfg.world)
     s, a = ex.evaluation_points(world, cfg.eval_points, torch.Generator().manual_seed(10_000 + cfg.seed))
@@ -104,6 +117,8 @@ def run_one(cfg: ExactBenchConfig, method: str, progress: bool = True, threads: 
         torch.set_num_threads(threads)
     world, s, a = _setup(cfg)
     data = world.dataset(cfg.dataset_size, seed=cfg.seed)
+    if method == "mc-cfm":  # the oracle regresses on exact futures, not on next states (see exact_future_data)
+        data = exact_future_data(world, data, cfg.gamma, cfg.seed)
     if checkpoint is not None:  # a --set checkpoint_every=... of the user's wins over the ~5 % cadence
         overrides = {**resume_cadence(cfg.preset, {**overrides, "steps": cfg.steps}), **overrides,
                      "checkpoint": checkpoint, "resume": True}
@@ -252,7 +267,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"the exact world (default {d.world})")
     p.add_argument("--gamma", type=float, default=d.gamma, help=f"discount in (0, 1) (default {d.gamma})")
     p.add_argument("--steps", type=int, default=d.steps, help=f"training steps per method (default {d.steps})")
-    p.add_argument("--methods", default="all", help="comma-separated names, or 'all' (mc-cfm excluded: needs MC data)")
+    p.add_argument("--methods", default="all", help="comma-separated names, or 'all' (every method but mc-cfm; name mc-cfm for "
+                        "the oracle: flow matching on exact successor samples at the dataset's conditions)")
     p.add_argument("--seed", type=int, default=d.seed, help=f"seed of the data, training and evaluation (default {d.seed})")
     p.add_argument("--preset", default=d.preset, help=f"tdflow.config preset the methods train with (default {d.preset})")
     p.add_argument("--eval-points", type=int, default=d.eval_points,
