@@ -101,9 +101,10 @@ def test_the_oracle_data_are_exact_successor_samples_at_the_dataset_conditions()
     oracle = exact.exact_future_data(world, data, 0.95, seed=0)
     assert torch.equal(oracle.obs, data.obs) and torch.equal(oracle.action, data.action)
 
+    mean, cov = world.successor_moments(data.obs, data.action, 0.95)
+    chol = torch.linalg.cholesky(cov)
+
     def whitened(x: torch.Tensor) -> torch.Tensor:
-        mean, cov = world.successor_moments(data.obs, data.action, 0.95)
-        chol = torch.linalg.cholesky(cov)
         r = (x.to(torch.float64) - mean).unsqueeze(-1)
         return torch.linalg.solve_triangular(chol, r, upper=False).squeeze(-1)
 

@@ -3,7 +3,7 @@
 import torch
 
 from tdflow.envs.toy import RingWorld
-from tdflow.eval.exact import evaluation_points, ring_mode_test
+from tdflow.eval.exact import evaluation_points, ring_mode_test, uniform_mixing
 
 GAMMA = 0.9
 
@@ -12,6 +12,14 @@ def _setup():
     world = RingWorld()
     s, a = evaluation_points(world, 8, torch.Generator().manual_seed(0))
     return world, s, a
+
+
+def _mixture_samples(world, s, a, lam, n, g):
+    """``n`` samples per condition from ``(1 − lam) m + lam · (the blobs equally likely)``."""
+    w = world.successor_weights(s, a, GAMMA)
+    mixed = (1 - lam) * w + lam / w.shape[1]
+    z = torch.multinomial(mixed, n, replacement=True, generator=g).T  # (n, B)
+    return world.centres[z] + 0.02 * torch.randn(n, s.shape[0], 2, generator=g, dtype=torch.float64)
 
 
 def test_exact_samples_pass():
@@ -27,9 +35,7 @@ def test_wrong_proportions_and_off_ring_mass_fail():
     world, s, a = _setup()
     g = torch.Generator().manual_seed(2)
     # every blob equally likely: the right support, the wrong weights
-    z = torch.randint(world.config.num_nodes, (2000, s.shape[0]), generator=g)
-    uniform = world.centres[z] + 0.02 * torch.randn(2000, s.shape[0], 2, generator=g, dtype=torch.float64)
-    out = ring_mode_test(world, uniform, s, a, GAMMA)
+    out = ring_mode_test(world, _mixture_samples(world, s, a, 1.0, 2000, g), s, a, GAMMA)
     assert out["frac_p_below_0.01"] == 1.0 and out["tv"] > 0.2
     # exact samples blurred off the discs
     x = world.successor_sample(s, a, GAMMA, 2000, g)
@@ -47,14 +53,6 @@ def test_too_few_samples_on_the_ring_give_no_test_not_an_error():
     assert out["off_ring"] == 0.0 and 0.0 < out["modes_hit"] <= 1.0
 
 
-def _mixture_samples(world, s, a, lam, n, g):
-    """``n`` samples per condition from ``(1 − lam) m + lam · (the blobs equally likely)``."""
-    w = world.successor_weights(s, a, GAMMA)
-    mixed = (1 - lam) * w + lam / w.shape[1]
-    z = torch.multinomial(mixed, n, replacement=True, generator=g).T  # (n, B)
-    return world.centres[z] + 0.02 * torch.randn(n, s.shape[0], 2, generator=g, dtype=torch.float64)
-
-
 def test_uniform_mixing_is_recovered():
     """The diagnosis finds the uniform component a model's proportions were mixed with, and nothing in exact
     samples; once it is allowed for, the proportions fit (tv_unmixed small) although the raw TV does not."""
@@ -69,8 +67,6 @@ def test_uniform_mixing_is_recovered():
 
 
 def test_uniform_mixing_closed_form():
-    from tdflow.eval.exact import uniform_mixing
-
     w = torch.tensor([[0.7, 0.2, 0.1, 0.0], [0.1, 0.1, 0.4, 0.4]], dtype=torch.float64)
     for lam in (0.0, 0.25, 1.0):
         assert abs(uniform_mixing((1 - lam) * w + lam / 4, w) - lam) < 1e-12
@@ -91,7 +87,7 @@ def test_fixed_point_of_a_blurred_bellman_operator_is_a_uniform_mixture():
     for _ in range(3000):
         m = (1 - gamma) * p_pi + gamma * p_pi @ ((1 - eps) * m + eps * u)
     g2 = gamma * (1 - eps)
-    w2 = (1 - g2) * p_pi @ torch.linalg.inv(torch.eye(n, dtype=torch.float64) - g2 * p_pi)
+    w2 = (1 - g2) * p_pi @ world.green(g2)
     lam = gamma * eps / (1 - gamma + gamma * eps)
     assert torch.allclose(m, (1 - lam) * w2 + lam * u, atol=1e-10)
     assert abs(lam - 0.16) < 0.005
