@@ -134,3 +134,11 @@ def test_the_bench_trains_mc_cfm_on_the_oracle_data(monkeypatch) -> None:
     want = exact.exact_future_data(world, plain, cfg.gamma, cfg.seed)
     assert torch.equal(seen["mc-cfm"].next_obs, want.next_obs)
     assert not torch.equal(want.next_obs, plain.next_obs)
+
+
+def test_only_the_oracle_trains_on_futures() -> None:
+    """The benches pick the oracle's data by the method's ``trains_on_futures``: mc-cfm alone sets it, so
+    ``--methods all`` (every method but the oracle) is the 7 TD and one-step methods."""
+    from tdflow.methods import METHODS
+
+    assert [m for m, cls in METHODS.items() if cls.trains_on_futures] == ["mc-cfm"]

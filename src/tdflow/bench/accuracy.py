@@ -40,6 +40,7 @@ from tdflow.eval.metrics import sample_model, value_metrics
 from tdflow.experiments import runner
 from tdflow.experiments.presets import get_preset
 from tdflow.experiments.presets import get_preset as get_experiment_preset
+from tdflow.methods import get_method
 from tdflow.methods.mc_cfm import geometric_future_pairs
 from tdflow.policies import load_policy
 from tdflow.training.precision import flush_denormals
@@ -221,7 +222,8 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
     policy = load_policy(prep.policy_path, task=task, obs_dim=spec.obs_dim, action_dim=spec.action_dim)
     gt = GroundTruth.load(prep.gt_path)
     transitions = load(prep.data_path, task=task).transitions()
-    if method == "mc-cfm":  # the oracle: regress on Monte-Carlo futures instead of a TD target
+    futures = get_method(method).trains_on_futures
+    if futures:  # the oracle: regress on Monte-Carlo futures instead of a TD target
         transitions = monte_carlo_data(task, policy, variant.gamma, on_policy_starts or 1024, mc_conditions)
     elif on_policy_starts > 0:
         transitions = with_on_policy_data(transitions, task, policy, on_policy_starts, on_policy_steps)
@@ -233,7 +235,7 @@ def run_recipe(name: str, seed: int, overrides: dict[str, Any], experiment: str 
         "num_starts": num_starts, "num_samples": num_samples, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "threads": threads, "on_policy_starts": on_policy_starts, "on_policy_steps": on_policy_steps,
         "num_transitions": len(transitions.obs),
-        **({"mc_conditions": mc_conditions} if method == "mc-cfm" else {}),
+        **({"mc_conditions": mc_conditions} if futures else {}),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "evals": [],
     }
     out = Path(out_dir) / f"{name}__s{seed}.json"

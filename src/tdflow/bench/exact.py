@@ -35,7 +35,7 @@ from tdflow.errors import TdflowError
 from tdflow.eval import exact as ex
 from tdflow.experiments.cli import add_executor_arguments, executor_from
 from tdflow.experiments.runner import dispatch, executor_for, raise_failed
-from tdflow.methods import METHODS
+from tdflow.methods import METHODS, get_method
 from tdflow.runs.executors import Executor, LocalExecutor, Result
 from tdflow.runs.store import (
     ROW_FORMAT,
@@ -117,7 +117,7 @@ def run_one(cfg: ExactBenchConfig, method: str, progress: bool = True, threads: 
         torch.set_num_threads(threads)
     world, s, a = _setup(cfg)
     data = world.dataset(cfg.dataset_size, seed=cfg.seed)
-    if method == "mc-cfm":  # the oracle regresses on exact futures, not on next states (see exact_future_data)
+    if get_method(method).trains_on_futures:  # the oracle regresses on exact futures (see exact_future_data)
         data = exact_future_data(world, data, cfg.gamma, cfg.seed)
     if checkpoint is not None:  # a --set checkpoint_every=... of the user's wins over the ~5 % cadence
         overrides = {**resume_cadence(cfg.preset, {**overrides, "steps": cfg.steps}), **overrides,
@@ -295,7 +295,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    methods = [m for m in METHODS if m != "mc-cfm"] if args.methods == "all" else args.methods.split(",")
+    methods = ([m for m in METHODS if not get_method(m).trains_on_futures] if args.methods == "all"
+               else args.methods.split(","))
     cfg = ExactBenchConfig(world=args.world, gamma=args.gamma, steps=args.steps, seed=args.seed,
                            preset=args.preset, eval_points=args.eval_points, eval_samples=args.eval_samples)
     overrides: dict[str, Any] = {} if args.paper_net else dict(BENCH_NET)

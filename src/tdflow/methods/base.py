@@ -113,6 +113,9 @@ class Method:
     group_nets: ClassVar[dict[str, tuple[str, ...]]] = {"model": ("field",)}
     # Whether TrainConfig.compile may compile the online networks too (the target ones always can).
     compile_online: ClassVar[bool] = True
+    # True for a method whose Transitions.next_obs must hold samples X ~ m^pi(.|s, a) of the successor measure
+    # (Monte-Carlo or exact futures) instead of next states: the benches hand such a method future data.
+    trains_on_futures: ClassVar[bool] = False
 
     def __init__(self, cfg: Any, net: NetConfig):
         self.cfg, self.net = cfg, net

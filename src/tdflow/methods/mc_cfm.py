@@ -29,6 +29,7 @@ def mc_cfm_loss(v_online: VelocityFn, path: AffinePath, x_1: torch.Tensor, t: to
 @register
 class MCCFM(FlowMethod):
     name = "mc-cfm"
+    trains_on_futures = True
 
     def loss(self, group: str, nets, target, batch: Batch, ctx: Context):
         t = sample_times(batch.obs.shape[0], ctx.generator, batch.obs.device, self.cfg.time_power)
