@@ -48,3 +48,17 @@ def test_train_fb_cli_errors(exorl_dir, tmp_path, capsys) -> None:
     assert main(["train-fb", "maze", "--data", str(exorl_dir), "--set", "bogus=1"]) == 2
     err = capsys.readouterr().err
     assert err.count("tdflow: error:") == 4
+
+
+def test_train_fb_max_seconds(exorl_dir, tmp_path, capsys) -> None:
+    """--max-seconds stops the updates on the clock and says at which step; a budget <= 0 is refused."""
+    js = tmp_path / "r.json"
+    rc = main(["train-fb", "maze", "--data", str(exorl_dir), "--preset", "tiny", "--steps", "1000000",
+               "--max-seconds", "0.5", "--episodes", "0", "--tasks", "loop", "--out", str(tmp_path / "fb.safetensors"),
+               "--json", str(js), "--no-progress"])
+    assert rc == 0
+    res = json.loads(js.read_text())
+    assert 0 < res["train"]["steps"] < 1_000_000
+    assert f"stopped by --max-seconds at step {res['train']['steps']}" in capsys.readouterr().out
+    assert main(["train-fb", "maze", "--data", str(exorl_dir), "--max-seconds", "0"]) == 2
+    assert "--max-seconds: must be a finite number > 0" in capsys.readouterr().err

@@ -102,3 +102,16 @@ def test_backward_becomes_near_orthonormal(maze_data) -> None:
     e0, e1 = untrained.orthonormality_error(states), trained.orthonormality_error(states)
     assert e0 > ORTHO_THRESHOLD, f"untrained B already orthonormal? error {e0:.3f}"
     assert e1 < ORTHO_THRESHOLD, f"B not near-orthonormal after training: error {e1:.3f} (untrained {e0:.3f})"
+
+
+def test_max_seconds_stops_training_and_says_where(maze_data) -> None:
+    """A wall-clock budget ends training early; the model is the one reached and meta says how many steps ran."""
+    fb = train_fb(maze_data, "maze", preset="tiny", steps=1_000_000, progress=False, max_seconds=0.5)
+    tr = fb.meta["train"]
+    assert 0 < tr["steps"] < 1_000_000
+    assert tr["train_seconds"] < 30.0
+    assert tr["steps_per_second"] == pytest.approx(tr["steps"] / tr["train_seconds"])
+    full = train_fb(maze_data, "maze", preset="tiny", steps=7, progress=False, max_seconds=1e6)
+    assert full.meta["train"]["steps"] == 7
+    with pytest.raises(TdflowError, match="max_seconds must be > 0"):
+        train_fb(maze_data, "maze", preset="tiny", steps=7, progress=False, max_seconds=0.0)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tdflow.cliargs import nonneg_int, out_file, positive_int
+from tdflow.cliargs import nonneg_int, out_file, positive_float, positive_int
 from tdflow.data import load
 from tdflow.data.formats import detect_format
 from tdflow.data.ogbench import read_ogbench_arrays
@@ -52,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "OGBench's own dataset files, e.g. pointmaze-medium-navigate-v0.npz)")
     parser.add_argument("--preset", default="cpu", help="FB preset: cpu, paper or tiny (default cpu)")
     parser.add_argument("--steps", type=positive_int, default=None, help="gradient steps (overrides the preset)")
+    parser.add_argument("--max-seconds", type=positive_float, default=None,
+                        help="wall-clock budget of the training updates: stop after the first step past it and "
+                             "evaluate the model reached (default: run all the steps)")
     parser.add_argument("--batch-size", type=positive_int, default=None, help="minibatch size (overrides the preset)")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="any other FBConfig field, e.g. --set lr_f=3e-4 (repeatable)")
@@ -211,12 +214,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"{domain}: {len(data)} transitions from {data_dir}; preset {args.preset}: {config.steps} steps, "
           f"batch {config.batch_size}, d {config.z_dim}, gamma {config.gamma}, goal_prob {config.goal_prob}")
     fb = train_fb(data, domain, preset=config, seed=args.seed, device=device, progress=not args.no_progress,
-                  logger=logger)
+                  logger=logger, max_seconds=args.max_seconds)
     fb.meta["data"] = str(data_dir)
     fb.save(out)
     tr = fb.meta["train"]
+    stopped = f", stopped by --max-seconds at step {tr['steps']}" if tr["steps"] < config.steps else ""
     print(f"saved {out}  (train {tr['train_seconds']:.0f} s wall, {tr['cpu_seconds']:.0f} s CPU, "
-          f"{tr['steps_per_second']:.1f} steps/s); curves in {log_dir / 'metrics.csv'}")
+          f"{tr['steps_per_second']:.1f} steps/s{stopped}); curves in {log_dir / 'metrics.csv'}")
     fb.to("cpu")
     g = np.random.default_rng(args.seed)
     sample = np.sort(g.choice(len(ds), size=min(ORTHO_SAMPLES, len(ds)), replace=False))

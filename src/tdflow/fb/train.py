@@ -160,6 +160,7 @@ def train_fb(
     log_every: int = 100,
     log_dir: str | os.PathLike[str] | None = None,
     logger: Logger | None = None,
+    max_seconds: float | None = None,
     **overrides: Any,
 ) -> FBModel:
     """Train FB offline on ``data`` (env observations, actions in [-1, 1]) of ``domain``.
@@ -173,12 +174,16 @@ def train_fb(
         log_dir, logger: where the curves go, every ``log_every`` steps: the FB, orthonormality and actor
             losses and Q averaged over those steps, and steps/s (a :class:`~tdflow.training.logging.Logger`
             of ``log_dir``, or ``logger``; neither: none).
+        max_seconds: a wall-clock budget for the updates: training stops after the first step that ends past
+            it (``None``: run all ``config.steps``). ``meta["train"]["steps"]`` says how many ran.
 
     Returns:
         The :class:`FBModel` (on ``device``); ``model.meta["train"]`` holds the losses averaged over the
         last ``log_every`` steps, wall and CPU seconds and steps/s.
     """
     _check_data(data, domain)
+    if max_seconds is not None and not max_seconds > 0:
+        raise TdflowError(f"train_fb: max_seconds must be > 0, got {max_seconds!r}")
     if steps is not None:
         overrides["steps"] = steps
     if isinstance(preset, FBConfig):
@@ -193,11 +198,14 @@ def train_fb(
     bar = progress_bar(range(config.steps), desc=f"fb {domain}", disable=not progress, file=sys.stderr,
                mininterval=1.0)
     log.start(0)
+    done = 0
     try:
         for i in bar:
             for k, v in learner.update().items():
                 sums[k] = sums[k] + v if k in sums else v
-            if (i + 1) % log_every == 0 or i + 1 == config.steps:
+            done = i + 1
+            out_of_time = max_seconds is not None and time.perf_counter() - t0 > max_seconds
+            if (i + 1) % log_every == 0 or i + 1 == config.steps or out_of_time:
                 n = (i % log_every) + 1
                 last = {k: float(v) / n for k, v in sums.items()}  # host sync only here
                 sums = {}
@@ -207,11 +215,13 @@ def train_fb(
                 bar.set_postfix(fb=f"{last['fb_loss']:.3g}", orth=f"{last['orth_loss']:.3g}",
                                 q=f"{last.get('q', float('nan')):.3g}", sps=f"{sps:.1f}", refresh=False)
                 log.log(i + 1, {**last, "steps_per_s": sps})
+            if out_of_time:
+                break
     finally:
         log.close()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    summary = {**last, "train_seconds": wall, "cpu_seconds": cpu,
-               "steps_per_second": config.steps / max(wall, 1e-9), "threads": torch.get_num_threads()}
+    summary = {**last, "steps": done, "train_seconds": wall, "cpu_seconds": cpu,
+               "steps_per_second": done / max(wall, 1e-9), "threads": torch.get_num_threads()}
     meta = {"seed": int(seed), "num_transitions": len(data), "train": summary, "amp_resolved": learner.amp,
             "normalization": {"mean": learner.obs_mean.tolist(), "std": learner.obs_std.tolist()}}
     return learner.model(domain, meta)
