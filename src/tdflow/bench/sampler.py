@@ -28,6 +28,7 @@ import torch
 
 from tdflow.cliargs import discount, int_list, positive_int
 from tdflow.envs.toy import LinearGaussianWorld
+from tdflow.errors import TdflowError
 from tdflow.eval.exact import ExactNoiseNet, evaluation_points, gaussian_mixture_eps
 from tdflow.methods.diffusion import DiffusionConfig, DiffusionMethod
 from tdflow.paths.schedules import SCHEDULES, SPACINGS, VPSchedule
@@ -90,6 +91,44 @@ def run_sampler_bench(schedule: VPSchedule, configs: list[tuple[str, int, int]],
     bar.close()
     return {"schedule": schedule.kind, "samples": samples, "conditions": conditions, "gamma": gamma, "seed": seed,
             "ratio_noise_sd": math.sqrt(2 / (samples - 1)), "rows": rows}
+
+
+def normal_quantiles(n: int) -> torch.Tensor:
+    """``(n, 1)`` float64 standard-normal quantiles at ``(i + 0.5) / n``: noise with no sampling error."""
+    q = (torch.arange(n, dtype=torch.float64) + 0.5) / n
+    return (math.sqrt(2.0) * torch.erfinv(2 * q - 1))[:, None]
+
+
+def chain_variance(schedule: VPSchedule, steps: tuple[int, ...] | list[int], levels: tuple[float, ...] | list[float],
+                   samples: int, spacing: str = "log-snr", order: int = 2) -> list[dict]:
+    """TD²-DD's bootstrap chain with a perfect model: the reverse process run from ``tau = 1`` *to a level*
+    ``tau_end`` (``ddim_sample(..., tau_end=...)``, as ``bootstrap="level"`` does) in each step count, for the
+    1-D ``N(1.5, sigma^2)`` of :data:`SIGMAS`. The exact marginal there has variance ``ab sigma^2 + 1 - ab``
+    (``ab = alpha_bar(tau_end)``); each row gives ``k = (Var(x) - (1 - ab)) / (ab sigma^2)``, the data
+    variance the chain's points imply (1 = exact; < 1: the bootstrap points are under-dispersed). The input noise
+    sits at the normal quantiles, so the numbers carry no sampling noise."""
+    x_T = normal_quantiles(samples)
+    rows = []
+    for n in steps:
+        for tau in levels:
+            ab = float(schedule.alpha_bar(torch.tensor([tau], dtype=torch.float64)))
+            end = torch.full((samples,), float(tau), dtype=torch.float64)
+            k = {}
+            for sigma in SIGMAS:
+                x = ddim_sample(gaussian_eps(schedule, 1.5, sigma), x_T, schedule, n, spacing=spacing, order=order,
+                                tau_end=end)
+                k[str(sigma)] = (float(x.var()) - (1 - ab)) / (ab * sigma**2)
+            rows.append({"steps": n, "level": float(tau), "alpha_bar": ab, "k": k})
+    return rows
+
+
+def format_chain(rows: list[dict], schedule: str) -> str:
+    head = " ".join(f"{'s=' + k:>7s}" for k in map(str, SIGMAS))
+    lines = [f"bootstrap chain to a level, exact noise, schedule {schedule}: implied data variance / true "
+             "(1 = exact; < 1: under-dispersed)", f"{'steps':>5s} {'level':>6s} {'abar':>6s} {head}"]
+    lines += [f"{r['steps']:5d} {r['level']:6.3f} {r['alpha_bar']:6.3f} "
+              + " ".join(f"{r['k'][str(s)]:7.3f}" for s in SIGMAS) for r in rows]
+    return "\n".join(lines)
 
 
 def likelihood_bias(schedule: VPSchedule, spacings: list[str], steps: tuple[int, ...] | list[int], samples: int,
@@ -170,10 +209,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma list of likelihood-ODE step counts checked per spacing (default 20,40)")
     p.add_argument("--likelihood-samples", type=positive_int, default=2000,
                    help="exact samples per condition for the likelihood check (default 2000)")
+    p.add_argument("--chain-levels", type=_csv_of(float), default=None,
+                   help="also run TD²-DD's bootstrap chain from tau = 1 to these levels (comma list in (0, 1), e.g. "
+                        "0.05,0.1,0.2,0.4) and print the data variance its points imply")
+    p.add_argument("--chain-steps", type=int_list(), default=(5, 10, 20, 40),
+                   help="comma list of chain step counts for --chain-levels (default 5,10,20,40)")
     p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.chain_levels is not None and not all(0.0 < v < 1.0 for v in args.chain_levels):
+        raise TdflowError(f"--chain-levels must lie in (0, 1), got {args.chain_levels}")
     torch.set_num_threads(1)
     result = run_sampler_bench(VPSchedule(kind=args.schedule), settings(args.spacings, args.orders, args.steps),
                                args.samples, args.conditions, args.gamma, args.seed)
@@ -183,6 +229,10 @@ def run(args: argparse.Namespace) -> int:
                                            min(args.conditions, 4), args.gamma, args.seed)
     print()
     print(format_likelihood(result["likelihood"]))
+    if args.chain_levels is not None:
+        result["chain"] = chain_variance(schedule, args.chain_steps, args.chain_levels, args.samples)
+        print()
+        print(format_chain(result["chain"], schedule.kind))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=1))
