@@ -197,6 +197,45 @@ def test_layer_norm_is_off_by_default_and_keeps_the_critic() -> None:
         preset("cpu", critic_layer_norm=1)
 
 
+def test_actor_average_follows_the_online_actor_by_polyak() -> None:
+    """With ``actor_ema`` the policy is a Polyak average of the actor, updated after each actor step:
+    ``avg <- (1 - rate) avg + rate actor``, from the initial actor; without it the policy is the online actor."""
+    data = _random_data()
+    plain = TD3(data, preset("cpu", hidden=(16, 16), batch_size=32), seed=0)
+    assert plain.actor_average is None and plain.policy_actor is plain.actor
+    agent = TD3(data, preset("cpu", hidden=(16, 16), batch_size=32, actor_ema=0.25), seed=0)
+    assert agent.policy_actor is agent.actor_average
+    want = [p.clone() for p in agent.actor.parameters()]  # the average starts at the initial actor
+    for _ in range(3):
+        agent.update()  # critic only
+        before = [p.clone() for p in agent.actor.parameters()]
+        agent.update()  # actor step, then the average
+        assert not all(torch.equal(a, b) for a, b in zip(before, agent.actor.parameters()))
+        want = [0.75 * w + 0.25 * p for w, p in zip(want, agent.actor.parameters())]
+    for w, p in zip(want, agent.policy_actor.parameters()):
+        assert torch.allclose(w, p, atol=1e-6)
+    assert torch.equal(agent.policy_actor.obs_mean, agent.actor.obs_mean)  # the normalisation is copied
+    assert not any(p.requires_grad for p in agent.policy_actor.parameters())
+    with pytest.raises(TdflowError):
+        preset("cpu", actor_ema=0.0)
+
+
+def test_train_policy_saves_the_average(tmp_path) -> None:
+    """train_policy wraps the averaged actor when actor_ema is set (its actions differ from the online actor's)."""
+    from tdflow.policies.train import train_policy
+
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(256, 4))
+    data = OfflineArrays.from_arrays(obs, rng.uniform(-1, 1, (256, 2)), rng.normal(size=256), obs + 0.1)
+    cfg = preset("cpu", hidden=(16, 16), batch_size=32, steps=40, actor_ema=0.05)
+    policy, _ = train_policy(data, "maze-loop", cfg, seed=0, progress=False)
+    agent, _ = train_td3(data, cfg, seed=0, progress=False)
+    x = torch.as_tensor(obs[:8], dtype=torch.float32)
+    assert torch.allclose(torch.as_tensor(policy(x)), agent.actor_average(x), atol=1e-6)
+    assert not torch.allclose(agent.actor(x), agent.actor_average(x), atol=1e-3)
+    assert policy.meta["config"]["actor_ema"] == 0.05
+
+
 def test_normalisation_from_dataset() -> None:
     data = _random_data()
     agent = TD3(data, preset("cpu", hidden=(8,)), seed=0)

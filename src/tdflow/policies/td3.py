@@ -60,6 +60,10 @@ class TD3Config(FrozenConfig):
     # LayerNorm after each hidden layer of the critics (ReBRAC, Tarasov et al. 2023): bounds how far Q can
     # extrapolate to actions the data lacks, which lets a sparse reward propagate without blowing up.
     critic_layer_norm: bool = ranged(False, choices=(False, True), added=True)
+    # Polyak rate of an average of the actor's weights, updated after every actor step; the average, not the last
+    # online actor, is the policy that is saved and evaluated (None: the online actor). Offline TD3's actor moves
+    # with every critic change, so its last iterate's return swings from checkpoint to checkpoint.
+    actor_ema: float | None = ranged(None, lo=0.0, hi=1.0, lo_open=True, added=True)
     normalize_obs: bool = True
 
 
@@ -301,6 +305,7 @@ class TD3:
             self.actor.obs_std.copy_(std)
         self.actor_target = _frozen_copy(self.actor)
         self.critic_target = _frozen_copy(self.critic)
+        self.actor_average = _frozen_copy(self.actor) if config.actor_ema is not None else None
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=config.lr_actor)
         self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
         self.generator = torch.Generator(device=dev).manual_seed(seed)
@@ -330,7 +335,14 @@ class TD3:
             out.update(self._actor_step(s_n, a))
             polyak_update(self.actor_target, self.actor, c.tau)
             polyak_update(self.critic_target, self.critic, c.tau)
+            if self.actor_average is not None and c.actor_ema is not None:
+                polyak_update(self.actor_average, self.actor, c.actor_ema)
         return out
+
+    @property
+    def policy_actor(self) -> Actor:
+        """The actor a trained policy is made of: the weight average (``config.actor_ema``) or the online actor."""
+        return self.actor if self.actor_average is None else self.actor_average
 
     def _actor_step(self, s_n: torch.Tensor, a: torch.Tensor) -> dict[str, torch.Tensor]:
         self.critic.requires_grad_(False)  # the actor loss must not leave gradients on the critic

@@ -56,7 +56,7 @@ def train_policy(
             f"the env has {spec.obs_dim}, {spec.action_dim}"
         )
     agent, summary = train_td3(data, config, seed=seed, progress=progress, log_dir=log_dir, logger=logger)
-    actor = agent.actor.to("cpu")
+    actor = agent.policy_actor.to("cpu")
     meta: dict[str, Any] = {
         "task": task,
         "domain": domain_of(task),
