@@ -301,9 +301,10 @@ def test_reuse_models_of_a_folder_that_is_not_a_run_is_a_one_line_error(done: tu
         run_experiment(PRESET, out, cache, jobs=1, tasks=["maze-loop"], episodes=1, reuse_models=[str(out)])
 
 
-def test_td_dd_samples_in_40_ddim_steps_at_cpu_and_paper_scale() -> None:
+def test_diffusion_methods_sample_in_40_ddim_steps_at_cpu_and_paper_scale() -> None:
     v = get_preset("quality", "cpu").variants[0]
     for scale in ("cpu", "paper"):
         q = get_preset("quality", scale)
         assert q.row_overrides("td-dd", v)["ddim_steps"] == 40
-        assert "ddim_steps" not in q.row_overrides("td2-dd", v)  # TD²-DD keeps the default 20
+        assert q.row_overrides("td2-dd", v)["ddim_steps"] == 40
+        assert "ddim_steps" not in q.row_overrides("td2-cfm", v)  # a diffusion setting only
