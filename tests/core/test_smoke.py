@@ -80,6 +80,20 @@ def test_same_seed_same_parameters_and_save_load_same_samples(tmp_path):
     assert loaded.gamma == 0.9 and loaded.state_dim == 2
 
 
+def test_td2_dd_level_bootstrap_trains_the_same_model_whatever_the_sampling_steps():
+    """TD²-DD's "level" bootstrap never reads the ddim_steps grid, so the sampling step count changes only how
+    samples are drawn, not what is trained; the paper's "grid" bootstrap stops on that grid, so there it does."""
+    data = _data()
+    kw = dict(method="td2-dd", gamma=0.9, steps=12, preset="tiny", progress=False, device="cpu", seed=2)
+
+    def params(**over):
+        return [p.detach().clone() for p in tdflow.train(data, policy, **kw, **over).nets.parameters()]
+
+    assert all(torch.equal(a, b) for a, b in zip(params(ddim_steps=20), params(ddim_steps=40)))
+    grid20, grid40 = params(ddim_steps=20, bootstrap="grid"), params(ddim_steps=40, bootstrap="grid")
+    assert not all(torch.equal(a, b) for a, b in zip(grid20, grid40))
+
+
 def test_resume_continues_from_checkpoint(tmp_path):
     data = _data()
     ck = tmp_path / "run.ckpt"
