@@ -67,6 +67,23 @@ def test_gpi_study_settings_reach_its_ghms() -> None:
         study.preset_from(_args("gpi-study", "--set", "seed=1"))
 
 
+def test_gpi_study_paper_preset_samples_diffusion_ghms_in_40_steps() -> None:
+    """The paper study's TD-DD and TD²-DD GHMs take the experiment presets' 40 DDIM steps, in their fingerprints
+    too; the flow GHMs do not; a --set of the same field wins over the method's override."""
+    p = study.get_study_preset("maze", "paper")
+    assert p.overrides_for("td-dd")["ddim_steps"] == p.overrides_for("td2-dd")["ddim_steps"] == 40
+    assert "ddim_steps" not in p.overrides_for("td2-cfm")
+    plain = study.dataclasses.replace(p, method_overrides=())
+    fp = {q: study.ghm_fingerprint(q, "td2-dd", 0.99, (), 0, Path("d"), "fb") for q in (p, plain)}
+    assert fp[p] != fp[plain]
+    assert study.ghm_fingerprint(p, "td2-cfm", 0.99, (), 0, Path("d"), "fb") == \
+        study.ghm_fingerprint(plain, "td2-cfm", 0.99, (), 0, Path("d"), "fb")
+    # (a study of flow GHMs refuses the diffusion field in --set; one of diffusion GHMs alone takes it)
+    q = study.with_study_settings(study.dataclasses.replace(p, ghm_methods=("td-dd", "td2-dd"), switch_gamma=None),
+                                  {"ddim_steps": 30})
+    assert q.overrides_for("td-dd")["ddim_steps"] == q.overrides_for("td2-dd")["ddim_steps"] == 30
+
+
 def test_bench_ogbench_settings_reach_its_rows_and_its_record(tmp_path: Path) -> None:
     p = ogbench.preset_from(_args("bench ogbench", "--set", "steps=21"))
     assert all(p.row_overrides(m, Variant(""))["steps"] == 21 for m in p.methods)

@@ -48,7 +48,7 @@ from tdflow.envs.ogbench import DOMAINS as OGBENCH_DOMAINS
 from tdflow.envs.ogbench import TASKS as OGBENCH_TASKS
 from tdflow.errors import TdflowError
 from tdflow.experiments.cli import add_executor_arguments, add_set_argument, executor_from
-from tdflow.experiments.presets import DataSpec
+from tdflow.experiments.presets import DIFFUSION_METHOD_OVERRIDES, DataSpec
 from tdflow.experiments.runner import dispatch, executor_for, raise_failed, seed_range
 from tdflow.experiments.stats import bootstrap_ci
 from tdflow.fb import load_fb, train_fb
@@ -103,6 +103,8 @@ class StudyPreset:
     ghm_preset: str
     fb_overrides: tuple[tuple[str, Any], ...] = ()
     ghm_overrides: tuple[tuple[str, Any], ...] = ()
+    # per-method GHM overrides on top of ghm_overrides (the experiment presets' method_overrides): (method, overrides)
+    method_overrides: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
     gamma: float = 0.99
     switch_gamma: float | None = 0.95
     switch_overrides: tuple[tuple[str, Any], ...] = ()
@@ -122,6 +124,10 @@ class StudyPreset:
     def name(self) -> str:
         return f"gpi-{self.domain}/{self.scale}"
 
+    def overrides_for(self, method: str) -> dict[str, Any]:
+        """The GHM overrides of ``method``'s GHM: the preset's ``ghm_overrides``, then the method's own."""
+        return {**dict(self.ghm_overrides), **dict(dict(self.method_overrides).get(method, ()))}
+
 
 # The policy-conditioned GHM: 24k steps (6k before 2026-12-13). On the maze's validation episodes (env
 # seeds 5000-5001, never the reporting ones) the 24k-step GHM raised GHM-GPI on 7 of 8 tasks
@@ -137,7 +143,8 @@ def _presets() -> dict[tuple[str, str], StudyPreset]:
     for domain, tasks in GPI_TASKS.items():
         out[(domain, "paper")] = StudyPreset(
             "paper", domain, tasks, seeds=3, data=DataSpec(), fb_preset="paper", ghm_methods=TD_METHODS,
-            ghm_preset="paper-multi", planner_preset="paper", mppi_preset="paper",
+            ghm_preset="paper-multi", method_overrides=DIFFUSION_METHOD_OVERRIDES, planner_preset="paper",
+            mppi_preset="paper",
             candidates=("random", "local", "train"), episodes=100,
             note="the paper's settings: Table 8 FB, Table 5 multi-policy GHMs (8M steps, 1024 wide, EMA 1e-4), "
                  "256 candidates x 128 samples re-planned every step, 100 episodes, 3 seeds, 10M RND steps")
@@ -215,13 +222,15 @@ def with_study_settings(p: StudyPreset, settings: dict[str, Any]) -> StudyPreset
     for k in settings:
         if k in _NOT_SETTINGS:
             raise TdflowError(f"--set {k}=...: {k} is not a training setting here; {_NOT_SETTINGS[k]}")
+    # a --set of a field that a method override also sets wins over it, as in `tdflow run`
+    methods = tuple((m, kept) for m, over in p.method_overrides if (kept := tuple((k, v) for k, v in over if k not in settings)))
     out = dataclasses.replace(p, ghm_overrides=tuple({**dict(p.ghm_overrides), **settings}.items()),
-                              settings=(*p.settings, *settings.items()),
+                              method_overrides=methods, settings=(*p.settings, *settings.items()),
                               note=f"{p.note}; --set " + " ".join(f"{k}={json.dumps(v)}" for k, v in settings.items()))
-    ghms = [(f"the {m} GHM", m, dict(out.ghm_overrides)) for m in out.ghm_methods]
+    ghms = [(f"the {m} GHM", m, out.overrides_for(m)) for m in out.ghm_methods]
     if out.switch_gamma is not None:
         ghms.append((f"the switching GHM (gamma {out.switch_gamma})", out.ghm_methods[0],
-                     {**dict(out.ghm_overrides), **dict(out.switch_overrides)}))
+                     {**out.overrides_for(out.ghm_methods[0]), **dict(out.switch_overrides)}))
     for what, method, over in ghms:
         try:
             check_settings(out.ghm_preset, method, over)
@@ -342,7 +351,7 @@ def ghm_fingerprint(p: StudyPreset, method: str, gamma: float, overrides: tuple[
     """What decides a policy-conditioned GHM (``runs.store.training_fingerprint``): its resolved configs less the
     how-settings (``amp``, ``compile`` and the cadences, which a cached GHM may differ in), the dataset and the
     FB family it models, named by FB's fingerprint ``fb`` (known before FB is trained, unlike its file's hash)."""
-    train, mcfg = expected_configs(p.ghm_preset, method, {**dict(p.ghm_overrides), **dict(overrides)})
+    train, mcfg = expected_configs(p.ghm_preset, method, {**p.overrides_for(method), **dict(overrides)})
     train = {k: v for k, v in train.items() if k not in HOW_FIELDS}
     return training_fingerprint(p.domain, method, seed, gamma, train, mcfg, str(data_dir), f"fb:{fb}")
 
@@ -401,7 +410,7 @@ def ensure_ghm(p: StudyPreset, data: Any, fb: Any, fb_path: Path, method: str, g
     """A policy-conditioned GHM of FB's family (the same recipe as ``tdflow train-ghm``), cached; its JSON
     sidecar carries ``fingerprint`` (:func:`ghm_fingerprint`), checked when a later run reuses it."""
     path = ghm_file(models, method, gamma, seed)
-    over = dict(p.ghm_overrides)
+    over = p.overrides_for(method)
     over.update(overrides)
     if path.is_file():
         ghm = tdflow.load(path)
@@ -649,7 +658,7 @@ def _check_saved_model(job: StudyJob, path: Path) -> None:
     """A model already in ``models/`` is reused only if trained as the preset says (one line otherwise)."""
     p = job.preset
     if job.model.startswith("ghm"):
-        over = {**dict(p.ghm_overrides), **dict(job.overrides)}
+        over = {**p.overrides_for(str(job.method)), **dict(job.overrides)}
         _check_cached_ghm(tdflow.load(path), path, p.ghm_preset, str(job.method), over)
     check_model_provenance(path, dict(job.models)[job.model])
 

@@ -148,10 +148,10 @@ def _precision_variants() -> tuple[Variant, ...]:
 # evaluation samples change (maze loop, the same 3 models: MSE(V) 129.7 -> 127.8, W1 0.0973 -> 0.0969, lower on
 # every seed; docs/methods.md "TD²-DD sampled in 40 steps").
 DIFFUSION_STEPS: tuple[tuple[str, Any], ...] = (("ddim_steps", 40),)
-_DIFFUSION_OVERRIDES = (("td-dd", DIFFUSION_STEPS), ("td2-dd", DIFFUSION_STEPS))
+DIFFUSION_METHOD_OVERRIDES = (("td-dd", DIFFUSION_STEPS), ("td2-dd", DIFFUSION_STEPS))
 
 _PAPER = dict(ghm_preset="paper", data=DataSpec(), policy=PolicySpec("paper"), eval=EvalSpec(), seeds=3,
-              method_overrides=_DIFFUSION_OVERRIDES,
+              method_overrides=DIFFUSION_METHOD_OVERRIDES,
               note="the paper's settings: Table 5 (3M steps, batch 1024, width 512, EMA 1e-3), "
                    "64 starts x 2048 samples, horizon 1000, 3 seeds; 10M-step RND data per domain")
 
@@ -169,7 +169,7 @@ _CPU_NET = (("batch_size", 128), ("widths", (128, 128, 128)), ("cond_widths", (1
 # (Table 10 loses accuracy at 2 steps after 3M steps); the other methods keep 10 until measured.
 TD2_CFM_CPU: tuple[tuple[str, Any], ...] = (("train_ode_steps", 2),)
 _CPU = dict(ghm_preset="cpu", ghm_overrides=(("steps", 10_000), *_CPU_NET),
-            method_overrides=(("td2-cfm", TD2_CFM_CPU), *_DIFFUSION_OVERRIDES),
+            method_overrides=(("td2-cfm", TD2_CFM_CPU), *DIFFUSION_METHOD_OVERRIDES),
             data=DataSpec(steps=200_000, preset="cpu"), policy=PolicySpec("cpu"), eval=_CPU_EVAL, seeds=3,
             note="cpu scale: 10k GHM steps (batch 128, width 128, auto target rate 0.05; TD²-CFM's bootstrap in 2 "
                  "midpoint steps; TD-DD's DDIM in 40 steps), TD3 cpu preset, "
@@ -268,7 +268,7 @@ def _ogbench_build() -> dict[tuple[str, str], ExperimentPreset]:
         out[(exp, "cpu")] = ExperimentPreset(
             exp, "cpu", tasks=(tasks[2],), methods=("td2-cfm", "td-cfm"), seeds=3, variants=_default_variant(),
             ghm_preset="cpu", ghm_overrides=(("steps", 1000), *_OG_NET, ("horizon_warmup", 0.5), ("gamma_start", 0.9)),
-            method_overrides=(("td2-cfm", TD2_CFM_CPU), *_DIFFUSION_OVERRIDES),
+            method_overrides=(("td2-cfm", TD2_CFM_CPU), *DIFFUSION_METHOD_OVERRIDES),
             data=DataSpec(algo="oracle-noisy", steps=cpu_data[exp], preset="cpu"), policy=_OG_WAYPOINT,
             eval=EvalSpec(num_starts=32, num_samples=256, horizon=1000, keep_samples=0),
             note=f"ogbench cpu: {maze} task3, 1000 GHM steps (batch 128, 128 wide, horizon curriculum "
