@@ -223,7 +223,8 @@ def with_study_settings(p: StudyPreset, settings: dict[str, Any]) -> StudyPreset
         if k in _NOT_SETTINGS:
             raise TdflowError(f"--set {k}=...: {k} is not a training setting here; {_NOT_SETTINGS[k]}")
     # a --set of a field that a method override also sets wins over it, as in `tdflow run`
-    methods = tuple((m, kept) for m, over in p.method_overrides if (kept := tuple((k, v) for k, v in over if k not in settings)))
+    kept = ((m, tuple((k, v) for k, v in over if k not in settings)) for m, over in p.method_overrides)
+    methods = tuple((m, over) for m, over in kept if over)
     out = dataclasses.replace(p, ghm_overrides=tuple({**dict(p.ghm_overrides), **settings}.items()),
                               method_overrides=methods, settings=(*p.settings, *settings.items()),
                               note=f"{p.note}; --set " + " ".join(f"{k}={json.dumps(v)}" for k, v in settings.items()))
