@@ -57,7 +57,7 @@ RANGES: dict[type, dict[str, str]] = {
     TD3Config: dict(steps=_INT1, batch_size=_INT1, hidden="widths", lr_actor=_UNIT_OPEN_CLOSED,
                     lr_critic=_UNIT_OPEN_CLOSED, gamma=_GAMMA, tau=_UNIT_OPEN_CLOSED, policy_noise=_NONNEG,
                     noise_clip=_NONNEG, policy_delay=_INT1, alpha_bc=_NONNEG, min_weight="[0, 1]",
-                    nstep=_INT1, critic_layer_norm="bool", normalize_obs="bool"),
+                    nstep=_INT1, critic_layer_norm="bool", actor_ema="(0, 1]|None", normalize_obs="bool"),
     FBConfig: dict(z_dim=_INT1, steps=_INT1, batch_size="int>=2", gamma=_GAMMA, lr_f=_UNIT_OPEN_CLOSED,
                    lr_b=_UNIT_OPEN_CLOSED, lr_actor=_UNIT_OPEN_CLOSED, adam_betas="pair [0, 1)", adam_eps=_NONNEG,
                    tau=_UNIT_OPEN_CLOSED, ortho_coef=_NONNEG, goal_prob="[0, 1]", policy_noise=_NONNEG,
