@@ -218,6 +218,7 @@ def train_fb(
             if out_of_time:
                 break
     finally:
+        bar.close()  # also when the budget ends the loop early
         log.close()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     summary = {**last, "steps": done, "train_seconds": wall, "cpu_seconds": cpu,
