@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from tdflow.bench.sampler import gaussian_eps, normal_quantiles
 from tdflow.errors import TdflowError
 from tdflow.paths.affine import CondOTPath, CosinePath, get_path
 from tdflow.paths.schedules import VPSchedule
@@ -138,13 +139,6 @@ def test_ddim_clip_bounds_the_clean_prediction(gen):
     assert clipped.abs().max() <= 6.0 + 1e-6  # the last step returns the (clipped) x0 prediction
 
 
-def _gaussian_eps(s, mu, sigma):
-    def eps(x, tau):
-        ab = s.alpha_bar(tau)[:, None]
-        return (1 - ab).sqrt() * (x - ab.sqrt() * mu) / (ab * sigma**2 + 1 - ab)
-    return eps
-
-
 @pytest.mark.parametrize("kind", ["linear", "cosine"])
 def test_schedule_log_snr_inverse_and_beta(kind):
     s = VPSchedule(kind=kind)
@@ -183,7 +177,7 @@ def test_ddim_to_tau_one_is_the_identity(gen):
     """A chain whose end level is tau = 1 (TD²-DD's bootstrap at the top level) returns its start, no NaN."""
     s = VPSchedule()
     x_T = torch.randn(4, 2, generator=gen, dtype=torch.float64)
-    out = ddim_sample(_gaussian_eps(s, 0.5, 0.3), x_T, s, 6, spacing="log-snr", order=2,
+    out = ddim_sample(gaussian_eps(s, 0.5, 0.3), x_T, s, 6, spacing="log-snr", order=2,
                       tau_end=torch.tensor([1.0, 1.0, 0.4, 0.01], dtype=torch.float64))
     assert torch.isfinite(out).all()
     torch.testing.assert_close(out[:2], x_T[:2])
@@ -196,10 +190,10 @@ def test_second_order_log_snr_ddim_keeps_the_variance(gen, sigma):
     more than 15 % of it at sigma <= 0.3 (the last step jumps from tau = 0.05 to clean data)."""
     s, mu = VPSchedule(), 1.5
     x_T = torch.randn(50_000, 1, generator=gen, dtype=torch.float64)
-    ours = ddim_sample(_gaussian_eps(s, mu, sigma), x_T, s, 20, spacing="log-snr", order=2)
+    ours = ddim_sample(gaussian_eps(s, mu, sigma), x_T, s, 20, spacing="log-snr", order=2)
     assert abs(float(ours.var()) / sigma**2 - 1) < 0.03
     assert abs(float(ours.mean()) - mu) < 0.02 * max(sigma, 0.5)
-    paper = ddim_sample(_gaussian_eps(s, mu, sigma), x_T, s, 20, spacing="uniform", order=1)
+    paper = ddim_sample(gaussian_eps(s, mu, sigma), x_T, s, 20, spacing="uniform", order=1)
     if sigma <= 0.3:
         assert float(paper.var()) / sigma**2 < 0.85
 
@@ -213,9 +207,9 @@ def test_twenty_second_order_steps_inflate_the_variance_past_one_over_gamma(kind
     give 0.99 k < 1 (1.003-1.005)."""
     s, mu, sigma = VPSchedule(kind=kind), 1.5, 0.3
     n = 100_000
-    x_T = torch.special.ndtri((torch.arange(n, dtype=torch.float64) + 0.5) / n)[:, None]
+    x_T = normal_quantiles(n)
     x_T = x_T / x_T.std()  # exactly unit variance in, so the ratio is the sampler's alone
-    k20 = float(ddim_sample(_gaussian_eps(s, mu, sigma), x_T, s, 20, spacing="log-snr", order=2).var()) / sigma**2
-    k40 = float(ddim_sample(_gaussian_eps(s, mu, sigma), x_T, s, 40, spacing="log-snr", order=2).var()) / sigma**2
+    k20 = float(ddim_sample(gaussian_eps(s, mu, sigma), x_T, s, 20, spacing="log-snr", order=2).var()) / sigma**2
+    k40 = float(ddim_sample(gaussian_eps(s, mu, sigma), x_T, s, 40, spacing="log-snr", order=2).var()) / sigma**2
     assert k20 > 1 / 0.99
     assert 0.99 < k40 < 1 / 0.99

@@ -295,7 +295,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    methods = ([m for m in METHODS if not get_method(m).trains_on_futures] if args.methods == "all"
+    methods = ([m for m, cls in METHODS.items() if not cls.trains_on_futures] if args.methods == "all"
                else args.methods.split(","))
     cfg = ExactBenchConfig(world=args.world, gamma=args.gamma, steps=args.steps, seed=args.seed,
                            preset=args.preset, eval_points=args.eval_points, eval_samples=args.eval_samples)

@@ -95,8 +95,7 @@ def run_sampler_bench(schedule: VPSchedule, configs: list[tuple[str, int, int]],
 
 def normal_quantiles(n: int) -> torch.Tensor:
     """``(n, 1)`` float64 standard-normal quantiles at ``(i + 0.5) / n``: noise with no sampling error."""
-    q = (torch.arange(n, dtype=torch.float64) + 0.5) / n
-    return (math.sqrt(2.0) * torch.erfinv(2 * q - 1))[:, None]
+    return torch.special.ndtri((torch.arange(n, dtype=torch.float64) + 0.5) / n)[:, None]
 
 
 def chain_variance(schedule: VPSchedule, steps: tuple[int, ...] | list[int], levels: tuple[float, ...] | list[float],
