@@ -47,25 +47,24 @@ def test_dims_of_every_task(name):
     assert env.ghm_state().shape == (state_dim,)
 
 
-@pytest.mark.parametrize("name", ["maze-reach_top_left", "walker-run", "quadruped-walk"])
-def test_task_spec_is_the_built_envs_spec_and_closes_it(name, monkeypatch):
-    """``task_spec`` reads the spec of a built env, closes that env, and builds each name once."""
+def test_task_spec_of_every_built_in_task_is_its_built_envs_spec_without_building_one(monkeypatch):
+    """``task_spec`` of a built-in task comes from the static table (no env is built), and that table is what
+    the simulator reports for every one of the 23 tasks; unknown names raise."""
     from tdflow.envs import registry
-    built, closed = [], []
-    real_make = registry.make
+    from tdflow.envs.dmc import DMC_BUILDERS
+    from tdflow.envs.names import DMC_TASKS
 
-    def make_and_watch(n, *a, **k):
-        env = real_make(n, *a, **k)
-        built.append(n)
-        real_close = env.close
-        env.close = lambda: (closed.append(n), real_close())[-1]
-        return env
-
+    assert tuple(DMC_BUILDERS) == DMC_TASKS  # the name table and the builders agree, in order
+    built = {}
+    for name in task_names():
+        env = make(name, seed=3)
+        built[name] = env.spec
+        env.close()
     task_spec.cache_clear()
-    monkeypatch.setattr(registry, "make", make_and_watch)
-    spec = task_spec(name)
-    assert spec == real_make(name, seed=3).spec and built == [name] and closed == [name]
-    assert task_spec(name) is spec and built == [name]  # cached: no second env
+    monkeypatch.setattr(registry, "make", lambda *a, **k: pytest.fail("task_spec built an env"))
+    for name in task_names():
+        assert task_spec(name) == built[name], name
+    assert task_spec("walker-run") is task_spec("walker-run")  # cached
     task_spec.cache_clear()
     with pytest.raises(TdflowError, match="walker-run"):
         task_spec("walker-runn")

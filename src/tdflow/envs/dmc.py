@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 from dm_control.rl import control  # noqa: E402
 from dm_control.suite import cheetah, common, quadruped, walker  # noqa: E402
 
+from tdflow.envs.names import DOMAIN_DIMS  # noqa: E402
 from tdflow.envs.tolerance import tolerance  # noqa: E402
 
 INF = math.inf
@@ -194,8 +195,6 @@ DMC_BUILDERS: dict[str, Callable[[int], control.Environment]] = {
     "quadruped-jump": _quadruped_custom("jump"),
 }
 
-# GHM state dims: the observation, plus root height and quaternion for the quadruped (see ghm_state).
-STATE_DIMS = {"walker": 24, "cheetah": 17, "quadruped": 78 + 5}
 _WALKER_BODIES = ("torso", "right_thigh", "right_leg", "right_foot", "left_thigh", "left_leg", "left_foot")
 
 
@@ -216,7 +215,7 @@ class Kinematics:
             self.model = mujoco.MjModel.from_xml_string(quadruped_xml(), common.ASSETS)
         self.domain = domain
         self.data = mujoco.MjData(self.model)
-        self.state_dim = STATE_DIMS[domain]
+        self.state_dim = DOMAIN_DIMS[domain][3]
         self.torso = self.model.body("torso").id
 
     def _qpos(self, s: np.ndarray) -> np.ndarray:

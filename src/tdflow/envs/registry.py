@@ -9,23 +9,51 @@ episode from any stored physics state (:meth:`Env.reset_to`), which the dm_contr
 from __future__ import annotations
 
 import functools
+import importlib
+import importlib.metadata
 import os
+import re
 import time
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import numpy as np  # noqa: E402
-from dm_control.rl import control  # noqa: E402
 
-from tdflow.envs import dmc, maze  # noqa: E402
 from tdflow.envs import ogbench as og  # noqa: E402
-from tdflow.envs.names import all_task_names, resolve  # noqa: E402
+from tdflow.envs.names import DOMAIN_DIMS, all_task_names, resolve  # noqa: E402
 from tdflow.envs.spec import EnvSpec  # noqa: E402
 from tdflow.errors import TdflowError  # noqa: E402
 
+if TYPE_CHECKING:
+    from dm_control.rl import control
+
 DOMAINS = ("maze", "walker", "cheetah", "quadruped")
-_STATE_DIMS = {"maze": 4, **dmc.STATE_DIMS}
+_STATE_DIMS = {d: dims[3] for d, dims in DOMAIN_DIMS.items()}
+
+
+def _simulator(domain: str) -> ModuleType:
+    """The module that builds ``domain``'s simulator (``envs.maze`` or ``envs.dmc``), imported on first use.
+
+    MuJoCo and dm_control load here and nowhere at import time, so that everything that reads stored data
+    only (FB and GHM training, the toy worlds' benches) runs on a machine that lacks them.
+    """
+    try:
+        return importlib.import_module("tdflow.envs." + ("maze" if domain == "maze" else "dmc"))
+    except ImportError as e:
+        raise TdflowError(f"the {domain} simulator needs MuJoCo and dm_control, which failed to import ({e}); "
+                          f"install tdflow's pinned versions ({_simulator_pins()})") from e
+
+
+def _simulator_pins() -> str:
+    """tdflow's own requirement lines for dm-control and mujoco (its installed metadata), e.g. ``dm-control==X``."""
+    try:
+        requires = importlib.metadata.requires("tdflow") or []
+    except importlib.metadata.PackageNotFoundError:  # run from a source tree that was never installed
+        requires = []
+    pins = [r for r in requires if re.split(r"[=<>!~;\[ ]", r, maxsplit=1)[0].lower() in ("dm-control", "mujoco")]
+    return ", ".join(pins) or "dm-control, mujoco"
 
 
 def domains() -> list[str]:
@@ -139,17 +167,23 @@ def make(name: str, seed: int = 0, reward_variant: str | None = None) -> Env:
             raise TdflowError(f"reward_variant {reward_variant!r} is only defined for the maze reach tasks")
         return og.OGBenchEnv(name, seed)  # type: ignore[return-value]  # the same interface as Env
     if domain == "maze":
-        return Env(name, maze.make_maze(task, seed, reward_variant))
+        return Env(name, _simulator(domain).make_maze(task, seed, reward_variant))
     if reward_variant not in (None, "default"):
         raise TdflowError(f"reward_variant {reward_variant!r} is only defined for the maze reach tasks")
-    return Env(name, dmc.DMC_BUILDERS[name](seed))
+    return Env(name, _simulator(domain).DMC_BUILDERS[name](seed))
 
 
 @functools.cache
 def task_spec(name: str) -> EnvSpec:
-    """The :class:`EnvSpec` of task ``name`` without keeping an environment: it is built once, read and closed
-    (an OGBench task holds the package's environment, a DMC one a MuJoCo physics). The spec depends on neither
-    the seed nor the reward variant, so it is cached per name."""
+    """The :class:`EnvSpec` of task ``name`` without keeping an environment. A built-in task's comes from
+    :data:`tdflow.envs.names.DOMAIN_DIMS` (no simulator is built, so no MuJoCo is needed); an OGBench task's
+    environment is built once, read and closed. The spec depends on neither the seed nor the reward variant,
+    so it is cached per name."""
+    domain, task = resolve(name)
+    if domain in DOMAIN_DIMS:
+        obs_dim, action_dim, physics_dim, state_dim, episode_len = DOMAIN_DIMS[domain]
+        return EnvSpec(name=name, domain=domain, task=task, obs_dim=obs_dim, action_dim=action_dim,
+                       physics_dim=physics_dim, state_dim=state_dim, episode_len=episode_len)
     env = make(name)
     try:
         return env.spec
@@ -197,7 +231,7 @@ def walls(domain: str) -> np.ndarray | None:
     (:meth:`tdflow.envs.ogbench.MazeInfo.wall_boxes`; needs the ``ogbench`` extra).
     """
     if domain == "maze":
-        return maze.wall_boxes()
+        return _simulator(domain).wall_boxes()
     if domain in og.DOMAINS:
         return og.maze_info(domain).wall_boxes()
     if domain not in DOMAINS:

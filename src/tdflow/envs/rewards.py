@@ -28,7 +28,6 @@ from typing import Any
 import numpy as np
 
 from tdflow.envs import ogbench as og
-from tdflow.envs.dmc import Kinematics
 from tdflow.envs.names import resolve
 from tdflow.envs.tolerance import tolerance
 from tdflow.errors import TdflowError
@@ -222,7 +221,10 @@ DMC_REWARDS: dict[str, tuple[tuple[str, ...], Callable[[dict[str, np.ndarray]], 
 
 @cache
 def _kinematics(domain: str) -> Any:
-    return Kinematics(domain)
+    # MuJoCo's forward kinematics, loaded on the first DMC reward (not at import; see envs/registry.py).
+    from tdflow.envs.registry import _simulator
+
+    return _simulator(domain).Kinematics(domain)
 
 
 def _dmc_reward_fn(name: str) -> RewardFn:
