@@ -1,8 +1,14 @@
 #!/usr/bin/env bash
-# The speed bench's GPU table and the paper-setting planning latency in one prepared run (<= 10 minutes) on a lent device machine, whose image has
-# PyTorch (CUDA) but not MuJoCo/POT: nothing imported here needs them. Written before any GPU was
-# lent to this project; it has only been run here with --device cpu --quick. Usage, from the repo root:
-#     bash scripts/gpu_check.sh            # writes $OUT (device tool) or runs/gpu
+# Prepared GPU checks (<= 10 minutes each) for a lent device machine, whose image has PyTorch (CUDA) but not
+# MuJoCo/dm_control/POT: nothing run here needs them (tdflow loads MuJoCo on first use, docs/worlds.md).
+# Usage, from the repo root (writes $OUT on the device machine, else runs/gpu):
+#     bash scripts/gpu_check.sh                # the speed bench's GPU table and the paper-setting planning latency
+#     bash scripts/gpu_check.sh fb DATA_DIR    # FB's maze paper preset for 5 minutes: steps/s and the model
+# The fb check carries the maze dataset (DATA_DIR, ~47 MB for 200k RND steps: name it in the device tool's carry)
+# and trains with --episodes 0, since the zero-shot returns need the simulator; score the model it writes
+# afterwards on a machine with MuJoCo, per task: tdflow plan maze-TASK --fb <out>/fb_maze_paper.safetensors
+# --planner fb --episodes 10 --eval-seed 1000. Neither check has run on a GPU yet; both ran here with
+# DEVICE=cpu QUICK=1 (the fb check then trains the tiny preset for 20 s).
 set -o pipefail
 export PYTHONPATH=src PYTHONUNBUFFERED=1
 out=${OUT:-runs/gpu}
@@ -12,6 +18,15 @@ extra=${QUICK:+--quick --presets tiny}
 base=paper; [ -n "$QUICK" ] && base=tiny
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null | tee "$out/gpu.txt"
 python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())" | tee -a "$out/gpu.txt"
+if [ "${1:-speed}" = fb ]; then
+  data=${2:?usage: bash scripts/gpu_check.sh fb DATA_DIR}
+  preset=paper; secs=300; steps=; [ -n "$QUICK" ] && { preset=tiny; secs=20; steps="--steps 1000000"; }
+  # Table 8's maze preset (batch 1024, 1024-wide F and pi); --max-seconds stops the updates after $secs s.
+  timeout 470 python3 -m tdflow.cli train-fb maze --data "$data" --preset $preset $steps --max-seconds $secs \
+      --episodes 0 --device "$dev" --no-progress --out "$out/fb_maze_$preset.safetensors" \
+      --json "$out/fb_maze_$preset.json" 2>&1 | grep -v Warning | tee "$out/fb.txt"
+  exit
+fi
 # (a)-(d) at the paper size and the cpu preset: fp32 (TF32), bf16 autocast, bf16 + torch.compile.
 timeout 420 python3 -m tdflow.cli bench speed --device "$dev" ${extra:---presets paper,cpu --repeats 10} \
     --methods td2-cfm,td-cfm,td2-dd,vae --precisions fp32,bf16,bf16+compile \
