@@ -62,3 +62,20 @@ def test_train_fb_max_seconds(exorl_dir, tmp_path, capsys) -> None:
     assert f"stopped by --max-seconds at step {res['train']['steps']}" in capsys.readouterr().out
     assert main(["train-fb", "maze", "--data", str(exorl_dir), "--max-seconds", "0"]) == 2
     assert "--max-seconds: must be a finite number > 0" in capsys.readouterr().err
+
+
+def test_train_fb_checkpoint_and_resume(exorl_dir, tmp_path, capsys) -> None:
+    """--checkpoint with --max-seconds leaves a file; --resume finishes the run and says where it started;
+    --resume without --checkpoint and an off-grid --checkpoint-every are refused before any work."""
+    ckpt, js = tmp_path / "fb.ckpt", tmp_path / "r.json"
+    common = ["train-fb", "maze", "--data", str(exorl_dir), "--preset", "tiny", "--episodes", "0", "--tasks", "loop",
+              "--out", str(tmp_path / "fb.safetensors"), "--no-progress", "--checkpoint", str(ckpt)]
+    assert main([*common, "--steps", "300", "--checkpoint-every", "100"]) == 0 and ckpt.is_file()
+    capsys.readouterr()
+    assert main([*common, "--steps", "400", "--resume", "--json", str(js)]) == 0
+    assert "resumed from step 300 of" in capsys.readouterr().out
+    assert json.loads(js.read_text())["train"]["resumed_from"] == 300
+    assert main(["train-fb", "maze", "--data", str(exorl_dir), "--resume"]) == 2
+    assert "--resume needs --checkpoint" in capsys.readouterr().err
+    assert main([*common, "--checkpoint-every", "150"]) == 2
+    assert "multiple of 100" in capsys.readouterr().err

@@ -115,3 +115,42 @@ def test_max_seconds_stops_training_and_says_where(maze_data) -> None:
     assert full.meta["train"]["steps"] == 7
     with pytest.raises(TdflowError, match="max_seconds must be > 0"):
         train_fb(maze_data, "maze", preset="tiny", steps=7, progress=False, max_seconds=0.0)
+
+
+def test_resume_continues_bit_for_bit_and_refuses_another_run(maze_data, tmp_path) -> None:
+    """30 steps, checkpoint, resume to 60 == 60 steps straight (networks, targets, Adam, RNG restored); the
+    checkpoint of another seed or setting is refused in one line naming what differs."""
+    straight = train_fb(maze_data, "maze", preset="tiny", steps=60, seed=2, progress=False, log_every=10)
+    ckpt = tmp_path / "fb.ckpt"
+    first = train_fb(maze_data, "maze", preset="tiny", steps=30, seed=2, progress=False, log_every=10,
+                     checkpoint=ckpt, checkpoint_every=10)
+    assert ckpt.is_file() and not all(torch.equal(x, y) for x, y in zip(_params(first), _params(straight)))
+    resumed = train_fb(maze_data, "maze", preset="tiny", steps=60, seed=2, progress=False, log_every=10,
+                       checkpoint=ckpt, resume=True)
+    assert resumed.meta["train"]["resumed_from"] == 30 and resumed.meta["train"]["steps"] == 60
+    assert all(torch.equal(x, y) for x, y in zip(_params(resumed), _params(straight)))
+    assert resumed.meta["train"]["fb_loss"] == straight.meta["train"]["fb_loss"]
+    with pytest.raises(TdflowError, match=r"cannot resume .*seed 2 there, 3 here"):
+        train_fb(maze_data, "maze", preset="tiny", steps=60, seed=3, progress=False, checkpoint=ckpt, resume=True)
+    with pytest.raises(TdflowError, match=r"cannot resume .*lr_f: 0.001 -> 0.0003"):
+        train_fb(maze_data, "maze", preset="tiny", steps=60, seed=2, progress=False, checkpoint=ckpt, resume=True,
+                 lr_f=3e-4)
+    with pytest.raises(TdflowError, match="past the 40 steps"):
+        train_fb(maze_data, "maze", preset="tiny", steps=40, seed=2, progress=False, checkpoint=ckpt, resume=True)
+    with pytest.raises(TdflowError, match="multiple of log_every"):
+        train_fb(maze_data, "maze", preset="tiny", steps=40, progress=False, checkpoint=ckpt, checkpoint_every=15,
+                 log_every=10)
+    with pytest.raises(TdflowError, match="needs a checkpoint"):
+        train_fb(maze_data, "maze", preset="tiny", steps=40, progress=False, resume=True)
+
+
+def test_max_seconds_leaves_a_checkpoint_to_resume_from(maze_data, tmp_path) -> None:
+    """A run stopped by its time budget writes its checkpoint at the step it reached; a resume finishes it."""
+    ckpt = tmp_path / "fb.ckpt"
+    cut = train_fb(maze_data, "maze", preset="tiny", steps=1_000_000, progress=False, max_seconds=0.3,
+                   checkpoint=ckpt, log_every=10)
+    reached = cut.meta["train"]["steps"]
+    assert 0 < reached < 1_000_000
+    done = train_fb(maze_data, "maze", preset="tiny", steps=reached + 10, progress=False, checkpoint=ckpt,
+                    resume=True, log_every=10)
+    assert done.meta["train"]["resumed_from"] == reached and done.meta["train"]["steps"] == reached + 10

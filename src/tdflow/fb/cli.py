@@ -43,6 +43,9 @@ from tdflow.types import Transitions
 ORTHO_SAMPLES = 20_000  # dataset states on which the orthonormality error is measured
 
 
+LOG_EVERY = 100  # steps between logged losses (and the checkpoints, which go on logged steps)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("domain", help=", ".join(FB_DOMAINS))
     parser.add_argument("--data", default=None,
@@ -55,6 +58,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-seconds", type=positive_float, default=None,
                         help="wall-clock budget of the training updates: stop after the first step past it and "
                              "evaluate the model reached (default: run all the steps)")
+    parser.add_argument("--checkpoint", type=out_file, default=None,
+                        help="training checkpoint file (networks, optimisers, RNG), written every --checkpoint-every "
+                             "steps, when --max-seconds stops training and at the end")
+    parser.add_argument("--checkpoint-every", type=positive_int, default=None,
+                        help=f"steps between checkpoints, a multiple of {LOG_EVERY} (default: a 20th of the steps)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from --checkpoint if it exists (the same data, seed and settings; --steps "
+                             "may be raised), bit for bit the run that was not stopped")
     parser.add_argument("--batch-size", type=positive_int, default=None, help="minibatch size (overrides the preset)")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="any other FBConfig field, e.g. --set lr_f=3e-4 (repeatable)")
@@ -195,6 +206,11 @@ def run(args: argparse.Namespace) -> int:
     if args.domain not in FB_DOMAINS:
         raise TdflowError(f"unknown domain {args.domain!r}; choose from {', '.join(FB_DOMAINS)}")
     domain = args.domain
+    if args.resume and args.checkpoint is None:
+        raise TdflowError("--resume needs --checkpoint PATH (the file to continue from)")
+    if args.checkpoint_every is not None and args.checkpoint_every % LOG_EVERY:
+        raise TdflowError(f"--checkpoint-every must be a multiple of {LOG_EVERY} (checkpoints go on logged steps), "
+                          f"got {args.checkpoint_every}")
     tasks = _tasks(domain, args.tasks)
     overrides = _overrides(args)
     config = get_fb_preset(domain, args.preset, **({"steps": args.steps} if args.steps else {}), **overrides)
@@ -214,11 +230,14 @@ def run(args: argparse.Namespace) -> int:
     print(f"{domain}: {len(data)} transitions from {data_dir}; preset {args.preset}: {config.steps} steps, "
           f"batch {config.batch_size}, d {config.z_dim}, gamma {config.gamma}, goal_prob {config.goal_prob}")
     fb = train_fb(data, domain, preset=config, seed=args.seed, device=device, progress=not args.no_progress,
-                  logger=logger, max_seconds=args.max_seconds)
+                  logger=logger, log_every=LOG_EVERY, max_seconds=args.max_seconds, checkpoint=args.checkpoint,
+                  checkpoint_every=args.checkpoint_every, resume=args.resume)
     fb.meta["data"] = str(data_dir)
     fb.save(out)
     tr = fb.meta["train"]
     stopped = f", stopped by --max-seconds at step {tr['steps']}" if tr["steps"] < config.steps else ""
+    if tr["resumed_from"]:
+        stopped += f", resumed from step {tr['resumed_from']} of {args.checkpoint}"
     print(f"saved {out}  (train {tr['train_seconds']:.0f} s wall, {tr['cpu_seconds']:.0f} s CPU, "
           f"{tr['steps_per_second']:.1f} steps/s{stopped}); curves in {log_dir / 'metrics.csv'}")
     fb.to("cpu")

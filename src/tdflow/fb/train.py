@@ -37,6 +37,8 @@ from tdflow.fb.losses import (
 from tdflow.fb.model import FBModel, build_networks
 from tdflow.policies.td3 import _frozen_copy
 from tdflow.progress import progress_bar
+from tdflow.training import provenance
+from tdflow.training.checkpoint import check_file_target, load_checkpoint, save_checkpoint
 from tdflow.training.logging import Logger, make_logger
 from tdflow.training.polyak import polyak_update
 from tdflow.training.precision import resolve_amp
@@ -128,6 +130,22 @@ class FBLearner:
         self.forward.requires_grad_(True)
         return {"actor_loss": loss.detach(), "q": q.detach().mean()}
 
+    _MODULES = ("forward", "backward", "actor", "forward_target", "backward_target")
+    _OPTIMIZERS = ("opt_f", "opt_b", "opt_actor")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs to continue bit for bit: the online and target networks, the three
+        Adam states, the minibatch / noise generator's state and the step (tensors and plain data only)."""
+        return {"step": self.step, "generator": self.generator.get_state(),
+                **{k: getattr(self, k).state_dict() for k in self._MODULES + self._OPTIMIZERS}}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s output (of a learner built on the same data and config)."""
+        for k in self._MODULES + self._OPTIMIZERS:
+            getattr(self, k).load_state_dict(state[k])
+        self.generator.set_state(state["generator"].cpu())  # a generator's state is a CPU byte tensor
+        self.step = int(state["step"])
+
     def model(self, domain: str, meta: dict[str, Any] | None = None) -> FBModel:
         """An :class:`FBModel` with copies of the online networks (training can go on independently)."""
         return FBModel(copy.deepcopy(self.forward), copy.deepcopy(self.backward), copy.deepcopy(self.actor),
@@ -149,6 +167,46 @@ def _check_data(data: Any, domain: str) -> None:
                           f"max |a| = {float(data.action.abs().max()):.3g}")
 
 
+def _checkpoint_every(every: int | None, steps: int, log_every: int) -> int:
+    """The checkpoint cadence: ``every``, or ``steps / 20`` rounded to a multiple of ``log_every``. Checkpoints go
+    on logged steps only (where the losses were checked finite), so ``every`` must be a multiple of it."""
+    if every is None:
+        return log_every * max(1, round(steps / 20 / log_every))
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1 or every % log_every:
+        raise TdflowError(f"train_fb: checkpoint_every must be a positive multiple of log_every ({log_every}), "
+                          f"got {every!r}")
+    return every
+
+
+def _provenance(data: Transitions, seed: int, config: FBConfig) -> dict[str, Any]:
+    """What a resumed run must share with its checkpoint: the data's digest, the seed and every config field
+    but ``steps`` (a resumed run may train longer)."""
+    fields = {k: v for k, v in config.to_dict().items() if k != "steps"}
+    return {"data": provenance.data_fingerprint(data.obs, data.action, data.next_obs), "seed": int(seed),
+            "config": provenance.config_fingerprint(config.gamma, fields, {}, ())["digest"], "config_fields": fields}
+
+
+def _check_resume(path: Any, state: dict[str, Any], prov: dict[str, Any], steps: int) -> None:
+    old = state.get("provenance") or {}
+    if "learner" not in state or not old:
+        raise TdflowError(f"checkpoint {path}: not an FB training checkpoint (train_fb writes those)")
+    problems = []
+    if old.get("data", {}).get("digest") != prov["data"]["digest"]:
+        problems.append(f"other data ({old.get('data', {}).get('rows')} rows there, {prov['data']['rows']} here)")
+    if old.get("seed") != prov["seed"]:
+        problems.append(f"seed {old.get('seed')} there, {prov['seed']} here")
+    if old.get("config") != prov["config"]:
+        was, now = old.get("config_fields", {}), prov["config_fields"]
+        changed = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
+        problems.append("other settings (" + ", ".join(f"{k}: {was.get(k)!r} -> {now.get(k)!r}" for k in changed)
+                        + ")")
+    if problems:
+        raise TdflowError(f"cannot resume from {path}: " + "; ".join(problems) + " (delete it or pass another path)")
+    if int(state["learner"]["step"]) > steps:
+        raise TdflowError(f"cannot resume from {path}: it is at step {int(state['learner']['step'])}, past the "
+                          f"{steps} steps asked for")
+
+
 def train_fb(
     data: Transitions,
     domain: str,
@@ -161,6 +219,9 @@ def train_fb(
     log_dir: str | os.PathLike[str] | None = None,
     logger: Logger | None = None,
     max_seconds: float | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    checkpoint_every: int | None = None,
+    resume: bool = False,
     **overrides: Any,
 ) -> FBModel:
     """Train FB offline on ``data`` (env observations, actions in [-1, 1]) of ``domain``.
@@ -176,6 +237,12 @@ def train_fb(
             of ``log_dir``, or ``logger``; neither: none).
         max_seconds: a wall-clock budget for the updates: training stops after the first step that ends past
             it (``None``: run all ``config.steps``). ``meta["train"]["steps"]`` says how many ran.
+        checkpoint: a training checkpoint file (:meth:`FBLearner.state_dict` and the run's provenance), written
+            atomically every ``checkpoint_every`` steps (a multiple of ``log_every``; default: ``config.steps /
+            20`` rounded to one), when ``max_seconds`` stops training, and at the end.
+        resume: continue from ``checkpoint`` if it exists (bit for bit the run that was not stopped), up to
+            ``config.steps``, which may be raised; a checkpoint of other data, seed or settings (any FBConfig
+            field but ``steps``) is refused in one line. ``meta["train"]["resumed_from"]`` gives its step.
 
     Returns:
         The :class:`FBModel` (on ``device``); ``model.meta["train"]`` holds the losses averaged over the
@@ -190,31 +257,45 @@ def train_fb(
         config = preset.replace(**overrides)
     else:
         config = get_fb_preset(domain, preset, **overrides)
+    if resume and checkpoint is None:
+        raise TdflowError("train_fb: resume=True needs a checkpoint path")
+    ckpt_path = check_file_target(checkpoint) if checkpoint is not None else None
+    every = _checkpoint_every(checkpoint_every, config.steps, log_every)
     learner = FBLearner(data, config, seed=seed, device=device)
+    prov = _provenance(data, seed, config)
+    start = 0
+    if resume and ckpt_path is not None and ckpt_path.is_file():
+        state = load_checkpoint(ckpt_path, map_location=learner.device)
+        _check_resume(ckpt_path, state, prov, config.steps)
+        learner.load_state_dict(state["learner"])
+        start = learner.step
     log = make_logger(log_dir, logger, config=config.to_dict())
     t0, c0 = time.perf_counter(), time.process_time()
     sums: dict[str, torch.Tensor] = {}
     last: dict[str, float] = {}
-    bar = progress_bar(range(config.steps), desc=f"fb {domain}", disable=not progress, file=sys.stderr,
-               mininterval=1.0)
-    log.start(0)
-    done = 0
+    bar = progress_bar(range(start, config.steps), desc=f"fb {domain}", disable=not progress, file=sys.stderr,
+                       mininterval=1.0, initial=start, total=config.steps)
+    log.start(start)
+    done, since_log = start, 0
     try:
         for i in bar:
             for k, v in learner.update().items():
                 sums[k] = sums[k] + v if k in sums else v
+            since_log += 1
             done = i + 1
             out_of_time = max_seconds is not None and time.perf_counter() - t0 > max_seconds
             if (i + 1) % log_every == 0 or i + 1 == config.steps or out_of_time:
-                n = (i % log_every) + 1
-                last = {k: float(v) / n for k, v in sums.items()}  # host sync only here
-                sums = {}
+                # steps since the last log: a resumed run's first log may follow a budget stop off the grid
+                last = {k: float(v) / since_log for k, v in sums.items()}  # host sync only here
+                sums, since_log = {}, 0
                 if not math.isfinite(last["fb_loss"]):
                     raise TdflowError(f"FB diverged at step {i + 1}: fb loss {last['fb_loss']}")
-                sps = (i + 1) / (time.perf_counter() - t0)
+                sps = (i + 1 - start) / (time.perf_counter() - t0)
                 bar.set_postfix(fb=f"{last['fb_loss']:.3g}", orth=f"{last['orth_loss']:.3g}",
                                 q=f"{last.get('q', float('nan')):.3g}", sps=f"{sps:.1f}", refresh=False)
                 log.log(i + 1, {**last, "steps_per_s": sps})
+                if ckpt_path is not None and ((i + 1) % every == 0 or i + 1 == config.steps or out_of_time):
+                    save_checkpoint(ckpt_path, {"learner": learner.state_dict(), "provenance": prov})
             if out_of_time:
                 break
     finally:
@@ -222,7 +303,8 @@ def train_fb(
         log.close()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     summary = {**last, "steps": done, "train_seconds": wall, "cpu_seconds": cpu,
-               "steps_per_second": done / max(wall, 1e-9), "threads": torch.get_num_threads()}
+               "steps_per_second": (done - start) / max(wall, 1e-9), "threads": torch.get_num_threads(),
+               "resumed_from": start}
     meta = {"seed": int(seed), "num_transitions": len(data), "train": summary, "amp_resolved": learner.amp,
             "normalization": {"mean": learner.obs_mean.tolist(), "std": learner.obs_std.tolist()}}
     return learner.model(domain, meta)
