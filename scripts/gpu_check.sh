@@ -4,6 +4,9 @@
 # Usage, from the repo root (writes $OUT on the device machine, else runs/gpu):
 #     bash scripts/gpu_check.sh                # the speed bench's GPU table and the paper-setting planning latency
 #     bash scripts/gpu_check.sh fb DATA_DIR    # FB's maze paper preset for 5 minutes: steps/s and the model
+#     bash scripts/gpu_check.sh ring           # the ring world's chi-square mode test: TD2-DD and the exact-target
+#                                              # oracle MC-CFM at 40k steps (docs/methods.md); needs POT, carried as
+#                                              # a wheel (pot==0.9.7.post1, the device tool's README says how)
 # The fb check carries the maze dataset (DATA_DIR, ~47 MB for 200k RND steps: name it in the device tool's carry)
 # and trains with --episodes 0, since the zero-shot returns need the simulator; score the model it writes
 # afterwards on a machine with MuJoCo, per task: tdflow plan maze-TASK --fb <out>/fb_maze_paper.safetensors
@@ -18,6 +21,12 @@ extra=${QUICK:+--quick --presets tiny}
 base=paper; [ -n "$QUICK" ] && base=tiny
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null | tee "$out/gpu.txt"
 python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())" | tee -a "$out/gpu.txt"
+if [ "${1:-speed}" = ring ]; then
+  steps=40000; [ -n "$QUICK" ] && steps=200
+  timeout 560 python3 -m tdflow.cli bench exact --world ring --methods td2-dd,mc-cfm --steps $steps --device "$dev" \
+      --jobs 2 --run-dir "$out/ring-rows" --out "$out/ring.json" 2>&1 | grep -v Warning | tee "$out/ring.txt"
+  exit
+fi
 if [ "${1:-speed}" = fb ]; then
   data=${2:?usage: bash scripts/gpu_check.sh fb DATA_DIR}
   preset=paper; secs=300; steps=; [ -n "$QUICK" ] && { preset=tiny; secs=20; steps="--steps 1000000"; }

@@ -142,3 +142,23 @@ def test_only_the_oracle_trains_on_futures() -> None:
     from tdflow.methods import METHODS
 
     assert [m for m, cls in METHODS.items() if cls.trains_on_futures] == ["mc-cfm"]
+
+
+def test_the_methods_train_on_the_configs_device(monkeypatch, capsys) -> None:
+    """``ExactBenchConfig.device`` is where tdflow.train runs (the spy trains on the CPU in its place and the
+    evaluation, always on the CPU, reads that model); ``--device cuda`` without CUDA is a one-line error."""
+    from dataclasses import replace
+
+    seen: list[str] = []
+    real_train = exact.tdflow.train
+
+    def spy(data, *args, **kwargs):
+        seen.append(kwargs["device"])
+        return real_train(data, *args, **{**kwargs, "device": "cpu"})
+
+    monkeypatch.setattr(exact.tdflow, "train", spy)
+    res = exact.run_one(replace(tiny("ring"), device="cuda"), "td2-cfm", progress=False, amp="none")
+    assert seen == ["cuda"] and res["emd"] > 0
+    if not torch.cuda.is_available():
+        assert main(["bench", "exact", "--device", "cuda", "--steps", "2"]) == 2
+        assert "cuda" in capsys.readouterr().err.lower()

@@ -30,6 +30,7 @@ import torch
 import tdflow
 from tdflow.api import expected_configs
 from tdflow.cliargs import out_dir, parse_set
+from tdflow.devices import resolve_device
 from tdflow.envs.toy import ExactWorld, RingWorld, make_world
 from tdflow.errors import TdflowError
 from tdflow.eval import exact as ex
@@ -61,6 +62,7 @@ class ExactBenchConfig:
     eval_samples: int = 512
     seed: int = 0
     preset: str = "cpu"
+    device: str = "cpu"  # where the methods train; evaluation (exact samples, EMD, tests) runs on the CPU
 
 
 # Sized so that all seven methods train in about 30 minutes on 2 CPU cores (measured: docs/methods.md).
@@ -81,11 +83,14 @@ def evaluate_ghm(ghm: tdflow.GHM, world: ExactWorld, s: torch.Tensor, a: torch.T
                  seed: int, kl_samples: int | None = None) -> dict:
     """KL/dim (if the model has a density) and EMD of one GHM against the exact successor measure."""
     g = torch.Generator().manual_seed(seed + 2)
-    out: dict[str, Any] = {"emd": ex.emd_to_exact(world, lambda s_, a_, n_: ghm.sample(s_, a_, n_, seed=seed), s, a, gamma, n, g)}
+    # a GHM trained on a GPU answers on its device; the exact side and the metrics are CPU tensors
+    out: dict[str, Any] = {"emd": ex.emd_to_exact(world, lambda s_, a_, n_: ghm.sample(s_, a_, n_, seed=seed).cpu(),
+                                                  s, a, gamma, n, g)}
     if ghm.has_density:
-        out["kl_per_dim"] = ex.kl_per_dim(world, ghm.log_prob, s, a, gamma, kl_samples or n, g)
+        out["kl_per_dim"] = ex.kl_per_dim(world, lambda *xs, **kw: ghm.log_prob(*xs, **kw).cpu(), s, a, gamma,
+                                          kl_samples or n, g)
     if isinstance(world, RingWorld):  # the mass on each mode against the exact weights
-        out["modes"] = ex.ring_mode_test(world, ghm.sample(s, a, n, seed=seed + 3), s, a, gamma)
+        out["modes"] = ex.ring_mode_test(world, ghm.sample(s, a, n, seed=seed + 3).cpu(), s, a, gamma)
     return out
 
 
@@ -124,7 +129,7 @@ def run_one(cfg: ExactBenchConfig, method: str, progress: bool = True, threads: 
                      "checkpoint": checkpoint, "resume": True}
     t0, c0 = time.perf_counter(), time.process_time()
     ghm = tdflow.train(data, world.policy, method=method, gamma=cfg.gamma, steps=cfg.steps, seed=cfg.seed,
-                       device="cpu", preset=cfg.preset, progress=progress, **overrides)
+                       device=cfg.device, preset=cfg.preset, progress=progress, **overrides)
     res = {"method": method, "train_seconds": time.perf_counter() - t0, "train_cpu_seconds": time.process_time() - c0,
            "ema": ghm.meta["ema"]}
     res.update(evaluate_ghm(ghm, world, s, a, cfg.gamma, cfg.eval_samples, cfg.seed))
@@ -284,6 +289,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jobs", type=int, default=2,
                    help="rows (methods) run in parallel with --executor local, one thread each (default 2)")
     p.add_argument("--paper-net", action="store_true", help="use the preset's network instead of the bench's")
+    p.add_argument("--device", default=d.device,
+                   help="where the methods train: cpu, cuda or auto (default cpu); the evaluation runs on the CPU")
     p.add_argument("--out", type=Path, default=None, help="write the result as JSON here")
     p.add_argument("--run-dir", type=out_dir, default=None,
                    help="row store of the runs: one JSON row per (world, method, seed, settings); a rerun skips "
@@ -298,7 +305,8 @@ def run(args: argparse.Namespace) -> int:
     methods = ([m for m, cls in METHODS.items() if not cls.trains_on_futures] if args.methods == "all"
                else args.methods.split(","))
     cfg = ExactBenchConfig(world=args.world, gamma=args.gamma, steps=args.steps, seed=args.seed,
-                           preset=args.preset, eval_points=args.eval_points, eval_samples=args.eval_samples)
+                           preset=args.preset, eval_points=args.eval_points, eval_samples=args.eval_samples,
+                           device=str(resolve_device(args.device, "--device")))
     overrides: dict[str, Any] = {} if args.paper_net else dict(BENCH_NET)
     overrides["amp"] = args.amp
     if args.ema is not None:
