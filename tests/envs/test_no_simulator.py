@@ -1,4 +1,4 @@
-"""Without MuJoCo and dm_control: tdflow imports, reads specs and rewards, and trains on stored data.
+"""Without MuJoCo and dm_control: tdflow imports, reads specs and rewards, and trains FB and GHMs on data.
 
 A fresh interpreter whose import system refuses ``mujoco`` and ``dm_control`` (as on a machine where they are
 not installed) runs the script below; building a simulator then fails with a one-line ``TdflowError``.
@@ -45,6 +45,11 @@ SCRIPT = textwrap.dedent('''
     fb = train_fb(Transitions(obs, act, obs + 0.01 * act.repeat(1, 2)), "maze", preset="tiny", steps=3,
                   progress=False)
     assert fb.domain == "maze"
+    from tdflow.envs.toy import make_world
+    world = make_world("linear-gaussian")
+    ghm = tdflow.train(world.dataset(512, seed=0), world.policy, method="td2-cfm", gamma=0.9, steps=3,
+                       preset="tiny", progress=False)
+    assert ghm.sample(world.dataset(4, seed=1).obs, world.dataset(4, seed=1).action, 2).shape[:2] == (2, 4)
     left = sorted(m for m in sys.modules if m.split(".")[0] in ("mujoco", "dm_control"))
     assert not left, left
     print("no-simulator OK")
