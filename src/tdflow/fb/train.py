@@ -239,7 +239,7 @@ def train_fb(
             it (``None``: run all ``config.steps``). ``meta["train"]["steps"]`` says how many ran.
         checkpoint: a training checkpoint file (:meth:`FBLearner.state_dict` and the run's provenance), written
             atomically every ``checkpoint_every`` steps (a multiple of ``log_every``; default: ``config.steps /
-            20`` rounded to one), when ``max_seconds`` stops training, and at the end.
+            20`` rounded to a multiple of it), when ``max_seconds`` stops training, and at the end.
         resume: continue from ``checkpoint`` if it exists (bit for bit the run that was not stopped), up to
             ``config.steps``, which may be raised; a checkpoint of other data, seed or settings (any FBConfig
             field but ``steps``) is refused in one line. ``meta["train"]["resumed_from"]`` gives its step.
