@@ -29,6 +29,7 @@ import numpy as np
 
 from tdflow.envs import ogbench as og
 from tdflow.envs.names import resolve
+from tdflow.envs.registry import _simulator
 from tdflow.envs.tolerance import tolerance
 from tdflow.errors import TdflowError
 
@@ -222,8 +223,6 @@ DMC_REWARDS: dict[str, tuple[tuple[str, ...], Callable[[dict[str, np.ndarray]], 
 @cache
 def _kinematics(domain: str) -> Any:
     # MuJoCo's forward kinematics, loaded on the first DMC reward (not at import; see envs/registry.py).
-    from tdflow.envs.registry import _simulator
-
     return _simulator(domain).Kinematics(domain)
 
 
