@@ -38,7 +38,7 @@ from tdflow.fb.model import FBModel, build_networks
 from tdflow.policies.td3 import _frozen_copy
 from tdflow.progress import progress_bar
 from tdflow.training import provenance
-from tdflow.training.checkpoint import check_file_target, load_checkpoint, save_checkpoint
+from tdflow.training.checkpoint import cadence, check_file_target, load_checkpoint, save_checkpoint
 from tdflow.training.logging import Logger, make_logger
 from tdflow.training.polyak import polyak_update
 from tdflow.training.precision import resolve_amp
@@ -171,7 +171,7 @@ def _checkpoint_every(every: int | None, steps: int, log_every: int) -> int:
     """The checkpoint cadence: ``every``, or ``steps / 20`` rounded to a multiple of ``log_every``. Checkpoints go
     on logged steps only (where the losses were checked finite), so ``every`` must be a multiple of it."""
     if every is None:
-        return log_every * max(1, round(steps / 20 / log_every))
+        return cadence(steps, log_every)
     if isinstance(every, bool) or not isinstance(every, int) or every < 1 or every % log_every:
         raise TdflowError(f"train_fb: checkpoint_every must be a positive multiple of log_every ({log_every}), "
                           f"got {every!r}")
@@ -181,23 +181,19 @@ def _checkpoint_every(every: int | None, steps: int, log_every: int) -> int:
 def _provenance(data: Transitions, seed: int, config: FBConfig) -> dict[str, Any]:
     """What a resumed run must share with its checkpoint: the data's digest, the seed and every config field
     but ``steps`` (a resumed run may train longer)."""
-    fields = {k: v for k, v in config.to_dict().items() if k != "steps"}
     return {"data": provenance.data_fingerprint(data.obs, data.action, data.next_obs), "seed": int(seed),
-            "config": provenance.config_fingerprint(config.gamma, fields, {}, ())["digest"], "config_fields": fields}
+            "config_fields": {k: v for k, v in config.to_dict().items() if k != "steps"}}
 
 
 def _check_resume(path: Any, state: dict[str, Any], prov: dict[str, Any], steps: int) -> None:
     old = state.get("provenance") or {}
     if "learner" not in state or not old:
         raise TdflowError(f"checkpoint {path}: not an FB training checkpoint (train_fb writes those)")
-    problems = []
-    if old.get("data", {}).get("digest") != prov["data"]["digest"]:
-        problems.append(f"other data ({old.get('data', {}).get('rows')} rows there, {prov['data']['rows']} here)")
+    problems = [d] if (d := provenance.data_difference(old, prov)) else []
     if old.get("seed") != prov["seed"]:
         problems.append(f"seed {old.get('seed')} there, {prov['seed']} here")
-    if old.get("config") != prov["config"]:
-        was, now = old.get("config_fields", {}), prov["config_fields"]
-        changed = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
+    was, now = old.get("config_fields", {}), prov["config_fields"]
+    if changed := sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k)):
         problems.append("other settings (" + ", ".join(f"{k}: {was.get(k)!r} -> {now.get(k)!r}" for k in changed)
                         + ")")
     if problems:

@@ -32,7 +32,13 @@ def resume_cadence(preset: str, overrides: dict[str, Any], parts: int = 20) -> d
     """
     base = get_preset(preset)
     steps, log_every = int(overrides.get("steps", base.steps)), int(overrides.get("log_every", base.log_every))
-    return {"checkpoint_every": log_every * max(1, round(steps / parts / log_every))}
+    return {"checkpoint_every": cadence(steps, log_every, parts)}
+
+
+def cadence(steps: int, log_every: int, parts: int = 20) -> int:
+    """Steps between checkpoints for a run of ``steps`` to checkpoint about ``parts`` times, on logged steps:
+    the nearest multiple of ``log_every`` (at least one) to ``steps / parts``."""
+    return log_every * max(1, round(steps / parts / log_every))
 
 
 def checkpoint_step(path: str | os.PathLike) -> int | None:

@@ -105,15 +105,20 @@ def _short(fp: dict[str, Any]) -> str:
     return str(fp.get("digest", "?"))[:8]
 
 
+def data_difference(old: dict[str, Any], new: dict[str, Any]) -> str | None:
+    """The phrase for a checkpoint's provenance ``old`` whose data digest is not this run's ``new``, else None."""
+    od, nd = old.get("data") or {}, new["data"]
+    if od.get("digest") == nd["digest"]:
+        return None
+    return (f"data differs from the checkpoint's ({od.get('rows')} rows, digest {_short(od)} there; "
+            f"{nd['rows']} rows, digest {_short(nd)} here)")
+
+
 def differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     """What differs between a checkpoint's provenance ``old`` and this run's ``new`` (data, policy), as
     phrases for a one-line message; ``[]`` when they agree. Seed and config are compared by the caller,
     which can name the field."""
-    out = []
-    od, nd = old.get("data") or {}, new["data"]
-    if od.get("digest") != nd["digest"]:
-        out.append(f"data differs from the checkpoint's ({od.get('rows')} rows, digest {_short(od)} there; "
-                   f"{nd['rows']} rows, digest {_short(nd)} here)")
+    out = [d] if (d := data_difference(old, new)) else []
     op, np_ = old.get("policy") or {}, new["policy"]
     if op.get("digest") != np_["digest"]:
         a, b = op.get("probe"), np_["probe"]
