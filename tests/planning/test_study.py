@@ -106,3 +106,38 @@ def test_study_resume_skips_finished_rows_and_refuses_changed_fingerprints(tmp_p
     (out / "rows" / rows_fb).unlink()
     with pytest.raises(TdflowError, match=r"fb_s0.safetensors: trained with other settings \(training fingerprint 0+"):
         study.run_study(p, out, cache, progress=False)
+
+
+def test_fb_set_reaches_every_seeds_fb_and_refuses_the_old_one(tmp_path, capsys):
+    """``--fb-set`` changes the study's FB config (its fingerprint too, so a folder's FB of other settings is
+    refused); a bad field or value is one line before any work."""
+    from tdflow.cli import main
+
+    p = study.get_study_preset("maze", "tiny")
+    wide = study.with_fb_settings(p, {"batch_size": 32, "backward_hidden": (16, 16)})
+    assert dict(wide.fb_overrides) == {"batch_size": 32, "backward_hidden": (16, 16)}
+    assert "--fb-set batch_size=32" in wide.note and study.with_fb_settings(p, {}) is p
+    data = tmp_path / "d"
+    assert study.fb_fingerprint(wide, 0, data) != study.fb_fingerprint(p, 0, data)
+    assert study.fb_fingerprint(study.with_fb_settings(wide, {"batch_size": 64}), 0, data) == \
+        study.fb_fingerprint(study.with_fb_settings(p, {"batch_size": 64, "backward_hidden": (16, 16)}), 0, data)
+    for bad, msg in ((["batch_size=1"], "--fb-set: FBConfig.batch_size must be an integer >= 2"),
+                     (["widht=3"], "--fb-set 'widht=3': expected FIELD=VALUE"),
+                     (["lr_f=fast"], "cannot parse 'fast'"), (["bf16=maybe"], "FBConfig.bf16 must be")):
+        base = ["gpi-study", "maze", "--preset", "tiny", "--out", str(tmp_path / "bad"), "--cache", str(tmp_path / "c")]
+        assert main([*base, *(f"--fb-set={b}" for b in bad)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert msg in err and "\n" not in err, err
+    assert not (tmp_path / "bad").exists()  # refused before any work
+
+    base = ["gpi-study", "maze", "--preset", "tiny", "--out", str(tmp_path / "run"), "--cache", str(tmp_path / "c"),
+            "--planners", "fb"]
+    assert main(base) == 0
+    plain = load_fb(tmp_path / "run" / "models" / "fb_s0.safetensors")
+    assert plain.config.batch_size == study.get_fb_preset("maze", "tiny").batch_size != 32
+    capsys.readouterr()
+    assert main([*base, "--fb-set", "batch_size=32"]) == 2  # the folder's FB row was made with the other FB
+    assert "computed with other settings" in capsys.readouterr().err
+    assert main([*base, "--fb-set", "batch_size=32", "--out", str(tmp_path / "run32")]) == 0
+    assert load_fb(tmp_path / "run32" / "models" / "fb_s0.safetensors").config.batch_size == 32
+    assert json.loads((tmp_path / "run32" / "preset.json").read_text())["fb_overrides"] == [["batch_size", 32]]

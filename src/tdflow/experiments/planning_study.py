@@ -52,7 +52,7 @@ from tdflow.experiments.presets import DIFFUSION_METHOD_OVERRIDES, DataSpec
 from tdflow.experiments.runner import dispatch, executor_for, raise_failed, seed_range
 from tdflow.experiments.stats import bootstrap_ci
 from tdflow.fb import load_fb, train_fb
-from tdflow.fb.config import get_fb_preset
+from tdflow.fb.config import get_fb_preset, parse_fb_set
 from tdflow.planning.cli import infer_task
 from tdflow.planning.dynamics import load_dynamics, train_dynamics
 from tdflow.planning.dynamics import preset as dynamics_preset
@@ -240,6 +240,22 @@ def with_study_settings(p: StudyPreset, settings: dict[str, Any]) -> StudyPreset
     return out
 
 
+def with_fb_settings(p: StudyPreset, settings: dict[str, Any]) -> StudyPreset:
+    """``p`` with ``--fb-set FIELD=VALUE`` overrides merged into its FB overrides (``fb_overrides``): every seed's FB
+    is trained with them. FB's fingerprint holds its resolved config, so a saved FB (and the GHMs and rows made
+    from it) of other settings is refused. The resolved config is checked here (``get_fb_preset``: an unknown
+    field or a value out of range is one line, before any work)."""
+    if not settings:
+        return p
+    merged = {**dict(p.fb_overrides), **settings}
+    try:
+        get_fb_preset(p.domain, p.fb_preset, **merged)
+    except TdflowError as e:
+        raise TdflowError(f"--fb-set: {e}") from None
+    return dataclasses.replace(p, fb_overrides=tuple(merged.items()),
+                               note=f"{p.note}; --fb-set " + " ".join(f"{k}={v}" for k, v in settings.items()))
+
+
 def preset_from(args: argparse.Namespace) -> StudyPreset:
     """The preset a ``tdflow gpi-study`` command runs: the domain's at ``--preset``, its ``--planners`` and ``--set``
     overrides; a bad one is one line, before any work."""
@@ -251,6 +267,7 @@ def preset_from(args: argparse.Namespace) -> StudyPreset:
             raise TdflowError(f"--planners: unknown planner {bad[0] if bad else args.planners!r}; "
                               f"choose from {', '.join(PLANNERS)}")
         p = dataclasses.replace(p, planners=kinds)
+    p = with_fb_settings(p, parse_fb_set(getattr(args, "fb_settings", []) or [], "--fb-set"))
     return with_study_settings(p, parse_set(getattr(args, "settings", []) or []))
 
 
@@ -812,6 +829,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "them): it goes to every gamma 0.99 GHM and to the switching GHM (gamma 0.95) too, "
                              "except a field the switching GHM's own preset settings name (its steps at cpu and "
                              "tiny); a changed setting refuses the models and rows already in --out")
+    parser.add_argument("--fb-set", dest="fb_settings", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override one FBConfig field of every seed's FB, e.g. --fb-set batch_size=512 "
+                             "(repeatable; a tuple field as a comma list); a changed setting refuses the FB, GHMs "
+                             "and rows already in --out")
     add_executor_arguments(parser)
 
 

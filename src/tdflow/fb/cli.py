@@ -13,7 +13,6 @@ same start states (mean ± std).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -32,7 +31,7 @@ from tdflow.envs import all_task_names, ghm_state, reward_fn, task_spec
 from tdflow.envs.ogbench import DOMAINS as OGBENCH_DOMAINS
 from tdflow.envs.ogbench import MAZES as OGBENCH_MAZES
 from tdflow.errors import TdflowError
-from tdflow.fb.config import FB_DOMAINS, FBConfig, get_fb_preset
+from tdflow.fb.config import FB_DOMAINS, get_fb_preset, parse_fb_set
 from tdflow.fb.train import train_fb
 from tdflow.policies.base import RandomPolicy
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
@@ -87,34 +86,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
-    types = {f.name: f.type for f in dataclasses.fields(FBConfig)}
     out: dict[str, Any] = {}
     if args.batch_size is not None:
         out["batch_size"] = args.batch_size
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or key not in types:
-            raise TdflowError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of "
-                              f"{', '.join(sorted(types))}")
-        t = str(types[key])
-        try:
-            if "tuple" in t:
-                out[key] = tuple(float(v) if "float" in t else int(v) for v in value.split(","))
-            elif t == "bool":
-                out[key] = value.lower() in ("1", "true", "yes")
-            elif t == "bool | str":  # bf16: true, false or auto (anything else: FBConfig's one-line error)
-                low = value.lower()
-                out[key] = True if low in ("1", "true", "yes") else False if low in ("0", "false", "no") \
-                    else low
-            elif t == "int":
-                out[key] = int(value)
-            elif t == "float":
-                out[key] = float(value)
-            else:
-                out[key] = value
-        except ValueError:
-            raise TdflowError(f"--set {item!r}: cannot parse {value!r} as {t}") from None
-    return out
+    return {**out, **parse_fb_set(args.set)}
 
 
 def _tasks(domain: str, subset: str | None) -> list[str]:

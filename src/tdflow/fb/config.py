@@ -9,6 +9,7 @@ project machine. ``tiny`` is for the tests.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -106,3 +107,35 @@ def get_fb_preset(domain: str, name: str = "cpu", **overrides: Any) -> FBConfig:
         raise TdflowError(f"FB preset {name!r}: unknown domain {domain!r}; "
                           f"choose from {', '.join(PRESETS[name])}")
     return PRESETS[name][domain].replace(**overrides)
+
+
+def parse_fb_set(items: list[str], flag: str = "--set") -> dict[str, Any]:
+    """``["lr_f=3e-4", "backward_hidden=128,128", "bf16=auto"]`` -> FBConfig overrides, each value parsed as its
+    field's type (a tuple field from a comma list). An unknown field or an unparsable value is one line naming
+    ``flag``; ranges are checked where the overrides meet the config (``get_fb_preset``)."""
+    types = {f.name: f.type for f in dataclasses.fields(FBConfig)}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in types:
+            raise TdflowError(f"{flag} {item!r}: expected FIELD=VALUE with FIELD one of "
+                              f"{', '.join(sorted(types))}")
+        t = str(types[key])
+        try:
+            if "tuple" in t:
+                out[key] = tuple(float(v) if "float" in t else int(v) for v in value.split(","))
+            elif t == "bool":
+                out[key] = value.lower() in ("1", "true", "yes")
+            elif t == "bool | str":  # bf16: true, false or auto (anything else: FBConfig's one-line error)
+                low = value.lower()
+                out[key] = True if low in ("1", "true", "yes") else False if low in ("0", "false", "no") \
+                    else low
+            elif t == "int":
+                out[key] = int(value)
+            elif t == "float":
+                out[key] = float(value)
+            else:
+                out[key] = value
+        except ValueError:
+            raise TdflowError(f"{flag} {item!r}: cannot parse {value!r} as {t}") from None
+    return out
