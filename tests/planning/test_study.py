@@ -141,3 +141,33 @@ def test_fb_set_reaches_every_seeds_fb_and_refuses_the_old_one(tmp_path, capsys)
     assert main([*base, "--fb-set", "batch_size=32", "--out", str(tmp_path / "run32")]) == 0
     assert load_fb(tmp_path / "run32" / "models" / "fb_s0.safetensors").config.batch_size == 32
     assert json.loads((tmp_path / "run32" / "preset.json").read_text())["fb_overrides"] == [["batch_size", 32]]
+
+
+def test_study_fb_resumes_from_its_training_checkpoint(tmp_path, capsys):
+    """A seed's FB trains with a checkpoint beside its file (deleted at the end), so a study stopped while FB
+    trains continues it: a run resumed from step 100 gives the FB of the run that was not stopped."""
+    from safetensors.torch import load_file
+
+    from tdflow.data import load as load_data
+
+    p = dataclasses.replace(study.get_study_preset("maze", "tiny"), planners=("fb",))
+    cache = tmp_path / "cache"
+    assert study.run_study(p, tmp_path / "straight", cache, progress=False) == 1
+    assert not (tmp_path / "straight" / "models" / "fb_s0.ckpt").exists()
+    (data_dir,) = [d for d in (cache / "data").iterdir() if d.is_dir()]
+    data = load_data(data_dir, domain="maze", progress=False).transitions()
+    models = tmp_path / "resumed" / "models"
+    models.mkdir(parents=True)
+    tdflow.fb.train_fb(data, "maze", preset="tiny", seed=0, steps=100, checkpoint=models / "fb_s0.ckpt")
+    capsys.readouterr()
+    assert study.run_study(p, tmp_path / "resumed", cache, progress=False) == 1
+    assert "[resume] seed 0: FB from its training checkpoint at step 100" in capsys.readouterr().out
+    assert not (models / "fb_s0.ckpt").exists()
+    a, b = (load_file(str(d / "models" / "fb_s0.safetensors")) for d in (tmp_path / "straight", tmp_path / "resumed"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # another seed's checkpoint is refused in one line by train_fb's resume check
+    tdflow.fb.train_fb(data, "maze", preset="tiny", seed=1, steps=100, checkpoint=models / "fb_s0.ckpt")
+    (models / "fb_s0.safetensors").unlink()
+    (tmp_path / "resumed" / "rows" / "maze-reach_top_left__fb__none__s0.json").unlink()
+    with pytest.raises(TdflowError, match="seed 1 there, 0 here"):
+        study.run_study(p, tmp_path / "resumed", cache, progress=False)

@@ -53,6 +53,7 @@ from tdflow.experiments.runner import dispatch, executor_for, raise_failed, seed
 from tdflow.experiments.stats import bootstrap_ci
 from tdflow.fb import load_fb, train_fb
 from tdflow.fb.config import get_fb_preset, parse_fb_set
+from tdflow.fb.train import fb_checkpoint_step
 from tdflow.planning.cli import infer_task
 from tdflow.planning.dynamics import load_dynamics, train_dynamics
 from tdflow.planning.dynamics import preset as dynamics_preset
@@ -411,13 +412,20 @@ def ensure_fb(p: StudyPreset, data: Any, seed: int, models: Path, progress: bool
     path = fb_file(models, seed)
     if path.is_file():
         return load_fb(path, domain=p.domain), path
-    print(f"[fb] seed {seed}: training FB ({p.fb_preset})", flush=True)
+    print(f"[fb] seed {seed}: training FB ({p.fb_preset}{', ' if p.fb_overrides else ''}"
+          f"{', '.join(f'{k}={v}' for k, v in p.fb_overrides)})", flush=True)
+    # checkpointed every 5 % of the run, as the GHMs are: a study stopped while FB trains continues it (train_fb
+    # refuses a checkpoint of other data, seed or settings, so only this FB's run can be resumed)
+    ckpt = path.with_suffix(".ckpt")
+    if (step := fb_checkpoint_step(ckpt)) is not None:
+        print(f"[resume] seed {seed}: FB from its training checkpoint at step {step}", flush=True)
     fb, wall, cpu = _timed(lambda: train_fb(data, p.domain, preset=p.fb_preset, seed=seed, progress=progress,
-                                            **dict(p.fb_overrides)))
+                                            checkpoint=ckpt, resume=True, **dict(p.fb_overrides)))
     fb.save(path)
     orth = ortho_error(fb, data, seed)
     atomic_write_json(path.with_suffix(".json"), {"wall_s": wall, "cpu_s": cpu, "orthonormality_error": orth,
                                                   **({"fingerprint": fingerprint} if fingerprint else {})})
+    ckpt.unlink(missing_ok=True)
     print(f"[fb] seed {seed}: {wall:.0f} s wall, {cpu:.0f} s CPU; orthonormality error {orth:.3f}", flush=True)
     return fb, path
 

@@ -178,6 +178,16 @@ def _checkpoint_every(every: int | None, steps: int, log_every: int) -> int:
     return every
 
 
+def fb_checkpoint_step(path: str | os.PathLike[str]) -> int | None:
+    """The step a :func:`train_fb` checkpoint at ``path`` was saved at, or ``None`` when there is none."""
+    if not os.path.isfile(path):
+        return None
+    state = load_checkpoint(path)
+    if "learner" not in state:
+        raise TdflowError(f"checkpoint {path}: not an FB training checkpoint (train_fb writes those)")
+    return int(state["learner"]["step"])
+
+
 def _provenance(data: Transitions, seed: int, config: FBConfig) -> dict[str, Any]:
     """What a resumed run must share with its checkpoint: the data's digest, the seed and every config field
     but ``steps`` (a resumed run may train longer)."""
