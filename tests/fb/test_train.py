@@ -27,6 +27,12 @@ def test_presets_follow_table_8() -> None:
             assert (c.gamma, c.goal_prob, c.tau, c.ortho_coef, c.policy_noise, c.noise_clip) == \
                 (ref.gamma, ref.goal_prob, ref.tau, ref.ortho_coef, ref.policy_noise, ref.noise_clip)
             assert name != "cpu" or c.z_dim == ref.z_dim
+    # the point mazes' cpu preset: the DMC cpu sizes with batch 512, 256 -> 128 wide F and pi, 48k steps
+    maze, walker = get_fb_preset("maze", "cpu"), get_fb_preset("walker", "cpu")
+    assert (maze.steps, maze.batch_size, maze.forward_hidden, maze.forward_feature, maze.actor_hidden,
+            maze.actor_feature, maze.backward_hidden) == (48_000, 512, 256, 128, 256, 128, (256, 256))
+    assert (walker.steps, walker.batch_size, walker.forward_hidden, walker.actor_hidden) == (24_000, 256, 128, 128)
+    assert (maze.lr_f, maze.lr_b, maze.lr_actor) == (walker.lr_f, walker.lr_b, walker.lr_actor) == (1e-3,) * 3
 
 
 def test_config_errors() -> None:

@@ -139,6 +139,11 @@ _CPU_GHM = (("steps", 24_000), ("batch_size", 128), ("widths", (128, 128, 128)),
             ("compile", True))
 
 
+def _fb_size(c: Any) -> str:
+    """How a study note names its FB: ``FB cpu preset (48k steps, batch 512, 256 wide)``."""
+    return f"FB cpu preset ({c.steps // 1000}k steps, batch {c.batch_size}, {c.forward_hidden} wide)"
+
+
 def _presets() -> dict[tuple[str, str], StudyPreset]:
     out = {}
     for domain, tasks in GPI_TASKS.items():
@@ -149,12 +154,13 @@ def _presets() -> dict[tuple[str, str], StudyPreset]:
             candidates=("random", "local", "train"), episodes=100,
             note="the paper's settings: Table 8 FB, Table 5 multi-policy GHMs (8M steps, 1024 wide, EMA 1e-4), "
                  "256 candidates x 128 samples re-planned every step, 100 episodes, 3 seeds, 10M RND steps")
+        fb_cpu = get_fb_preset(domain, "cpu")
         cpu_tasks = tasks if domain == "maze" else tasks[2:4] if domain == "walker" else ("cheetah-run", "cheetah-walk")
         out[(domain, "cpu")] = StudyPreset(
             "cpu", domain, cpu_tasks, seeds=2 if domain == "maze" else 1, data=DataSpec(steps=200_000, preset="cpu"),
             fb_preset="cpu", ghm_methods=("td2-cfm",), ghm_preset="cpu", ghm_overrides=_CPU_GHM,
             switch_overrides=(("steps", 4000),), planner_overrides=(("replan_every", 10),), episodes=2,
-            note="cpu scale (fewer of everything, said here): FB cpu preset (24k steps, 128 wide); "
+            note=f"cpu scale (fewer of everything, said here): {_fb_size(fb_cpu)}; "
                  "one TD²-CFM GHM (24k steps, batch 128, auto amp, 128 wide) + a 4k-step γ = 0.95 GHM for "
                  "switching; planners' cpu presets (GPI 24 candidates x 16 samples, switching 4² pairs, "
                  "MPPI 64 x 3 rounds; GPI and switching re-plan every 10 steps, MPPI every 8); Train "
@@ -189,11 +195,11 @@ def _ogbench_presets(base: dict[tuple[str, str], StudyPreset]) -> dict[tuple[str
         out[(domain, "cpu")] = dataclasses.replace(
             base[("maze", "cpu")], domain=domain, tasks=tasks, seeds=1,
             data=DataSpec(algo="oracle-noisy", steps=steps, preset="cpu"),
-            note=f"cpu scale on OGBench {domain.removeprefix('ogbench-')}: the maze's cpu study (FB cpu preset, "
-                 "24k steps, 128 wide; one TD²-CFM GHM of 24k steps, batch 128, 128 wide + a 4k-step γ = 0.95 GHM "
-                 "for switching; the planners' cpu presets, GPI and switching re-plan every 10 steps; Train "
-                 f"candidates only; 2 episodes per task) on OGBench's 5 tasks, 1 seed, {steps // 1000}k oracle-noisy "
-                 "steps (OGBench's navigate recipe, the local generator)")
+            note=f"cpu scale on OGBench {domain.removeprefix('ogbench-')}: the maze's cpu study "
+                 f"({_fb_size(get_fb_preset(domain, 'cpu'))}; one TD²-CFM GHM of 24k steps, batch 128, 128 wide "
+                 "+ a 4k-step γ = 0.95 GHM for switching; the planners' cpu presets, GPI and switching re-plan "
+                 f"every 10 steps; Train candidates only; 2 episodes per task) on OGBench's 5 tasks, 1 seed, "
+                 f"{steps // 1000}k oracle-noisy steps (OGBench's navigate recipe, the local generator)")
         # tiny: task1, whose goal the first 2000 generated steps (seed 0) pass, so w_r has rewards to infer from
         out[(domain, "tiny")] = dataclasses.replace(
             base[("maze", "tiny")], domain=domain, tasks=tasks[:1],

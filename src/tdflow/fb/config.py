@@ -3,8 +3,9 @@
 ``paper`` is the spec's Table 8 (Farebrother et al. 2025, App. C.4, "mostly from Pirotta et al. 2024")
 for the optimisation settings; the network widths, which that paper does not give, are the FB networks
 of Touati et al. 2023 / Pirotta et al. 2024 as we read them (see ``docs/fb.md``). ``cpu`` is the same
-algorithm sized from measured step costs to train the maze in about 5-10 minutes on one core of the
-project machine. ``tiny`` is for the tests.
+algorithm sized from measured step costs to train on one core of the project machine: DMC in ~10 minutes
+(24k steps, 128-wide F and pi, batch 256), the point mazes in about an hour (48k steps, 256 wide, batch
+512). ``tiny`` is for the tests.
 """
 
 from __future__ import annotations
@@ -87,6 +88,13 @@ _CPU_SCALE: dict[str, Any] = dict(steps=24_000, batch_size=256, forward_hidden=1
                                   backward_hidden=(256, 256), actor_hidden=128, actor_feature=64,
                                   lr_f=1e-3, lr_b=1e-3, lr_actor=1e-3)
 _CPU: dict[str, FBConfig] = {d: c.replace(**_CPU_SCALE) for d, c in _PAPER.items()}
+# The point mazes at cpu: twice the batch, F and pi twice as wide (256 -> 128) and 48k steps. Chosen on the maze's
+# validation episodes (env seeds 5000..): the 128-wide nets at batch 256 level off near 270 by 96-144k steps,
+# these reach ~360 at 48k on both seeds, for ~2,000 CPU-s per 24k steps (docs/fb.md, "The maze's cpu preset").
+# The OGBench point mazes take the maze's values, as at every preset.
+_CPU_MAZE: dict[str, Any] = dict(steps=48_000, batch_size=512, forward_hidden=256, forward_feature=128,
+                                 actor_hidden=256, actor_feature=128)
+_CPU.update({d: _CPU[d].replace(**_CPU_MAZE) for d in ("maze", *OGBENCH_DOMAINS)})
 
 # tiny: seconds, for tests (same algorithm, d = 16).
 _TINY_SCALE: dict[str, Any] = dict(z_dim=16, steps=200, batch_size=64, forward_hidden=32, forward_feature=16,
