@@ -8,13 +8,16 @@ import pytest
 
 @pytest.mark.slow
 def test_fb_zero_shot_beats_random_on_a_maze_task(walk) -> None:
-    """cpu preset (about 10 CPU-minutes) on 100 sticky random-walk episodes; w_r from the data's rewards."""
+    """The DMC domains' cpu sizes (about 10 CPU-minutes; the maze's own cpu preset is ~4x that) on 100 sticky
+    random-walk episodes; w_r from the data's rewards."""
     from tdflow.envs import reward_fn
-    from tdflow.fb import train_fb
+    from tdflow.fb import get_fb_preset, train_fb
     from tdflow.policies import RandomPolicy, evaluate_return
 
     data = walk(episodes=100, seed=1)
-    fb = train_fb(data, "maze", preset="cpu", seed=0, progress=False)
+    small = {k: v for k, v in get_fb_preset("walker", "cpu").to_dict().items()
+             if k in ("steps", "batch_size", "forward_hidden", "forward_feature", "actor_hidden", "actor_feature")}
+    fb = train_fb(data, "maze", preset="cpu", seed=0, progress=False, **small)
     gaps = {}
     for task in ("maze-reach_top_left", "maze-loop"):
         r = np.asarray(reward_fn(task)(data.next_obs.double().numpy()), np.float32)  # ctrl = 0, as ExORL
