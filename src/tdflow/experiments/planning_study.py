@@ -52,7 +52,7 @@ from tdflow.experiments.presets import DIFFUSION_METHOD_OVERRIDES, DataSpec
 from tdflow.experiments.runner import dispatch, executor_for, raise_failed, seed_range
 from tdflow.experiments.stats import bootstrap_ci
 from tdflow.fb import load_fb, train_fb
-from tdflow.fb.config import get_fb_preset, parse_fb_set
+from tdflow.fb.config import FBConfig, get_fb_preset, parse_fb_set
 from tdflow.fb.train import fb_checkpoint_step
 from tdflow.planning.cli import infer_task
 from tdflow.planning.dynamics import load_dynamics, train_dynamics
@@ -139,7 +139,7 @@ _CPU_GHM = (("steps", 24_000), ("batch_size", 128), ("widths", (128, 128, 128)),
             ("compile", True))
 
 
-def _fb_size(c: Any) -> str:
+def _fb_size(c: FBConfig) -> str:
     """How a study note names its FB: ``FB cpu preset (48k steps, batch 512, 256 wide)``."""
     return f"FB cpu preset ({c.steps // 1000}k steps, batch {c.batch_size}, {c.forward_hidden} wide)"
 
