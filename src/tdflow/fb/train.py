@@ -182,10 +182,14 @@ def fb_checkpoint_step(path: str | os.PathLike[str]) -> int | None:
     """The step a :func:`train_fb` checkpoint at ``path`` was saved at, or ``None`` when there is none."""
     if not os.path.isfile(path):
         return None
-    state = load_checkpoint(path)
-    if "learner" not in state:
+    return int(_fb_checkpoint(path, load_checkpoint(path))["learner"]["step"])
+
+
+def _fb_checkpoint(path: Any, state: dict[str, Any]) -> dict[str, Any]:
+    """``state`` if it is a :func:`train_fb` checkpoint (learner state and provenance), else a one-line error."""
+    if "learner" not in state or not state.get("provenance"):
         raise TdflowError(f"checkpoint {path}: not an FB training checkpoint (train_fb writes those)")
-    return int(state["learner"]["step"])
+    return state
 
 
 def _provenance(data: Transitions, seed: int, config: FBConfig) -> dict[str, Any]:
@@ -196,9 +200,7 @@ def _provenance(data: Transitions, seed: int, config: FBConfig) -> dict[str, Any
 
 
 def _check_resume(path: Any, state: dict[str, Any], prov: dict[str, Any], steps: int) -> None:
-    old = state.get("provenance") or {}
-    if "learner" not in state or not old:
-        raise TdflowError(f"checkpoint {path}: not an FB training checkpoint (train_fb writes those)")
+    old = _fb_checkpoint(path, state)["provenance"]
     problems = [d] if (d := provenance.data_difference(old, prov)) else []
     if old.get("seed") != prov["seed"]:
         problems.append(f"seed {old.get('seed')} there, {prov['seed']} here")
