@@ -160,3 +160,19 @@ def test_max_seconds_leaves_a_checkpoint_to_resume_from(maze_data, tmp_path) -> 
     done = train_fb(maze_data, "maze", preset="tiny", steps=reached + 10, progress=False, checkpoint=ckpt,
                     resume=True, log_every=10)
     assert done.meta["train"]["resumed_from"] == reached and done.meta["train"]["steps"] == reached + 10
+
+
+def test_a_checkpoint_that_is_not_fb_training_is_one_line(maze_data, tmp_path) -> None:
+    from tdflow.fb.train import fb_checkpoint_step
+    from tdflow.training.checkpoint import save_checkpoint
+
+    other = tmp_path / "other.ckpt"
+    save_checkpoint(other, {"meta": {"step": 5}})
+    assert fb_checkpoint_step(tmp_path / "absent.ckpt") is None
+    for call in (lambda: fb_checkpoint_step(other),
+                 lambda: train_fb(maze_data, "maze", preset="tiny", steps=10, checkpoint=other, resume=True)):
+        with pytest.raises(TdflowError, match="not an FB training checkpoint"):
+            call()
+    ok = tmp_path / "fb.ckpt"
+    train_fb(maze_data, "maze", preset="tiny", steps=100, checkpoint=ok)
+    assert fb_checkpoint_step(ok) == 100
