@@ -79,3 +79,29 @@ def test_train_fb_checkpoint_and_resume(exorl_dir, tmp_path, capsys) -> None:
     assert "--resume needs --checkpoint" in capsys.readouterr().err
     assert main([*common, "--checkpoint-every", "150"]) == 2
     assert "multiple of 100" in capsys.readouterr().err
+
+
+def test_train_fb_model_evaluates_a_saved_model(exorl_dir, tmp_path, capsys) -> None:
+    """--model re-evaluates a saved FB without training: on the same starts it gives the training run's returns
+    (and records the model's training seed); other starts give other returns; training options are refused."""
+    out, js, js2, js3 = (tmp_path / n for n in ("fb.safetensors", "a.json", "b.json", "c.json"))
+    common = ["--data", str(exorl_dir), "--episodes", "2", "--tasks", "reach_top_left", "--no-progress"]
+    assert main(["train-fb", "maze", *common, "--preset", "tiny", "--steps", "20", "--seed", "3", "--out", str(out),
+                 "--json", str(js)]) == 0
+    capsys.readouterr()
+    assert main(["train-fb", "maze", *common, "--model", str(out), "--json", str(js2)]) == 0
+    assert f"evaluating {out} (trained 20 steps, seed 3)" in capsys.readouterr().out
+    a, b = json.loads(js.read_text()), json.loads(js2.read_text())
+    assert b["trained_seed"] == b["seed"] == a["trained_seed"] == 3 and b["episodes"] == 2
+    assert b["tasks"][0]["fb_returns"] == a["tasks"][0]["fb_returns"]
+    assert b["tasks"][0]["random_returns"] == a["tasks"][0]["random_returns"]
+    assert b["orthonormality_error"] == a["orthonormality_error"]
+    assert main(["train-fb", "maze", *common, "--model", str(out), "--eval-seed", "5000", "--json", str(js3)]) == 0
+    assert json.loads(js3.read_text())["tasks"][0]["fb_returns"] != a["tasks"][0]["fb_returns"]
+    capsys.readouterr()
+    assert main(["train-fb", "maze", *common, "--model", str(out), "--steps", "5", "--set", "tau=0.1"]) == 2
+    assert "takes no training option (--steps, --set)" in capsys.readouterr().err
+    assert main(["train-fb", "maze", *common, "--model", str(tmp_path / "none.safetensors")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main(["train-fb", "walker", *common[:2], "--model", str(out)]) == 2
+    assert "FB model is for domain 'maze', not 'walker'" in capsys.readouterr().err

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from tdflow.cliargs import out_dir, positive_int
+from tdflow.errors import TdflowError
 from tdflow.experiments.cells import (
     COMPARED_METRICS,
     LABELS,
@@ -78,14 +79,26 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, reps: int =
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", help="a folder written by `tdflow run` (holds rows/)")
-    parser.add_argument("--out", type=out_dir, default=None, help="output folder (default RUN_DIR/report)")
+    parser.add_argument("run_dir", nargs="?", default=None, help="a folder written by `tdflow run` (holds rows/)")
+    parser.add_argument("--fb", nargs="+", default=None, metavar="JSON",
+                        help="instead of RUN_DIR: `tdflow train-fb --json` files, one per training seed: FB's "
+                             "zero-shot returns per task with intervals over the seeds (fb_report.md / .csv)")
+    parser.add_argument("--out", type=out_dir, default=None,
+                        help="output folder (default RUN_DIR/report; with --fb the first file's folder)")
     parser.add_argument("--reps", type=positive_int, default=2000, help="bootstrap replicates (default 2000)")
     parser.add_argument("--no-figures", action="store_true", help="tables only")
 
 
 def run(args: argparse.Namespace) -> int:
-    paths = write_report(args.run_dir, args.out, args.reps, not args.no_figures)
+    if (args.run_dir is None) == (args.fb is None):
+        raise TdflowError("tdflow report: give a RUN_DIR or --fb FILE..., not both" if args.run_dir
+                          else "tdflow report: give a RUN_DIR (of `tdflow run`) or --fb FILE... (of `tdflow train-fb`)")
+    if args.fb is not None:
+        from tdflow.fb.report import write_fb_report
+
+        paths = write_fb_report(args.fb, args.out, args.reps)
+    else:
+        paths = write_report(args.run_dir, args.out, args.reps, not args.no_figures)
     for name, p in paths.items():
         print(f"[report] {name}: {p}")
     print(Path(paths["markdown"]).read_text())

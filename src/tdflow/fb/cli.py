@@ -7,7 +7,8 @@ Example::
 After training it prints the orthonormality error of B on the data and, for every task of the domain,
 the return of ``pi_{w_r}`` (``w_r`` inferred from up to ``reward_samples`` reward-relabelled
 transitions) over ``--episodes`` simulator episodes next to a uniform random policy's return on the
-same start states (mean ± std).
+same start states (mean ± std). ``--model FILE`` evaluates a saved model the same way without training
+(e.g. on other start states); ``tdflow report --fb`` tabulates the ``--json`` files of several seeds.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from tdflow.envs.ogbench import DOMAINS as OGBENCH_DOMAINS
 from tdflow.envs.ogbench import MAZES as OGBENCH_MAZES
 from tdflow.errors import TdflowError
 from tdflow.fb.config import FB_DOMAINS, get_fb_preset, parse_fb_set
+from tdflow.fb.model import load_fb
 from tdflow.fb.train import train_fb
 from tdflow.policies.base import RandomPolicy
 from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
@@ -52,7 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "datasets/<domain>/rnd, where `tdflow collect` writes by default; for the ogbench-* "
                         "domains .../<domain>/oracle-noisy, the local generator's OGBench navigate data, or one of "
                         "OGBench's own dataset files, e.g. pointmaze-medium-navigate-v0.npz)")
-    parser.add_argument("--preset", default="cpu", help="FB preset: cpu, paper or tiny (default cpu)")
+    parser.add_argument("--preset", default=None, help="FB preset: cpu, paper or tiny (default cpu)")
+    parser.add_argument("--model", default=None,
+                        help="evaluate this saved FB model file (`tdflow train-fb --out`) instead of training one: "
+                             "the same table and --json; takes no training option")
     parser.add_argument("--steps", type=positive_int, default=None, help="gradient steps (overrides the preset)")
     parser.add_argument("--max-seconds", type=positive_float, default=None,
                         help="wall-clock budget of the training updates: stop after the first step past it and "
@@ -70,7 +75,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="any other FBConfig field, e.g. --set lr_f=3e-4 (repeatable)")
     parser.add_argument("--out", type=out_file, default=None,
                         help="model file (default: policies/fb-<domain>_s<seed>.safetensors)")
-    parser.add_argument("--seed", type=nonneg_int, default=0, help="training seed (default 0)")
+    parser.add_argument("--seed", type=nonneg_int, default=None,
+                        help="training seed (default 0); it also seeds the random baseline and the reward subsample "
+                             "(with --model: default the model's training seed)")
     parser.add_argument("--episodes", type=nonneg_int, default=10,
                         help="evaluation episodes per task (default 10; 0 = skip)")
     parser.add_argument("--eval-seed", type=nonneg_int, default=1000,
@@ -177,34 +184,31 @@ def zero_shot(fb: Any, data: FBData, task: str, episodes: int, eval_seed: int, s
     return row
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.domain not in FB_DOMAINS:
-        raise TdflowError(f"unknown domain {args.domain!r}; choose from {', '.join(FB_DOMAINS)}")
-    domain = args.domain
-    if args.resume and args.checkpoint is None:
-        raise TdflowError("--resume needs --checkpoint PATH (the file to continue from)")
-    if args.checkpoint_every is not None and args.checkpoint_every % LOG_EVERY:
-        raise TdflowError(f"--checkpoint-every must be a multiple of {LOG_EVERY} (checkpoints go on logged steps), "
-                          f"got {args.checkpoint_every}")
-    tasks = _tasks(domain, args.tasks)
+# options that only mean something when training (their argparse defaults are None / False / [])
+_TRAINING_OPTIONS = ("preset", "steps", "max_seconds", "checkpoint", "checkpoint_every", "resume", "batch_size", "set",
+                     "out", "log_dir", "wandb")
+
+
+def _check_model_mode(args: argparse.Namespace) -> None:
+    given = [o for o in _TRAINING_OPTIONS if getattr(args, o) not in (None, False, [])]
+    if given:
+        flags = ", ".join("--" + o.replace("_", "-") for o in given)
+        raise TdflowError(f"--model evaluates a saved FB model; it takes no training option ({flags})")
+
+
+def _train(args: argparse.Namespace, domain: str, ds: FBData, data_dir: Path, seed: int,
+           device: str) -> tuple[Any, Path, Any]:
+    """Train FB as the arguments say and save it: ``(model, model file, config)``."""
+    preset = args.preset or "cpu"
     overrides = _overrides(args)
-    config = get_fb_preset(domain, args.preset, **({"steps": args.steps} if args.steps else {}), **overrides)
-    device = str(resolve_device(args.device, "--device"))
-    torch.set_num_threads(max(1, args.threads))
-    default_dir, algo = data_default(domain)
-    data_dir = Path(args.data) if args.data else default_dir
-    if not data_dir.exists():
-        raise TdflowError(f"{data_dir}: dataset not found; pass --data DIR or set ${DATA_ENV_VAR} "
-                          f"(make one with `tdflow collect {domain} --algo {algo} --steps 200000 --out DIR`)")
-    out = Path(args.out) if args.out else Path("policies") / f"fb-{domain}_s{args.seed}.safetensors"
+    config = get_fb_preset(domain, preset, **({"steps": args.steps} if args.steps else {}), **overrides)
+    out = Path(args.out) if args.out else Path("policies") / f"fb-{domain}_s{seed}.safetensors"
     log_dir = Path(args.log_dir) if args.log_dir else log_dir_beside(out)
-    logger = Logger(log_dir, wandb=args.wandb, name=f"fb-{domain}-s{args.seed}", config=config.to_dict())
-    t_start, c_start = time.perf_counter(), time.process_time()
-    ds = FBData.read(data_dir, domain)
+    logger = Logger(log_dir, wandb=args.wandb, name=f"fb-{domain}-s{seed}", config=config.to_dict())
     data = Transitions(*(torch.from_numpy(np.array(x)) for x in (ds.obs, ds.action, ds.next_obs)))
-    print(f"{domain}: {len(data)} transitions from {data_dir}; preset {args.preset}: {config.steps} steps, "
+    print(f"{domain}: {len(data)} transitions from {data_dir}; preset {preset}: {config.steps} steps, "
           f"batch {config.batch_size}, d {config.z_dim}, gamma {config.gamma}, goal_prob {config.goal_prob}")
-    fb = train_fb(data, domain, preset=config, seed=args.seed, device=device, progress=not args.no_progress,
+    fb = train_fb(data, domain, preset=config, seed=seed, device=device, progress=not args.no_progress,
                   logger=logger, log_every=LOG_EVERY, max_seconds=args.max_seconds, checkpoint=args.checkpoint,
                   checkpoint_every=args.checkpoint_every, resume=args.resume)
     fb.meta["data"] = str(data_dir)
@@ -215,17 +219,58 @@ def run(args: argparse.Namespace) -> int:
         stopped += f", resumed from step {tr['resumed_from']} of {args.checkpoint}"
     print(f"saved {out}  (train {tr['train_seconds']:.0f} s wall, {tr['cpu_seconds']:.0f} s CPU, "
           f"{tr['steps_per_second']:.1f} steps/s{stopped}); curves in {log_dir / 'metrics.csv'}")
+    return fb, out, config
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.domain not in FB_DOMAINS:
+        raise TdflowError(f"unknown domain {args.domain!r}; choose from {', '.join(FB_DOMAINS)}")
+    domain = args.domain
+    if args.model is not None:
+        _check_model_mode(args)
+        if not Path(args.model).is_file():
+            raise TdflowError(f"--model {args.model}: no such file (an FB model file of `tdflow train-fb --out`)")
+    if args.resume and args.checkpoint is None:
+        raise TdflowError("--resume needs --checkpoint PATH (the file to continue from)")
+    if args.checkpoint_every is not None and args.checkpoint_every % LOG_EVERY:
+        raise TdflowError(f"--checkpoint-every must be a multiple of {LOG_EVERY} (checkpoints go on logged steps), "
+                          f"got {args.checkpoint_every}")
+    tasks = _tasks(domain, args.tasks)
+    if args.model is None:  # a bad --set / preset is refused before the data is read
+        get_fb_preset(domain, args.preset or "cpu", **_overrides(args))
+    device = str(resolve_device(args.device, "--device"))
+    torch.set_num_threads(max(1, args.threads))
+    default_dir, algo = data_default(domain)
+    data_dir = Path(args.data) if args.data else default_dir
+    if not data_dir.exists():
+        raise TdflowError(f"{data_dir}: dataset not found; pass --data DIR or set ${DATA_ENV_VAR} "
+                          f"(make one with `tdflow collect {domain} --algo {algo} --steps 200000 --out DIR`)")
+    t_start, c_start = time.perf_counter(), time.process_time()
+    if args.model is not None:
+        fb = load_fb(args.model, domain=domain, device=device)
+        seed = int(fb.meta.get("seed", 0)) if args.seed is None else args.seed
+        out, config, preset = Path(args.model), fb.config, fb.meta.get("preset")
+        ds = FBData.read(data_dir, domain)
+        print(f"{domain}: evaluating {out} (trained {fb.meta.get('train', {}).get('steps', '?')} steps, "
+              f"seed {fb.meta.get('seed', '?')}) with {len(ds)} transitions of {data_dir} for w_r")
+    else:
+        seed = 0 if args.seed is None else args.seed
+        ds = FBData.read(data_dir, domain)
+        fb, out, config = _train(args, domain, ds, data_dir, seed, device)
+        preset = args.preset or "cpu"
+    tr = fb.meta.get("train", {})
     fb.to("cpu")
-    g = np.random.default_rng(args.seed)
+    g = np.random.default_rng(seed)
     sample = np.sort(g.choice(len(ds), size=min(ORTHO_SAMPLES, len(ds)), replace=False))
     ortho = fb.orthonormality_error(np.asarray(ds.next_obs[sample]))
     print(f"orthonormality error ||E[B B^T] - I||_F / sqrt(d) on {len(sample)} dataset states: {ortho:.3f}")
-    result: dict[str, Any] = {"domain": domain, "model": str(out), "preset": args.preset,
-                              "config": config.to_dict(), "train": tr, "orthonormality_error": ortho,
-                              "ortho_samples": int(len(sample)), "eval_seed": args.eval_seed, "tasks": []}
+    result: dict[str, Any] = {"domain": domain, "model": str(out), "preset": preset, "seed": seed,
+                              "trained_seed": fb.meta.get("seed", seed), "config": config.to_dict(), "train": tr,
+                              "orthonormality_error": ortho, "ortho_samples": int(len(sample)),
+                              "eval_seed": args.eval_seed, "episodes": args.episodes, "tasks": []}
     t0 = time.perf_counter()
     for task in tasks:
-        row = zero_shot(fb, ds, task, args.episodes, args.eval_seed, args.seed)
+        row = zero_shot(fb, ds, task, args.episodes, args.eval_seed, seed)
         result["tasks"].append(row)
         if "error" in row:
             print(f"  {task:32s} no w_r: {row['error']}")
