@@ -246,10 +246,11 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError(f"{data_dir}: dataset not found; pass --data DIR or set ${DATA_ENV_VAR} "
                           f"(make one with `tdflow collect {domain} --algo {algo} --steps 200000 --out DIR`)")
     t_start, c_start = time.perf_counter(), time.process_time()
+    preset: str | None = None  # a model file does not record the preset it was trained at
     if args.model is not None:
         fb = load_fb(args.model, domain=domain, device=device)
         seed = int(fb.meta.get("seed", 0)) if args.seed is None else args.seed
-        out, config, preset = Path(args.model), fb.config, fb.meta.get("preset")
+        out, config = Path(args.model), fb.config
         ds = FBData.read(data_dir, domain)
         print(f"{domain}: evaluating {out} (trained {fb.meta.get('train', {}).get('steps', '?')} steps, "
               f"seed {fb.meta.get('seed', '?')}) with {len(ds)} transitions of {data_dir} for w_r")
