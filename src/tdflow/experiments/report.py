@@ -38,6 +38,7 @@ from tdflow.experiments.cells import (
 from tdflow.experiments.figures import make_figures
 from tdflow.experiments.paper_numbers import SOURCE
 from tdflow.experiments.tables import experiment_sections
+from tdflow.fb.report import write_fb_report
 
 # The cells' names, at their old import path (the benches, the demo and tests read rows through this module).
 __all__ = ["COMPARED_METRICS", "LABELS", "METHOD_NAMES", "METRICS", "_method_key", "add_arguments", "build_markdown",
@@ -94,8 +95,6 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError("tdflow report: give a RUN_DIR or --fb FILE..., not both" if args.run_dir
                           else "tdflow report: give a RUN_DIR (of `tdflow run`) or --fb FILE... (of `tdflow train-fb`)")
     if args.fb is not None:
-        from tdflow.fb.report import write_fb_report
-
         paths = write_fb_report(args.fb, args.out, args.reps)
     else:
         paths = write_report(args.run_dir, args.out, args.reps, not args.no_figures)
