@@ -196,12 +196,16 @@ def _check_model_mode(args: argparse.Namespace) -> None:
         raise TdflowError(f"--model evaluates a saved FB model; it takes no training option ({flags})")
 
 
-def _train(args: argparse.Namespace, domain: str, ds: FBData, data_dir: Path, seed: int,
-           device: str) -> tuple[Any, Path, Any]:
-    """Train FB as the arguments say and save it: ``(model, model file, config)``."""
+def _config(args: argparse.Namespace, domain: str) -> Any:
+    """The FBConfig the training options name (a bad preset or --set is a one-line error)."""
+    steps = {"steps": args.steps} if args.steps else {}
+    return get_fb_preset(domain, args.preset or "cpu", **steps, **_overrides(args))
+
+
+def _train(args: argparse.Namespace, domain: str, config: Any, ds: FBData, data_dir: Path, seed: int,
+           device: str) -> Any:
+    """Train FB with ``config`` as the arguments say and save it: ``(model, model file)``."""
     preset = args.preset or "cpu"
-    overrides = _overrides(args)
-    config = get_fb_preset(domain, preset, **({"steps": args.steps} if args.steps else {}), **overrides)
     out = Path(args.out) if args.out else Path("policies") / f"fb-{domain}_s{seed}.safetensors"
     log_dir = Path(args.log_dir) if args.log_dir else log_dir_beside(out)
     logger = Logger(log_dir, wandb=args.wandb, name=f"fb-{domain}-s{seed}", config=config.to_dict())
@@ -219,7 +223,7 @@ def _train(args: argparse.Namespace, domain: str, ds: FBData, data_dir: Path, se
         stopped += f", resumed from step {tr['resumed_from']} of {args.checkpoint}"
     print(f"saved {out}  (train {tr['train_seconds']:.0f} s wall, {tr['cpu_seconds']:.0f} s CPU, "
           f"{tr['steps_per_second']:.1f} steps/s{stopped}); curves in {log_dir / 'metrics.csv'}")
-    return fb, out, config
+    return fb, out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -236,8 +240,7 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError(f"--checkpoint-every must be a multiple of {LOG_EVERY} (checkpoints go on logged steps), "
                           f"got {args.checkpoint_every}")
     tasks = _tasks(domain, args.tasks)
-    if args.model is None:  # a bad --set / preset is refused before the data is read
-        get_fb_preset(domain, args.preset or "cpu", **_overrides(args))
+    config: Any = None if args.model is not None else _config(args, domain)  # refused before the data is read
     device = str(resolve_device(args.device, "--device"))
     torch.set_num_threads(max(1, args.threads))
     default_dir, algo = data_default(domain)
@@ -257,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         seed = 0 if args.seed is None else args.seed
         ds = FBData.read(data_dir, domain)
-        fb, out, config = _train(args, domain, ds, data_dir, seed, device)
+        fb, out = _train(args, domain, config, ds, data_dir, seed, device)
         preset = args.preset or "cpu"
     tr = fb.meta.get("train", {})
     fb.to("cpu")
