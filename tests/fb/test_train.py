@@ -176,3 +176,62 @@ def test_a_checkpoint_that_is_not_fb_training_is_one_line(maze_data, tmp_path) -
     ok = tmp_path / "fb.ckpt"
     train_fb(maze_data, "maze", preset="tiny", steps=100, checkpoint=ok)
     assert fb_checkpoint_step(ok) == 100
+
+
+def test_model_ema_is_the_polyak_recursion_and_the_model_is_the_average(maze_data) -> None:
+    """model_ema = r: after each step, avg <- (1 - r) avg + r theta, from the initial nets; the model is made of
+    the averages; off (None) the model is the online nets, and the online nets do not depend on the option."""
+    r = 0.25
+    plain = FBLearner(maze_data, get_fb_preset("maze", "tiny"), seed=0)
+    learner = FBLearner(maze_data, get_fb_preset("maze", "tiny", model_ema=r), seed=0)
+    expect = [p.clone() for p in learner.actor.parameters()]
+    for _ in range(3):
+        plain.update()
+        learner.update()
+        expect = [(1 - r) * e + r * p for e, p in zip(expect, learner.actor.parameters())]
+    assert all(torch.allclose(a, e, atol=1e-6) for a, e in zip(learner.actor_average.parameters(), expect))
+    assert all(torch.equal(x, y) for x, y in zip(learner.actor.parameters(), plain.actor.parameters()))
+    model = learner.model("maze")
+    assert all(torch.equal(x, y) for x, y in zip(model.actor.parameters(), learner.actor_average.parameters()))
+    assert all(torch.equal(x, y) for x, y in zip(model.backward_net.parameters(),
+                                                 learner.backward_average.parameters()))
+    assert not all(torch.equal(x, y) for x, y in zip(model.actor.parameters(), learner.actor.parameters()))
+    assert all(torch.equal(x, y) for x, y in zip(plain.model("maze").actor.parameters(), plain.actor.parameters()))
+
+
+def test_model_ema_resumes_bit_for_bit_and_can_start_on_a_run_saved_without_it(maze_data, tmp_path) -> None:
+    """With model_ema, a resume continues the averages bit for bit; a run saved without it may switch it on, and
+    its averages start from the checkpoint's nets (meta says at which step); another rate is refused."""
+    kw: dict = dict(preset="tiny", seed=1, progress=False, log_every=10)
+    straight = train_fb(maze_data, "maze", steps=40, model_ema=0.1, **kw)
+    ckpt = tmp_path / "avg.ckpt"
+    train_fb(maze_data, "maze", steps=20, model_ema=0.1, checkpoint=ckpt, **kw)
+    resumed = train_fb(maze_data, "maze", steps=40, model_ema=0.1, checkpoint=ckpt, resume=True, **kw)
+    assert all(torch.equal(x, y) for x, y in zip(_params(resumed), _params(straight)))
+    assert resumed.meta["train"]["average_from"] == 0
+    with pytest.raises(TdflowError, match=r"cannot resume .*model_ema: 0.1 -> 0.2"):
+        train_fb(maze_data, "maze", steps=40, model_ema=0.2, checkpoint=ckpt, resume=True, **kw)
+    plain_ckpt = tmp_path / "plain.ckpt"
+    train_fb(maze_data, "maze", steps=20, checkpoint=plain_ckpt, **kw)
+    late = train_fb(maze_data, "maze", steps=40, model_ema=0.1, checkpoint=plain_ckpt, resume=True, **kw)
+    assert late.meta["train"]["average_from"] == 20
+    # by hand: the plain run's nets at 20, then the recursion over steps 21..40 of the plain run's online nets
+    learner = FBLearner(maze_data, get_fb_preset("maze", "tiny"), seed=1)
+    for _ in range(20):
+        learner.update()
+    expect = [p.clone() for p in learner.actor.parameters()]
+    for _ in range(20):
+        learner.update()
+        expect = [0.9 * e + 0.1 * p for e, p in zip(expect, learner.actor.parameters())]
+    assert all(torch.allclose(a, e, atol=1e-6) for a, e in zip(late.actor.parameters(), expect))
+    with pytest.raises(TdflowError, match="model_ema"):
+        get_fb_preset("maze", "tiny", model_ema=0.0)
+
+
+def test_set_parses_model_ema() -> None:
+    from tdflow.fb.config import parse_fb_set
+
+    assert parse_fb_set(["model_ema=2e-4"]) == {"model_ema": 2e-4}
+    assert parse_fb_set(["model_ema=None"]) == {"model_ema": None}
+    with pytest.raises(TdflowError, match=r"--set 'model_ema=fast': cannot parse"):
+        parse_fb_set(["model_ema=fast"])

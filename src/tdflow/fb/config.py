@@ -53,6 +53,9 @@ class FBConfig(FrozenConfig):
     actor_feature: int = ranged(512)
     reward_samples: int = ranged(250_000)  # reward-labelled samples for w_r (capped by the dataset size)
     normalize_obs: bool = True
+    # Polyak rate of a running average of F, B and pi that the trained model is made of (None: the last online
+    # networks). Offline FB's returns swing from one checkpoint to the next; the average smooths over ~1/rate steps.
+    model_ema: float | None = ranged(None, lo=0.0, hi=1.0, lo_open=True, added=True)
     # bf16 autocast of the network forward passes: True, False or "auto" (bf16 where the hardware runs it
     # faster: training.precision.resolve_amp, as for TrainConfig.amp; the model's meta["amp_resolved"] says)
     bf16: bool | str = "auto"
@@ -138,6 +141,8 @@ def parse_fb_set(items: list[str], flag: str = "--set") -> dict[str, Any]:
                 low = value.lower()
                 out[key] = True if low in ("1", "true", "yes") else False if low in ("0", "false", "no") \
                     else low
+            elif t == "float | None":  # model_ema: a rate, or none (off)
+                out[key] = None if value.lower() == "none" else float(value)
             elif t == "int":
                 out[key] = int(value)
             elif t == "float":

@@ -35,6 +35,7 @@ from tdflow.fb.losses import (
     target_action,
 )
 from tdflow.fb.model import FBModel, build_networks
+from tdflow.fb.networks import Actor, BackwardNet, ForwardEnsemble
 from tdflow.policies.td3 import _frozen_copy
 from tdflow.progress import progress_bar
 from tdflow.training import provenance
@@ -61,6 +62,12 @@ class FBLearner:
             fwd, bwd, actor = build_networks(ds, da, c)
         self.forward, self.backward, self.actor = fwd.to(dev), bwd.to(dev), actor.to(dev)
         self.forward_target, self.backward_target = _frozen_copy(self.forward), _frozen_copy(self.backward)
+        # config.model_ema: running averages of the three nets, which the trained model is made of
+        on = c.model_ema is not None
+        self.forward_average: ForwardEnsemble | None = _frozen_copy(self.forward) if on else None
+        self.backward_average: BackwardNet | None = _frozen_copy(self.backward) if on else None
+        self.actor_average: Actor | None = _frozen_copy(self.actor) if on else None
+        self.average_from = 0  # the step the averages started from (a resumed run without them: that step)
         obs = data.obs.to(dev)
         if c.normalize_obs:
             self.obs_mean, self.obs_std = obs.mean(0), obs.std(0).clamp_min(STD_FLOOR)
@@ -116,6 +123,9 @@ class FBLearner:
             out.update(self._actor_step(s, z))
         polyak_update(self.forward_target, self.forward, c.tau)
         polyak_update(self.backward_target, self.backward, c.tau)
+        if c.model_ema is not None:
+            for name in self._NETS:
+                polyak_update(getattr(self, name + "_average"), getattr(self, name), c.model_ema)
         return out
 
     def _actor_step(self, s: torch.Tensor, z: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -130,25 +140,47 @@ class FBLearner:
         self.forward.requires_grad_(True)
         return {"actor_loss": loss.detach(), "q": q.detach().mean()}
 
+    _NETS = ("forward", "backward", "actor")
     _MODULES = ("forward", "backward", "actor", "forward_target", "backward_target")
+    _AVERAGES = ("forward_average", "backward_average", "actor_average")
     _OPTIMIZERS = ("opt_f", "opt_b", "opt_actor")
 
+    def _saved(self) -> tuple[str, ...]:
+        return self._MODULES + (self._AVERAGES if self.config.model_ema is not None else ()) + self._OPTIMIZERS
+
     def state_dict(self) -> dict[str, Any]:
-        """Everything a resumed run needs to continue bit for bit: the online and target networks, the three
-        Adam states, the minibatch / noise generator's state and the step (tensors and plain data only)."""
-        return {"step": self.step, "generator": self.generator.get_state(),
-                **{k: getattr(self, k).state_dict() for k in self._MODULES + self._OPTIMIZERS}}
+        """Everything a resumed run needs to continue bit for bit: the online and target networks (and the
+        averages of ``config.model_ema``), the three Adam states, the minibatch / noise generator's state and the
+        step (tensors and plain data only)."""
+        extra = {"average_from": self.average_from} if self.config.model_ema is not None else {}
+        return {"step": self.step, "generator": self.generator.get_state(), **extra,
+                **{k: getattr(self, k).state_dict() for k in self._saved()}}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict`'s output (of a learner built on the same data and config)."""
-        for k in self._MODULES + self._OPTIMIZERS:
+        """Restore :meth:`state_dict`'s output (of a learner built on the same data and config). A state saved
+        without the averages that ``config.model_ema`` asks for (a run trained without them) starts them from
+        its online networks, at its step."""
+        for k in self._saved():
+            if k in self._AVERAGES and k not in state:
+                continue
             getattr(self, k).load_state_dict(state[k])
         self.generator.set_state(state["generator"].cpu())  # a generator's state is a CPU byte tensor
         self.step = int(state["step"])
+        if self.config.model_ema is not None:
+            if self._AVERAGES[0] in state:
+                self.average_from = int(state["average_from"])
+            else:
+                for name in self._NETS:
+                    getattr(self, name + "_average").load_state_dict(getattr(self, name).state_dict())
+                self.average_from = self.step
 
     def model(self, domain: str, meta: dict[str, Any] | None = None) -> FBModel:
-        """An :class:`FBModel` with copies of the online networks (training can go on independently)."""
-        return FBModel(copy.deepcopy(self.forward), copy.deepcopy(self.backward), copy.deepcopy(self.actor),
+        """An :class:`FBModel` with copies of the networks (training can go on independently): the averages of
+        ``config.model_ema``, else the online networks."""
+        fwd, bwd, actor = self.forward, self.backward, self.actor
+        if self.forward_average is not None and self.backward_average is not None and self.actor_average is not None:
+            fwd, bwd, actor = self.forward_average, self.backward_average, self.actor_average
+        return FBModel(copy.deepcopy(fwd), copy.deepcopy(bwd), copy.deepcopy(actor),
                        self.obs_mean.clone(), self.obs_std.clone(), domain, self.config, meta)
 
 
@@ -199,13 +231,20 @@ def _provenance(data: Transitions, seed: int, config: FBConfig) -> dict[str, Any
             "config_fields": {k: v for k, v in config.to_dict().items() if k != "steps"}}
 
 
+# a field added to FBConfig after checkpoints were written: one saved before it held the field's default
+_DEFAULT_FIELDS = {k: v for k, v in FBConfig().to_dict().items() if k != "steps"}
+
+
 def _check_resume(path: Any, state: dict[str, Any], prov: dict[str, Any], steps: int) -> None:
     old = _fb_checkpoint(path, state)["provenance"]
     problems = [d] if (d := provenance.data_difference(old, prov)) else []
     if old.get("seed") != prov["seed"]:
         problems.append(f"seed {old.get('seed')} there, {prov['seed']} here")
-    was, now = old.get("config_fields", {}), prov["config_fields"]
-    if changed := sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k)):
+    was, now = {**_DEFAULT_FIELDS, **old.get("config_fields", {})}, prov["config_fields"]
+    changed = [k for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)]
+    if "model_ema" in changed and was["model_ema"] is None and "forward_average" not in state["learner"]:
+        changed.remove("model_ema")  # averaging may start on a run saved without it (from its step on)
+    if changed:
         problems.append("other settings (" + ", ".join(f"{k}: {was.get(k)!r} -> {now.get(k)!r}" for k in changed)
                         + ")")
     if problems:
@@ -250,7 +289,9 @@ def train_fb(
             20`` rounded to a multiple of it), when ``max_seconds`` stops training, and at the end.
         resume: continue from ``checkpoint`` if it exists (bit for bit the run that was not stopped), up to
             ``config.steps``, which may be raised; a checkpoint of other data, seed or settings (any FBConfig
-            field but ``steps``) is refused in one line. ``meta["train"]["resumed_from"]`` gives its step.
+            field but ``steps``) is refused in one line. ``meta["train"]["resumed_from"]`` gives its step. One
+            exception: ``model_ema`` may be set on a run saved without it; its averages then start from the
+            checkpoint's networks (``meta["train"]["average_from"]`` gives the step they started at).
 
     Returns:
         The :class:`FBModel` (on ``device``); ``model.meta["train"]`` holds the losses averaged over the
@@ -313,6 +354,8 @@ def train_fb(
     summary = {**last, "steps": done, "train_seconds": wall, "cpu_seconds": cpu,
                "steps_per_second": (done - start) / max(wall, 1e-9), "threads": torch.get_num_threads(),
                "resumed_from": start}
+    if config.model_ema is not None:
+        summary["average_from"] = learner.average_from
     meta = {"seed": int(seed), "num_transitions": len(data), "train": summary, "amp_resolved": learner.amp,
             "normalization": {"mean": learner.obs_mean.tolist(), "std": learner.obs_std.tolist()}}
     return learner.model(domain, meta)
