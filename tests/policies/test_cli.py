@@ -76,3 +76,32 @@ def test_train_policy_set_overrides_and_refusals(tmp_path, capsys) -> None:
         assert main(["train-policy", "maze-loop", "--data", str(tmp_path / "nodata"), "--set", bad]) == 2
         err = capsys.readouterr().err
         assert why in err and err.count("\n") == 1, err
+
+
+def test_train_policy_model_evaluates_a_saved_policy(exorl_dir, tmp_path, capsys) -> None:
+    """--model scores a saved policy with no training: on its run's starts it gives that run's returns (TD3,
+    random with the file's seed, scripted) exactly; other starts give others; training options and a missing
+    file are refused in one line."""
+    out, js, js2 = tmp_path / "p.safetensors", tmp_path / "r.json", tmp_path / "m.json"
+    assert main(["train-policy", "maze-reach_top_left", "--data", str(exorl_dir), "--steps", "40", "--seed", "3",
+                 "--hidden", "16,16", "--episodes", "2", "--out", str(out), "--json", str(js), "--no-progress"]) == 0
+    trained = json.loads(js.read_text())
+    capsys.readouterr()
+    assert main(["train-policy", "maze-reach_top_left", "--model", str(out), "--episodes", "2", "--json",
+                 str(js2)]) == 0
+    assert "evaluating" in capsys.readouterr().out
+    again = json.loads(js2.read_text())
+    for k in ("td3_returns", "random_returns", "scripted_returns"):
+        assert again[k] == trained[k], k
+    assert again["seed"] == 3 and again["config"]["steps"] == 40
+    assert main(["train-policy", "maze-reach_top_left", "--model", str(out), "--episodes", "2", "--eval-seed", "7",
+                 "--json", str(js2)]) == 0
+    assert json.loads(js2.read_text())["td3_returns"] != trained["td3_returns"]
+    capsys.readouterr()
+    assert main(["train-policy", "maze-reach_top_left", "--model", str(out), "--steps", "5", "--set", "tau=0.1"]) == 2
+    err = capsys.readouterr().err
+    assert "takes no training option (--steps, --set)" in err and err.count("\n") == 1
+    assert main(["train-policy", "maze-reach_top_left", "--model", str(tmp_path / "none.safetensors")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main(["train-policy", "maze-loop", "--model", str(out)]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
