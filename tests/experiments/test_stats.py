@@ -98,3 +98,22 @@ def test_describe_n() -> None:
     assert describe_n(cis) == "n = 2–3 seeds per cell"
     assert describe_n(cis[:1], "episodes") == "n = 3 episodes per cell"
     assert describe_n([None]) == ""
+
+
+def test_ratio_of_means_ci() -> None:
+    """mean(a) / mean(b) with a BCa interval over both samples: it holds the true ratio of two well-sampled
+    normals and narrows with more values; constant samples give the exact ratio; no interval where the
+    denominator's mean is not positive or a sample is too small."""
+    from tdflow.experiments.stats import ratio_of_means_ci
+
+    rng = np.random.default_rng(0)
+    wide = ratio_of_means_ci(rng.normal(10, 2, 20), rng.normal(5, 2, 20))
+    narrow = ratio_of_means_ci(rng.normal(10, 2, 2000), rng.normal(5, 2, 2000))
+    assert wide.method == narrow.method == "BCa"
+    assert narrow.lo < 2.0 < narrow.hi and narrow.hi - narrow.lo < 0.2 < wide.hi - wide.lo
+    assert wide.lo < wide.point < wide.hi
+    exact = ratio_of_means_ci([6.0, 6.0, 6.0], [2.0, 2.0, 2.0])
+    assert (exact.point, exact.lo, exact.hi) == (3.0, 3.0, 3.0)
+    assert ratio_of_means_ci([1.0, 2.0, 3.0], [0.0, 0.0, 0.0]).reason == "the denominator's mean is not positive"
+    few = ratio_of_means_ci([1.0, 2.0], [1.0, 2.0])
+    assert few.point == 1.0 and not few.has_interval

@@ -41,6 +41,7 @@ def test_train_policy_cli(exorl_dir, tmp_path, capsys) -> None:
     # maze tasks also report the scripted controller on the same starts (it holds the top-left goal)
     assert len(res["scripted_returns"]) == 2 and res["scripted_mean"] > 900.0
     assert res["td3_over_scripted"] == pytest.approx(res["td3_mean"] / res["scripted_mean"])
+    assert res["td3_over_scripted_ci"] is None  # 2 episodes: too few for an interval
     from tdflow.policies import load_policy
 
     pol = load_policy(out, task="maze-reach_top_left")
@@ -94,9 +95,12 @@ def test_train_policy_model_evaluates_a_saved_policy(exorl_dir, tmp_path, capsys
     for k in ("td3_returns", "random_returns", "scripted_returns"):
         assert again[k] == trained[k], k
     assert again["seed"] == 3 and again["config"]["steps"] == 40
-    assert main(["train-policy", "maze-reach_top_left", "--model", str(out), "--episodes", "2", "--eval-seed", "7",
+    assert main(["train-policy", "maze-reach_top_left", "--model", str(out), "--episodes", "4", "--eval-seed", "7",
                  "--json", str(js2)]) == 0
-    assert json.loads(js2.read_text())["td3_returns"] != trained["td3_returns"]
+    other = json.loads(js2.read_text())
+    assert other["td3_returns"][:2] != trained["td3_returns"]
+    lo, hi = other["td3_over_scripted_ci"]  # 4 episodes: an interval around the share
+    assert lo <= other["td3_over_scripted"] <= hi and "95 % CI" in capsys.readouterr().out
     capsys.readouterr()
     assert main(["train-policy", "maze-reach_top_left", "--model", str(out), "--steps", "5", "--set", "tau=0.1"]) == 2
     err = capsys.readouterr().err

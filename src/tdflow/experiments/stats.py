@@ -163,6 +163,13 @@ def stratified_bootstrap_ci(groups: Sequence[Sequence[float] | np.ndarray], stat
         return CI(point, nan, nan, n, k, "none", values, reason)
     if all(np.all(a == a[0]) for a in arrs) and (statistic == "mean" or all(a[0] == arrs[0][0] for a in arrs)):
         return CI(point, point, point, n, k, "equal")
+    return _bootstrap(arrs, fn, point, reps, alpha, seed)
+
+
+def _bootstrap(arrs: list[np.ndarray], fn: Any, point: float, reps: int, alpha: float, seed: int) -> CI:
+    """scipy's BCa interval of ``fn`` over the samples ``arrs`` (each resampled on its own); the percentile
+    interval where BCa's jackknife is degenerate."""
+    n, k = int(sum(a.size for a in arrs)), len(arrs)
     from scipy import stats  # start-up cost: scipy.stats only where an interval is computed
 
     with warnings.catch_warnings():
@@ -178,6 +185,32 @@ def stratified_bootstrap_ci(groups: Sequence[Sequence[float] | np.ndarray], stat
         return CI(point, float(dist[0]), float(dist[0]), n, k, "equal")
     plo, phi = np.percentile(dist, [100 * alpha / 2, 100 * (1 - alpha / 2)])
     return CI(point, float(plo), float(phi), n, k, "percentile")
+
+
+def ratio_of_means_ci(numerator: Sequence[float] | np.ndarray, denominator: Sequence[float] | np.ndarray,
+                      reps: int = 2000, alpha: float = 0.05, seed: int = 0) -> CI:
+    """BCa interval of ``mean(numerator) / mean(denominator)``, the two samples resampled independently (e.g. a
+    policy's and a random policy's episode returns on the same starts: "TD3 = 3.2x random").
+
+    Returns:
+        A :class:`CI` (``n`` counts both samples, ``k`` = 2); without an interval when a sample has fewer than
+        :data:`MIN_N` values or the denominator's mean is not positive.
+    """
+    a = np.asarray(numerator, np.float64).ravel()
+    b = np.asarray(denominator, np.float64).ravel()
+    nan, n = float("nan"), int(a.size + b.size)
+    if not (a.size and b.size and np.isfinite(a).all() and np.isfinite(b).all()):
+        return CI(nan, nan, nan, n, 2, "none", reason="an empty or non-finite sample")
+    point = float(a.mean() / b.mean()) if b.mean() > 0 else nan
+    if not b.mean() > 0:
+        return CI(point, nan, nan, n, 2, "none", reason="the denominator's mean is not positive")
+    if min(a.size, b.size) < MIN_N:
+        return CI(point, nan, nan, n, 2, "none", reason=f"fewer than {MIN_N} values")
+
+    def ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.asarray(x.mean(axis=axis) / y.mean(axis=axis))
+    return _bootstrap([a, b], ratio, point, reps, alpha, seed)
 
 
 def bootstrap_ci(scores: Sequence[float] | np.ndarray, statistic: str = "mean", reps: int = 2000,

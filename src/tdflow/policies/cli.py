@@ -28,6 +28,7 @@ from tdflow.cliargs import int_list, nonneg_float, nonneg_int, out_file, parse_s
 from tdflow.devices import resolve_device
 from tdflow.envs import domain_of, task_spec
 from tdflow.errors import TdflowError
+from tdflow.experiments.stats import ratio_of_means_ci
 from tdflow.policies.base import RandomPolicy
 from tdflow.policies.evaluate import evaluate_return, format_returns
 from tdflow.policies.io import load_policy
@@ -118,6 +119,18 @@ def _train(args: argparse.Namespace, domain: str, config: Any, seed: int, device
     return policy, out, summary
 
 
+def _interval(ci: Any, unit: str, scale: float = 1.0) -> str:
+    """``", 95 % CI [lo, hi]unit"`` of a :class:`~tdflow.experiments.stats.CI` (nothing when it has none)."""
+    if not ci.has_interval:
+        return ""
+    digits = 0 if scale != 1.0 else 2
+    return f", 95 % CI [{ci.lo * scale:.{digits}f}, {ci.hi * scale:.{digits}f}]{unit}"
+
+
+def _ends(ci: Any) -> list[float] | None:
+    return [ci.lo, ci.hi] if ci.has_interval else None  # JSON has no NaN
+
+
 def run(args: argparse.Namespace) -> int:
     domain = domain_of(args.task)  # validates the task name first
     if args.model is not None:
@@ -152,13 +165,18 @@ def run(args: argparse.Namespace) -> int:
         r_rand = evaluate_return(RandomPolicy(spec.action_dim, seed=seed), args.task, args.episodes,
                                  seed=args.eval_seed)
         r_mean, rand_mean = float(np.mean(r_td3)), float(np.mean(r_rand))
-        versus = f"(TD3 = {r_mean / rand_mean:.2f}× it)   " if rand_mean > 0 else ""
+        versus = ""
+        if rand_mean > 0:  # a multiple of random, with its interval over the episodes of both
+            ci = ratio_of_means_ci(r_td3, r_rand)
+            versus = f"(TD3 = {r_mean / rand_mean:.2f}× it{_interval(ci, '×')})   "
+            result.update(td3_over_random=r_mean / rand_mean, td3_over_random_ci=_ends(ci))
         if domain == "maze":
             r_scr = evaluate_return(ScriptedMazePolicy(args.task), args.task, args.episodes, seed=args.eval_seed)
             share = 100.0 * r_mean / float(np.mean(r_scr))
-            versus = f"scripted {format_returns(r_scr)} (TD3 = {share:.0f} % of it)   "
+            ci = ratio_of_means_ci(r_td3, r_scr)
+            versus = f"scripted {format_returns(r_scr)} (TD3 = {share:.0f} % of it{_interval(ci, ' %', 100)})   "
             result.update(scripted_returns=r_scr.tolist(), scripted_mean=float(np.mean(r_scr)),
-                          td3_over_scripted=share / 100.0)
+                          td3_over_scripted=share / 100.0, td3_over_scripted_ci=_ends(ci))
         print(f"return over {args.episodes} episodes (env seeds {args.eval_seed}..):  "
               f"TD3 {format_returns(r_td3)}   random {format_returns(r_rand)}   {versus}"
               f"({time.perf_counter() - t0:.0f} s)")
