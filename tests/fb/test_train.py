@@ -27,10 +27,15 @@ def test_presets_follow_table_8() -> None:
             assert (c.gamma, c.goal_prob, c.tau, c.ortho_coef, c.policy_noise, c.noise_clip) == \
                 (ref.gamma, ref.goal_prob, ref.tau, ref.ortho_coef, ref.policy_noise, ref.noise_clip)
             assert name != "cpu" or c.z_dim == ref.z_dim
-    # the point mazes' cpu preset: the DMC cpu sizes with batch 512, 256 -> 128 wide F and pi, 48k steps
+    # the point mazes' cpu preset: the DMC cpu sizes with batch 512, 256 -> 128 wide F and pi, 72k steps, the model
+    # an average of the nets from 48k on; no other preset averages
     maze, walker = get_fb_preset("maze", "cpu"), get_fb_preset("walker", "cpu")
     assert (maze.steps, maze.batch_size, maze.forward_hidden, maze.forward_feature, maze.actor_hidden,
-            maze.actor_feature, maze.backward_hidden) == (48_000, 512, 256, 128, 256, 128, (256, 256))
+            maze.actor_feature, maze.backward_hidden) == (72_000, 512, 256, 128, 256, 128, (256, 256))
+    assert (maze.model_ema, maze.model_ema_start) == (2e-4, 48_000)
+    assert all(c.model_ema is None for name in PRESETS for d, c in PRESETS[name].items()
+               if (name, d) not in {("cpu", "maze"), ("cpu", "ogbench-pointmaze-medium"),
+                                    ("cpu", "ogbench-pointmaze-large")})
     assert (walker.steps, walker.batch_size, walker.forward_hidden, walker.actor_hidden) == (24_000, 256, 128, 128)
     assert (maze.lr_f, maze.lr_b, maze.lr_actor) == (walker.lr_f, walker.lr_b, walker.lr_actor) == (1e-3,) * 3
 
@@ -224,6 +229,20 @@ def test_model_ema_resumes_bit_for_bit_and_can_start_on_a_run_saved_without_it(m
         learner.update()
         expect = [0.9 * e + 0.1 * p for e, p in zip(expect, learner.actor.parameters())]
     assert all(torch.allclose(a, e, atol=1e-6) for a, e in zip(late.actor.parameters(), expect))
+    # model_ema_start: one run that starts its averages at step 20 is that two-piece run, bit for bit
+    one = train_fb(maze_data, "maze", steps=40, model_ema=0.1, model_ema_start=20, **kw)
+    assert one.meta["train"]["average_from"] == 20
+    assert all(torch.equal(x, y) for x, y in zip(_params(one), _params(late)))
+    cut = tmp_path / "cut.ckpt"  # a checkpoint before the start: the averages still start at 20
+    train_fb(maze_data, "maze", steps=10, model_ema=0.1, model_ema_start=20, checkpoint=cut, **kw)
+    rest = train_fb(maze_data, "maze", steps=40, model_ema=0.1, model_ema_start=20, checkpoint=cut, resume=True, **kw)
+    assert all(torch.equal(x, y) for x, y in zip(_params(rest), _params(one)))
+    early = tmp_path / "early.ckpt"  # a run saved without averages before the start: they start at 20 too
+    train_fb(maze_data, "maze", steps=10, checkpoint=early, **kw)
+    rest = train_fb(maze_data, "maze", steps=40, model_ema=0.1, model_ema_start=20, checkpoint=early, resume=True,
+                    **kw)
+    assert rest.meta["train"]["average_from"] == 20
+    assert all(torch.equal(x, y) for x, y in zip(_params(rest), _params(one)))
     with pytest.raises(TdflowError, match="model_ema"):
         get_fb_preset("maze", "tiny", model_ema=0.0)
 

@@ -140,8 +140,9 @@ _CPU_GHM = (("steps", 24_000), ("batch_size", 128), ("widths", (128, 128, 128)),
 
 
 def _fb_size(c: FBConfig) -> str:
-    """How a study note names its FB: ``FB cpu preset (48k steps, batch 512, 256 wide)``."""
-    return f"FB cpu preset ({c.steps // 1000}k steps, batch {c.batch_size}, {c.forward_hidden} wide)"
+    """How a study note names its FB: ``FB cpu preset (72k steps, batch 512, 256 wide, averaged from 48k)``."""
+    averaged = f", averaged from {c.model_ema_start // 1000}k" if c.model_ema is not None else ""
+    return f"FB cpu preset ({c.steps // 1000}k steps, batch {c.batch_size}, {c.forward_hidden} wide{averaged})"
 
 
 def _presets() -> dict[tuple[str, str], StudyPreset]:

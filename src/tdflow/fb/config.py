@@ -4,8 +4,8 @@
 for the optimisation settings; the network widths, which that paper does not give, are the FB networks
 of Touati et al. 2023 / Pirotta et al. 2024 as we read them (see ``docs/fb.md``). ``cpu`` is the same
 algorithm sized from measured step costs to train on one core of the project machine: DMC in ~10 minutes
-(24k steps, 128-wide F and pi, batch 256), the point mazes in about an hour (48k steps, 256 wide, batch
-512). ``tiny`` is for the tests.
+(24k steps, 128-wide F and pi, batch 256), the point mazes in about 100 minutes (72k steps, 256 wide, batch
+512, the model an average of the last 24k steps). ``tiny`` is for the tests.
 """
 
 from __future__ import annotations
@@ -56,6 +56,9 @@ class FBConfig(FrozenConfig):
     # Polyak rate of a running average of F, B and pi that the trained model is made of (None: the last online
     # networks). Offline FB's returns swing from one checkpoint to the next; the average smooths over ~1/rate steps.
     model_ema: float | None = ranged(None, lo=0.0, hi=1.0, lo_open=True, added=True)
+    # the step the averages start at (copies of the online nets then; 0: from the initial nets), as SWA averages
+    # only the later part of training (Izmailov et al. 2018)
+    model_ema_start: int = ranged(0, lo=0, added=True)
     # bf16 autocast of the network forward passes: True, False or "auto" (bf16 where the hardware runs it
     # faster: training.precision.resolve_amp, as for TrainConfig.amp; the model's meta["amp_resolved"] says)
     bf16: bool | str = "auto"
@@ -91,12 +94,14 @@ _CPU_SCALE: dict[str, Any] = dict(steps=24_000, batch_size=256, forward_hidden=1
                                   backward_hidden=(256, 256), actor_hidden=128, actor_feature=64,
                                   lr_f=1e-3, lr_b=1e-3, lr_actor=1e-3)
 _CPU: dict[str, FBConfig] = {d: c.replace(**_CPU_SCALE) for d, c in _PAPER.items()}
-# The point mazes at cpu: twice the batch, F and pi twice as wide (256 -> 128) and 48k steps. Chosen on the maze's
-# validation episodes (env seeds 5000..): the 128-wide nets at batch 256 level off near 270 by 96-144k steps,
-# these reach ~360 at 48k on both seeds, for ~2,000 CPU-s per 24k steps (docs/fb.md, "The maze's cpu preset").
-# The OGBench point mazes take the maze's values, as at every preset.
-_CPU_MAZE: dict[str, Any] = dict(steps=48_000, batch_size=512, forward_hidden=256, forward_feature=128,
-                                 actor_hidden=256, actor_feature=128)
+# The point mazes at cpu: twice the batch, F and pi twice as wide (256 -> 128), 72k steps, and the model a running
+# average (rate 2e-4) of the networks from step 48k on. Chosen on the maze's validation episodes (env seeds 5000..):
+# the 128-wide nets at batch 256 level off near 270 by 96-144k steps; these reach ~360 at 48k on both seeds, for
+# ~2,000 CPU-s per 24k steps (docs/fb.md, "The maze's cpu preset"), and 442 / 400 at 72k with the average, where
+# the last online nets at 72k gave 397 / 355 ("Averaged networks"). The OGBench point mazes take the maze's values,
+# as at every preset.
+_CPU_MAZE: dict[str, Any] = dict(steps=72_000, batch_size=512, forward_hidden=256, forward_feature=128,
+                                 actor_hidden=256, actor_feature=128, model_ema=2e-4, model_ema_start=48_000)
 _CPU.update({d: _CPU[d].replace(**_CPU_MAZE) for d in ("maze", *OGBENCH_DOMAINS)})
 
 # tiny: seconds, for tests (same algorithm, d = 16).

@@ -67,7 +67,7 @@ class FBLearner:
         self.forward_average: ForwardEnsemble | None = _frozen_copy(self.forward) if on else None
         self.backward_average: BackwardNet | None = _frozen_copy(self.backward) if on else None
         self.actor_average: Actor | None = _frozen_copy(self.actor) if on else None
-        self.average_from = 0  # the step the averages started from (a resumed run without them: that step)
+        self.average_from = c.model_ema_start  # where the averages start (a resumed run without them: later)
         obs = data.obs.to(dev)
         if c.normalize_obs:
             self.obs_mean, self.obs_std = obs.mean(0), obs.std(0).clamp_min(STD_FLOOR)
@@ -123,9 +123,11 @@ class FBLearner:
             out.update(self._actor_step(s, z))
         polyak_update(self.forward_target, self.forward, c.tau)
         polyak_update(self.backward_target, self.backward, c.tau)
-        if c.model_ema is not None:
+        if c.model_ema is not None and self.step >= c.model_ema_start:
+            # at the start step the averages become copies of the online nets (rate 1), then the recursion
+            rate = 1.0 if self.step == c.model_ema_start else c.model_ema
             for name in self._NETS:
-                polyak_update(getattr(self, name + "_average"), getattr(self, name), c.model_ema)
+                polyak_update(getattr(self, name + "_average"), getattr(self, name), rate)
         return out
 
     def _actor_step(self, s: torch.Tensor, z: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -169,10 +171,10 @@ class FBLearner:
         if self.config.model_ema is not None:
             if self._AVERAGES[0] in state:
                 self.average_from = int(state["average_from"])
-            else:
+            else:  # from the checkpoint's nets on, or from model_ema_start if that is later
                 for name in self._NETS:
                     getattr(self, name + "_average").load_state_dict(getattr(self, name).state_dict())
-                self.average_from = self.step
+                self.average_from = max(self.step, self.config.model_ema_start)
 
     def model(self, domain: str, meta: dict[str, Any] | None = None) -> FBModel:
         """An :class:`FBModel` with copies of the networks (training can go on independently): the averages of
@@ -242,8 +244,9 @@ def _check_resume(path: Any, state: dict[str, Any], prov: dict[str, Any], steps:
         problems.append(f"seed {old.get('seed')} there, {prov['seed']} here")
     was, now = {**_DEFAULT_FIELDS, **old.get("config_fields", {})}, prov["config_fields"]
     changed = [k for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)]
-    if "model_ema" in changed and was["model_ema"] is None and "forward_average" not in state["learner"]:
-        changed.remove("model_ema")  # averaging may start on a run saved without it (from its step on)
+    if was["model_ema"] is None and "forward_average" not in state["learner"]:
+        # averaging may start on a run saved without it (from its step on, or from model_ema_start if later)
+        changed = [k for k in changed if k not in ("model_ema", "model_ema_start")]
     if changed:
         problems.append("other settings (" + ", ".join(f"{k}: {was.get(k)!r} -> {now.get(k)!r}" for k in changed)
                         + ")")
@@ -290,8 +293,9 @@ def train_fb(
         resume: continue from ``checkpoint`` if it exists (bit for bit the run that was not stopped), up to
             ``config.steps``, which may be raised; a checkpoint of other data, seed or settings (any FBConfig
             field but ``steps``) is refused in one line. ``meta["train"]["resumed_from"]`` gives its step. One
-            exception: ``model_ema`` may be set on a run saved without it; its averages then start from the
-            checkpoint's networks (``meta["train"]["average_from"]`` gives the step they started at).
+            exception: ``model_ema`` (and ``model_ema_start``) may be set on a run saved without it; its averages
+            then start from the checkpoint's networks, or at ``model_ema_start`` if that is later
+            (``meta["train"]["average_from"]`` gives the step they started at).
 
     Returns:
         The :class:`FBModel` (on ``device``); ``model.meta["train"]`` holds the losses averaged over the
