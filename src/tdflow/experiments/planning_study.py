@@ -42,6 +42,7 @@ import torch
 import tdflow
 from tdflow.api import HOW_FIELDS, config_difference, expected_configs
 from tdflow.cliargs import out_dir, parse_set, positive_int, seed_list
+from tdflow.configbase import cache_key_dict
 from tdflow.data import load
 from tdflow.devices import resolve_device
 from tdflow.envs.ogbench import DOMAINS as OGBENCH_DOMAINS
@@ -366,9 +367,10 @@ def _digest(payload: dict[str, Any]) -> str:
 
 
 def fb_fingerprint(p: StudyPreset, seed: int, data_dir: Path) -> str:
-    """What decides a seed's FB: the domain, its resolved config, the seed and the dataset."""
+    """What decides a seed's FB: the domain, its resolved config, the seed and the dataset (a config field added
+    later counts only away from its default, so the FBs saved before it keep their fingerprints)."""
     cfg = get_fb_preset(p.domain, p.fb_preset, **dict(p.fb_overrides))
-    return _digest({"model": "fb", "domain": p.domain, "config": dataclasses.asdict(cfg), "seed": int(seed),
+    return _digest({"model": "fb", "domain": p.domain, "config": cache_key_dict(cfg), "seed": int(seed),
                     "data": data_tag(Path(data_dir))})
 
 
