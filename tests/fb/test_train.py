@@ -237,6 +237,9 @@ def test_model_ema_resumes_bit_for_bit_and_can_start_on_a_run_saved_without_it(m
     train_fb(maze_data, "maze", steps=10, model_ema=0.1, model_ema_start=20, checkpoint=cut, **kw)
     rest = train_fb(maze_data, "maze", steps=40, model_ema=0.1, model_ema_start=20, checkpoint=cut, resume=True, **kw)
     assert all(torch.equal(x, y) for x, y in zip(_params(rest), _params(one)))
+    # a run that ends before the start has no average yet: its model is the online nets it reached
+    short = train_fb(maze_data, "maze", steps=10, model_ema=0.1, model_ema_start=20, **kw)
+    assert all(torch.equal(x, y) for x, y in zip(_params(short), _params(train_fb(maze_data, "maze", steps=10, **kw))))
     early = tmp_path / "early.ckpt"  # a run saved without averages before the start: they start at 20 too
     train_fb(maze_data, "maze", steps=10, checkpoint=early, **kw)
     rest = train_fb(maze_data, "maze", steps=40, model_ema=0.1, model_ema_start=20, checkpoint=early, resume=True,

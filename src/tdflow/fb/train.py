@@ -178,9 +178,11 @@ class FBLearner:
 
     def model(self, domain: str, meta: dict[str, Any] | None = None) -> FBModel:
         """An :class:`FBModel` with copies of the networks (training can go on independently): the averages of
-        ``config.model_ema``, else the online networks."""
+        ``config.model_ema`` once they have started, else the online networks (a run stopped before
+        ``model_ema_start`` has no average yet)."""
         fwd, bwd, actor = self.forward, self.backward, self.actor
-        if self.forward_average is not None and self.backward_average is not None and self.actor_average is not None:
+        if (self.forward_average is not None and self.backward_average is not None and self.actor_average is not None
+                and self.step >= self.average_from):
             fwd, bwd, actor = self.forward_average, self.backward_average, self.actor_average
         return FBModel(copy.deepcopy(fwd), copy.deepcopy(bwd), copy.deepcopy(actor),
                        self.obs_mean.clone(), self.obs_std.clone(), domain, self.config, meta)
