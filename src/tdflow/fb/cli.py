@@ -221,6 +221,8 @@ def _train(args: argparse.Namespace, domain: str, config: Any, ds: FBData, data_
     stopped = f", stopped by --max-seconds at step {tr['steps']}" if tr["steps"] < config.steps else ""
     if tr["resumed_from"]:
         stopped += f", resumed from step {tr['resumed_from']} of {args.checkpoint}"
+    if "average_from" in tr and tr["steps"] >= tr["average_from"]:
+        stopped += f"; the model is the average of the networks from step {tr['average_from']} on"
     print(f"saved {out}  (train {tr['train_seconds']:.0f} s wall, {tr['cpu_seconds']:.0f} s CPU, "
           f"{tr['steps_per_second']:.1f} steps/s{stopped}); curves in {log_dir / 'metrics.csv'}")
     return fb, out
