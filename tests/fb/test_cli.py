@@ -105,3 +105,14 @@ def test_train_fb_model_evaluates_a_saved_model(exorl_dir, tmp_path, capsys) -> 
     assert "no such file" in capsys.readouterr().err
     assert main(["train-fb", "walker", *common[:2], "--model", str(out)]) == 2
     assert "FB model is for domain 'maze', not 'walker'" in capsys.readouterr().err
+
+
+def test_train_fb_averaged_model_says_so(exorl_dir, tmp_path, capsys) -> None:
+    """--set model_ema / model_ema_start reach the config; the saved line and the JSON say where the average starts."""
+    js = tmp_path / "r.json"
+    assert main(["train-fb", "maze", "--data", str(exorl_dir), "--preset", "tiny", "--steps", "20", "--episodes", "0",
+                 "--tasks", "loop", "--out", str(tmp_path / "fb.safetensors"), "--json", str(js), "--no-progress",
+                 "--set", "model_ema=0.1", "--set", "model_ema_start=10"]) == 0
+    assert "the model is the average of the networks from step 10 on" in capsys.readouterr().out
+    res = json.loads(js.read_text())
+    assert res["train"]["average_from"] == 10 and res["config"]["model_ema"] == 0.1
