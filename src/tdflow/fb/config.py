@@ -4,7 +4,7 @@
 for the optimisation settings; the network widths, which that paper does not give, are the FB networks
 of Touati et al. 2023 / Pirotta et al. 2024 as we read them (see ``docs/fb.md``). ``cpu`` is the same
 algorithm sized from measured step costs to train on one core of the project machine: DMC in ~10 minutes
-(24k steps, 128-wide F and pi, batch 256), the point mazes in about 100 minutes (72k steps, 256 wide, batch
+(24k steps, 128-wide F and pi, batch 256), the point mazes in about 90 minutes (72k steps, 256 wide, batch
 512, the model an average of the last 24k steps). ``tiny`` is for the tests.
 """
 
