@@ -36,7 +36,7 @@ from tdflow.fb.config import FB_DOMAINS, get_fb_preset, parse_fb_set
 from tdflow.fb.model import load_fb
 from tdflow.fb.train import train_fb
 from tdflow.policies.base import RandomPolicy
-from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir
+from tdflow.policies.cli import DATA_ENV_VAR, default_data_dir, refuse_training_options
 from tdflow.policies.evaluate import evaluate_return
 from tdflow.training.logging import Logger, add_logging_arguments, log_dir_beside
 from tdflow.types import Transitions
@@ -189,13 +189,6 @@ _TRAINING_OPTIONS = ("preset", "steps", "max_seconds", "checkpoint", "checkpoint
                      "out", "log_dir", "wandb")
 
 
-def _check_model_mode(args: argparse.Namespace) -> None:
-    given = [o for o in _TRAINING_OPTIONS if getattr(args, o) not in (None, False, [])]
-    if given:
-        flags = ", ".join("--" + o.replace("_", "-") for o in given)
-        raise TdflowError(f"--model evaluates a saved FB model; it takes no training option ({flags})")
-
-
 def _config(args: argparse.Namespace, domain: str) -> Any:
     """The FBConfig the training options name (a bad preset or --set is a one-line error)."""
     steps = {"steps": args.steps} if args.steps else {}
@@ -233,7 +226,7 @@ def run(args: argparse.Namespace) -> int:
         raise TdflowError(f"unknown domain {args.domain!r}; choose from {', '.join(FB_DOMAINS)}")
     domain = args.domain
     if args.model is not None:
-        _check_model_mode(args)
+        refuse_training_options(args, _TRAINING_OPTIONS, "FB model")
         if not Path(args.model).is_file():
             raise TdflowError(f"--model {args.model}: no such file (an FB model file of `tdflow train-fb --out`)")
     if args.resume and args.checkpoint is None:

@@ -119,6 +119,16 @@ def _train(args: argparse.Namespace, domain: str, config: Any, seed: int, device
     return policy, out, summary
 
 
+def refuse_training_options(args: argparse.Namespace, options: tuple[str, ...], what: str,
+                            also: list[str] | None = None) -> None:
+    """With ``--model``: one line naming every training option given (those of ``options`` away from their
+    argparse default None / False / [], and ``also``)."""
+    given = [o for o in options if getattr(args, o) not in (None, False, [])] + (also or [])
+    if given:
+        flags = ", ".join("--" + o.replace("_", "-") for o in given)
+        raise TdflowError(f"--model evaluates a saved {what}; it takes no training option ({flags})")
+
+
 def _interval(ci: Any, unit: str, scale: float = 1.0) -> str:
     """``", 95 % CI [lo, hi]unit"`` of a :class:`~tdflow.experiments.stats.CI` (nothing when it has none)."""
     if not ci.has_interval:
@@ -134,11 +144,7 @@ def _ends(ci: Any) -> list[float] | None:
 def run(args: argparse.Namespace) -> int:
     domain = domain_of(args.task)  # validates the task name first
     if args.model is not None:
-        given = [o for o in _TRAINING_OPTIONS if getattr(args, o) not in (None, [])] + \
-            (["reward"] if args.reward != "online" else [])
-        if given:
-            raise TdflowError("--model evaluates a saved policy; it takes no training option ("
-                              + ", ".join("--" + o.replace("_", "-") for o in given) + ")")
+        refuse_training_options(args, _TRAINING_OPTIONS, "policy", ["reward"] if args.reward != "online" else [])
         if not Path(args.model).is_file():
             raise TdflowError(f"--model {args.model}: no such file (a policy file of `tdflow train-policy --out`)")
     td3_config = None if args.model is not None else _config(args)  # refused before any data is read
